@@ -1,0 +1,51 @@
+"""Atomic file output: nothing half-written is ever left behind."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from gdna_cli.errors import GdnaError
+
+
+class atomic_output:
+    """Context manager yielding a temp path next to ``path``; renamed onto it on success, removed on failure.
+
+    Raises :class:`GdnaError` with one line when the folder is missing or not writable.
+    """
+
+    def __init__(self, path: Path | str):
+        self.path = Path(path)
+
+    def __enter__(self) -> Path:
+        parent = self.path.parent
+        if not parent.is_dir():
+            raise GdnaError(f"{self.path}: folder {parent} does not exist")
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=parent)
+        except OSError as exc:
+            raise GdnaError(f"{self.path}: cannot write ({exc.strerror})") from None
+        os.close(fd)
+        self.tmp = Path(tmp)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            os.chmod(self.tmp, 0o644)
+            os.replace(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)
+        return False
+
+
+def ensure_output_dir(path: Path | str) -> Path:
+    """Create an output folder (and parents); one-line GdnaError if that is impossible."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GdnaError(f"{path}: cannot create output folder ({exc.strerror})") from None
+    if not os.access(path, os.W_OK):
+        raise GdnaError(f"{path}: output folder is not writable")
+    return path
