@@ -49,8 +49,9 @@ OPTIONAL_BONES = frozenset({"LThumb", "LeftFingerBase", "LeftHandFinger1", "RThu
 # Bone vectors shorter than this fraction of the leg length carry no direction.
 MIN_BONE_FRACTION = 1e-3
 EXPORT_CHANNEL_ORDER = "ZYX"
-# Frame rates are rounded to this many decimals on import (frame times are printed rounded).
-FPS_DIGITS = 4
+# Frame times are printed rounded (CMU: .0083333 s), so a frame rate this close to a whole
+# number is snapped to it on import.
+FPS_SNAP = 1e-2
 EXPORT_FLOAT_DIGITS = 6
 
 
@@ -172,9 +173,11 @@ def parse_bvh(text: str, name: str = "BVH") -> BvhMotion:
     if not (np.isfinite(frame_time) and frame_time > 0):
         raise tok.fail(f"bad frame time {frame_time:g}")
     width = sum(len(c) for c in channels)
+    available = len(tok.items) - tok.pos
+    if available < int(num_frames) * width:
+        raise tok.fail(f"the header promises {int(num_frames)} frames of {width} channels, the file holds {available} values")
+    # Files that hold more frames than their header says are common; like most readers, keep the declared ones.
     values = tok.floats(int(num_frames) * width) if width else []
-    if tok.pos != len(tok.items):
-        raise tok.fail(f"more data than {int(num_frames)} frames of {width} channels")
     frames = np.asarray(values, dtype=np.float64).reshape(int(num_frames), width)
     if not np.isfinite(frames).all():
         raise PoseFormatError(f"{name}: motion data contains NaN or infinite values")
@@ -366,12 +369,13 @@ def bvh_to_pose(
     if ground:
         transl[:, 2] += ground_offset(rotvec, transl, rig)
     fps = 1.0 / motion.frame_time
+    fps = float(round(fps)) if abs(fps - round(fps)) < FPS_SNAP else fps
     return PoseSequence(
         rig=RIG,
         bone_names=tuple(rig.names),
         rotvec=rotvec.astype(np.float32),
         transl=transl.astype(np.float32),
-        fps=round(fps, FPS_DIGITS),
+        fps=fps,
         source=source if source is not None else f"BVH {path.name}",
     )
 

@@ -1,0 +1,202 @@
+"""The ``gdna`` command line. Thin: parse, validate, call one function, print what was written.
+
+Heavy modules (torch, anny, pyrender) are imported inside the commands so that
+``gdna --help`` stays instant. Known user errors (:class:`GdnaError`) become one line on
+stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Callable, Optional
+
+import typer
+
+from gdna_cli.errors import GdnaError
+
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+app = typer.Typer(
+    name="gdna",
+    help="Generative detailed neural avatars (gDNA) on the free Anny body model: "
+    "make training scans, train, sample avatars, repose, fit scans and render normal maps.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+poses_app = typer.Typer(
+    help="The pose library and pose files: list, inspect, and convert between .npz and BVH.",
+    invoke_without_command=True,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+app.add_typer(poses_app, name="poses")
+
+
+def fail(message: str) -> None:
+    typer.echo(f"gdna: error: {message}", err=True)
+    raise typer.Exit(EXIT_USER_ERROR)
+
+
+def user_errors(func: Callable) -> Callable:
+    """Turn GdnaError into one line and exit code 2; Ctrl-C into a short message."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        try:
+            return func(*args, **kwargs)
+        except GdnaError as exc:
+            fail(str(exc))
+        except KeyboardInterrupt:
+            typer.echo("gdna: interrupted", err=True)
+            raise typer.Exit(EXIT_INTERRUPTED) from None
+
+    return wrapper
+
+
+def not_built(command: str, issue: str) -> None:
+    typer.echo(f"gdna {command}: not built yet (lands with {issue}); nothing was done.", err=True)
+    raise typer.Exit(EXIT_USER_ERROR)
+
+
+_PENDING = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True}}
+
+
+@app.command(**_PENDING)
+def synth() -> None:
+    """Make clothed, posed, watertight synthetic training scans. [not built yet]"""
+    not_built("synth", "the training-data issue")
+
+
+@app.command(**_PENDING)
+def train() -> None:
+    """Train the model on a dataset folder (stage one: coarse shape and skinning; stage two: details). [not built yet]"""
+    not_built("train", "the core issue")
+
+
+@app.command(**_PENDING)
+def sample() -> None:
+    """Sample new avatars from a trained model and write rigged meshes and renders. [not built yet]"""
+    not_built("sample", "the inference issue")
+
+
+@app.command(**_PENDING)
+def repose() -> None:
+    """Repose an avatar file to a pose, a BVH clip or a library motion. [not built yet]"""
+    not_built("repose", "the inference issue")
+
+
+@app.command(**_PENDING)
+def fit() -> None:
+    """Fit the body model (and the generative model) to a raw scan. [not built yet]"""
+    not_built("fit", "the body-registration issue")
+
+
+@app.command(**_PENDING)
+def render() -> None:
+    """Render meshes as normal maps (front/back, N views, turntable). [not built yet]"""
+    not_built("render", "the inference issue")
+
+
+# --------------------------------------------------------------------------------------
+# gdna poses
+# --------------------------------------------------------------------------------------
+
+
+@poses_app.callback()
+@user_errors
+def poses_main(ctx: typer.Context) -> None:
+    """List the pose library when called without a subcommand."""
+    if ctx.invoked_subcommand is None:
+        list_poses()
+
+
+@poses_app.command("list")
+@user_errors
+def list_poses() -> None:
+    """List the built-in poses: name, frames, frame rate and source."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from gdna_cli.poses import library_dir, library_names, read_pose_npz
+
+    table = Table(title=f"Pose library ({library_dir()})", title_justify="left")
+    for col in ("name", "frames", "fps", "source"):
+        table.add_column(col, overflow="fold")
+    for name in library_names():
+        seq = read_pose_npz(library_dir() / f"{name}.npz")
+        table.add_row(name, str(seq.num_frames), f"{seq.fps:g}", seq.source)
+    Console().print(table)
+    typer.echo("Use a name anywhere a pose file is taken, e.g. --pose walk.")
+
+
+@poses_app.command("info")
+@user_errors
+def pose_info(pose: str = typer.Argument(..., help="A pose file (.npz or .bvh) or a library name.")) -> None:
+    """Check a pose file and print what is in it."""
+    from gdna_cli.poses import load_pose, resolve_pose_path
+
+    path = resolve_pose_path(pose)
+    seq = load_pose(pose)
+    typer.echo(f"{path}\n  rig {seq.rig}, {len(seq.bone_names)} bones, {seq.num_frames} frames at {seq.fps:g} fps"
+               f" ({seq.num_frames / seq.fps:.2f} s)\n  source: {seq.source or '-'}")
+
+
+@poses_app.command("convert")
+@user_errors
+def convert_pose(
+    src: str = typer.Argument(..., help="Input: a pose .npz, a CMU-skeleton .bvh, or a library name."),
+    out: Path = typer.Argument(..., help="Output file: .npz (pose file) or .bvh (skeleton-only motion)."),
+    frames: Optional[str] = typer.Option(None, "--frames", help="Frames to keep, a:b:step (Python slice)."),
+    center: bool = typer.Option(False, "--center/--no-center", help="BVH input: start the clip over the origin."),
+    ground: bool = typer.Option(True, "--ground/--no-ground", help="BVH input: put the feet on the floor."),
+    betas: Optional[str] = typer.Option(
+        None, "--betas", help="Body shape of the skeleton, 6 comma-separated values in [0, 1] "
+        "(gender, age, muscle, weight, height, proportions). Default: the neutral body."
+    ),
+) -> None:
+    """Convert between pose files and BVH (import retargets CMU motion onto the rig)."""
+    from gdna_cli.bvh import RigSkeleton
+    from gdna_cli.poses import bvh_to_pose, load_pose, pose_to_bvh, resolve_pose_path, write_pose_npz
+
+    suffix = out.suffix.lower()
+    if suffix not in (".npz", ".bvh"):
+        fail(f"{out}: output must end in .npz or .bvh")
+    rig = RigSkeleton.from_body(parse_betas(betas)) if betas is not None else None
+    path = resolve_pose_path(src)
+    if path.suffix.lower() == ".bvh":
+        seq = bvh_to_pose(path, center=center, ground=ground, rig=rig)
+    else:
+        seq = load_pose(path)
+    seq = seq.frames(frames)
+    if suffix == ".npz":
+        write_pose_npz(out, seq)
+    else:
+        pose_to_bvh(seq, out, rig=rig)
+    typer.echo(f"wrote {out} ({seq.num_frames} frames at {seq.fps:g} fps)")
+
+
+def parse_betas(text: str):
+    """'0.5,0.5,0.5,0.5,0.5,0.5' -> validated (1, 6) tensor."""
+    from gdna_cli.body import check_betas
+
+    try:
+        values = [float(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise GdnaError(f"--betas {text!r}: expected comma-separated numbers") from None
+    return check_betas(values, name="--betas")
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:  # outside any command (e.g. while importing)
+        typer.echo("gdna: interrupted", err=True)
+        sys.exit(EXIT_INTERRUPTED)
+
+
+if __name__ == "__main__":
+    main()
