@@ -1,0 +1,1 @@
+"""Training data: the dataset folder contract, synthetic scans, and scan preparation."""

@@ -1,0 +1,143 @@
+"""Multiresolution isosurface extraction (MISE, Mescheder et al. 2019), vectorised.
+
+Evaluate a field on a coarse grid, subdivide only the cells that may hold the surface, repeat,
+then run marching cubes on the finest grid, where every value that was not evaluated is
+interpolated from the coarser levels (there the sign is constant by construction).
+
+A cell is subdivided when its corners straddle the level, or, for distance-like fields
+(``distance_band`` set), when any corner lies within ``distance_band`` cell diagonals of the
+level: a distance field cannot cross the level inside such a cell otherwise, so thin parts that
+fall between coarse samples are still found.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+# The 8 corners of a unit cell and the 27 points of its 2x2x2 subdivision, in index units.
+_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.int64)
+_SUBPOINTS = np.array([[i, j, k] for i in (0, 1, 2) for j in (0, 1, 2) for k in (0, 1, 2)], dtype=np.int64)
+
+
+@dataclasses.dataclass
+class IsosurfaceStats:
+    queries: int  # field evaluations made
+    dense_queries: int  # evaluations a dense grid of the same resolution would need
+    shape: tuple[int, int, int]  # finest grid points per axis
+
+
+def extract_isosurface(
+    field: Callable[[np.ndarray], np.ndarray],
+    bounds_min: np.ndarray,
+    bounds_max: np.ndarray,
+    *,
+    base_spacing: float,
+    steps: int,
+    level: float = 0.0,
+    distance_band: float | None = None,
+    batch_size: int = 262144,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, IsosurfaceStats]:
+    """Extract the level set {field > level is inside} of a field over a box.
+
+    field: points (N, 3) float64 -> values (N,) (larger inside); bounds: (3,) box corners;
+    base_spacing: the coarse grid step; steps: subdivisions (final step = base / 2^steps).
+    Returns vertices (V, 3), faces (F, 3) oriented outward, the finest value grid, and stats.
+    """
+    bounds_min = np.asarray(bounds_min, np.float64)
+    extent = np.asarray(bounds_max, np.float64) - bounds_min
+    base_cells = np.maximum(np.ceil(extent / base_spacing).astype(np.int64), 1)
+    fine_step = base_spacing / 2**steps
+    counter = [0]
+
+    def evaluate(idx: np.ndarray, step: float) -> np.ndarray:
+        pts = bounds_min + idx * step
+        out = np.empty(len(pts), np.float32)
+        for s in range(0, len(pts), batch_size):
+            out[s : s + batch_size] = field(pts[s : s + batch_size])
+        counter[0] += len(pts)
+        return out
+
+    # Level 0: the whole coarse grid.
+    shape = tuple(int(n) + 1 for n in base_cells)
+    grid_idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    values = evaluate(grid_idx, base_spacing).reshape(shape)
+    known = np.ones(shape, bool)
+    active = np.stack(np.meshgrid(*[np.arange(n - 1) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    step = base_spacing
+    for _ in range(steps):
+        corner_vals = values[tuple((active[:, None, :] + _CORNERS[None]).transpose(2, 0, 1))]  # (M, 8)
+        inside = corner_vals > level
+        split = inside.any(1) != inside.all(1)
+        if distance_band is not None:
+            split |= (np.abs(corner_vals - level) < distance_band * step * np.sqrt(3.0)).any(1)
+        active = active[split]
+        # Upsample to the next level; evaluated values overwrite the interpolation below.
+        values = _upsample(values)
+        known = _upsample_known(known)
+        step /= 2.0
+        if len(active) == 0:
+            continue
+        pts = (2 * active[:, None, :] + _SUBPOINTS[None]).reshape(-1, 3)
+        flat = np.ravel_multi_index(tuple(pts.T), values.shape)
+        flat = np.unique(flat)
+        flat = flat[~known.reshape(-1)[flat]]
+        idx = np.stack(np.unravel_index(flat, values.shape), -1)
+        values.reshape(-1)[flat] = evaluate(idx, step)
+        known.reshape(-1)[flat] = True
+        active = (2 * active[:, None, :] + _CORNERS[None]).reshape(-1, 3)
+
+    verts, faces = _marching_cubes(values, level)
+    verts = bounds_min + verts * fine_step
+    dense = int(np.prod([n * 2**steps + 1 for n in base_cells]))
+    return verts, faces, values, IsosurfaceStats(counter[0], dense, values.shape)
+
+
+def _upsample(values: np.ndarray) -> np.ndarray:
+    """(n0, n1, n2) -> (2 n0 - 1, 2 n1 - 1, 2 n2 - 1), trilinear, exact at the old points."""
+    t = torch.from_numpy(values)[None, None]
+    size = [2 * n - 1 for n in values.shape]
+    return F.interpolate(t, size=size, mode="trilinear", align_corners=True)[0, 0].numpy()
+
+
+def _upsample_known(known: np.ndarray) -> np.ndarray:
+    out = np.zeros([2 * n - 1 for n in known.shape], bool)
+    out[::2, ::2, ::2] = known
+    return out
+
+
+def _marching_cubes(values: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
+    from skimage import measure
+
+    if not (values.min() < level < values.max()):
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    # Pad with "outside" so surfaces touching the box are closed.
+    pad = np.pad(values, 1, mode="constant", constant_values=min(float(values.min()), level - 1.0))
+    verts, faces, _, _ = measure.marching_cubes(pad, level)
+    # scikit-image winds faces for values decreasing inward; ours increase inward, so flip.
+    return verts - 1.0, np.ascontiguousarray(faces[:, ::-1]).astype(np.int64)
+
+
+def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the connected component with the most faces; vertices re-indexed. (V, 3), (F, 3)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    if len(faces) == 0:
+        return vertices, faces
+    n = len(vertices)
+    rows = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
+    adj = sp.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
+    _, labels = connected_components(adj, directed=False)
+    face_label = labels[faces[:, 0]]
+    best = np.bincount(face_label).argmax()
+    keep_faces = faces[face_label == best]
+    used = np.unique(keep_faces)
+    remap = np.full(n, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[keep_faces]
