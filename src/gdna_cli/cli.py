@@ -65,10 +65,26 @@ def not_built(command: str, issue: str) -> None:
 _PENDING = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True}}
 
 
-@app.command(**_PENDING)
-def synth() -> None:
-    """Make clothed, posed, watertight synthetic training scans. [not built yet]"""
-    not_built("synth", "the training-data issue")
+@app.command()
+@user_errors
+def synth(
+    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder to create (or resume)."),
+    subjects: int = typer.Option(8, "--subjects", "-n", min=1, help="Number of people."),
+    poses_per_subject: int = typer.Option(2, "--poses-per-subject", "-k", min=1, help="Posed scans per person."),
+    seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same bytes."),
+    workers: int = typer.Option(2, "--workers", "-w", min=1, help="Worker processes."),
+) -> None:
+    """Make clothed, posed, watertight synthetic training scans with body parameters and GT.
+
+    Re-running with the same settings resumes: finished subjects are skipped.
+    """
+    from gdna_cli.data.synth import synthesize
+
+    result = synthesize(out, subjects, poses_per_subject, seed=seed, workers=workers)
+    typer.echo(
+        f"wrote {out} ({subjects * poses_per_subject} scans of {subjects} subjects; {result['done']} subjects made, "
+        f"{result['skipped']} already there; {result['seconds_per_subject']:.1f} s per subject)"
+    )
 
 
 @app.command(**_PENDING)

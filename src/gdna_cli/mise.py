@@ -6,8 +6,9 @@ interpolated from the coarser levels (there the sign is constant by construction
 
 A cell is subdivided when its corners straddle the level, or, for distance-like fields
 (``distance_band`` set), when any corner lies within ``distance_band`` cell diagonals of the
-level: a distance field cannot cross the level inside such a cell otherwise, so thin parts that
-fall between coarse samples are still found.
+level. Every point of a cell is within half a diagonal of a corner, so for a field with
+Lipschitz constant L, ``distance_band = L / 2`` finds every crossing, including parts thinner
+than the grid spacing that fall between samples.
 """
 
 from __future__ import annotations
@@ -40,12 +41,15 @@ def extract_isosurface(
     steps: int,
     level: float = 0.0,
     distance_band: float | None = None,
+    band_last_level: bool = True,
     batch_size: int = 262144,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, IsosurfaceStats]:
     """Extract the level set {field > level is inside} of a field over a box.
 
     field: points (N, 3) float64 -> values (N,) (larger inside); bounds: (3,) box corners;
     base_spacing: the coarse grid step; steps: subdivisions (final step = base / 2^steps).
+    band_last_level: apply the distance band when splitting into the finest cells too (off when
+    no part is thinner than twice the finest step: sign changes then find every crossing).
     Returns vertices (V, 3), faces (F, 3) oriented outward, the finest value grid, and stats.
     """
     bounds_min = np.asarray(bounds_min, np.float64)
@@ -69,11 +73,11 @@ def extract_isosurface(
     known = np.ones(shape, bool)
     active = np.stack(np.meshgrid(*[np.arange(n - 1) for n in shape], indexing="ij"), -1).reshape(-1, 3)
     step = base_spacing
-    for _ in range(steps):
+    for lvl in range(steps):
         corner_vals = values[tuple((active[:, None, :] + _CORNERS[None]).transpose(2, 0, 1))]  # (M, 8)
         inside = corner_vals > level
         split = inside.any(1) != inside.all(1)
-        if distance_band is not None:
+        if distance_band is not None and (lvl < steps - 1 or band_last_level):
             split |= (np.abs(corner_vals - level) < distance_band * step * np.sqrt(3.0)).any(1)
         active = active[split]
         # Upsample to the next level; evaluated values overwrite the interpolation below.
@@ -83,9 +87,9 @@ def extract_isosurface(
         if len(active) == 0:
             continue
         pts = (2 * active[:, None, :] + _SUBPOINTS[None]).reshape(-1, 3)
-        flat = np.ravel_multi_index(tuple(pts.T), values.shape)
-        flat = np.unique(flat)
-        flat = flat[~known.reshape(-1)[flat]]
+        wanted = np.zeros(values.size, bool)
+        wanted[np.ravel_multi_index(tuple(pts.T), values.shape)] = True
+        flat = np.flatnonzero(wanted & ~known.reshape(-1))
         idx = np.stack(np.unravel_index(flat, values.shape), -1)
         values.reshape(-1)[flat] = evaluate(idx, step)
         known.reshape(-1)[flat] = True
