@@ -1,0 +1,46 @@
+import numpy as np
+import trimesh
+
+from gdna_cli.mise import extract_isosurface, largest_component
+
+
+def sphere(p):
+    return 0.3 - np.linalg.norm(p, axis=1)
+
+
+def test_mise_equals_dense_and_saves_queries():
+    lo, hi = [-0.5] * 3, [0.5] * 3
+    v, f, _, stats = extract_isosurface(sphere, lo, hi, base_spacing=1 / 16, steps=3)
+    vd, fd, _, dense = extract_isosurface(sphere, lo, hi, base_spacing=1 / 128, steps=0)
+    assert stats.shape == dense.shape == (129, 129, 129)
+    assert dense.queries == dense.dense_queries == 129**3
+    assert stats.queries < dense.queries / 10
+    np.testing.assert_array_equal(f, fd)
+    np.testing.assert_allclose(v, vd, atol=1e-12)
+    mesh = trimesh.Trimesh(v, f, process=False)
+    assert mesh.is_watertight and mesh.volume > 0  # outward orientation
+    assert abs(mesh.volume - 4 / 3 * np.pi * 0.3**3) < 0.01 * 4 / 3 * np.pi * 0.3**3
+
+
+def test_distance_band_finds_a_shell_thinner_than_the_coarse_grid():
+    def shell(p):  # a 12 mm spherical shell, far thinner than the 100 mm coarse cells
+        return 0.006 - np.abs(np.linalg.norm(p, axis=1) - 0.3)
+
+    lo, hi = [-0.45] * 3, [0.45] * 3
+    v0, f0, _, _ = extract_isosurface(shell, lo, hi, base_spacing=0.1, steps=4)
+    v1, f1, _, _ = extract_isosurface(shell, lo, hi, base_spacing=0.1, steps=4, distance_band=0.6)
+    banded = trimesh.Trimesh(v1, f1, process=False)
+    assert banded.is_watertight
+    assert abs(banded.area - 2 * 4 * np.pi * 0.3**2) < 0.05 * 2 * 4 * np.pi * 0.3**2  # inner and outer faces
+    signs_only = trimesh.Trimesh(v0, f0, process=False)
+    assert signs_only.area < 0.95 * banded.area  # sign changes alone miss parts of it
+
+
+def test_largest_component():
+    a = trimesh.creation.icosphere(subdivisions=2)
+    b = trimesh.creation.box(extents=[0.1, 0.1, 0.1])
+    b.apply_translation([3, 0, 0])
+    both = trimesh.util.concatenate([b, a])
+    v, f = largest_component(both.vertices, both.faces)
+    assert len(f) == len(a.faces) and len(v) == len(a.vertices)
+    assert np.linalg.norm(v, axis=1).max() < 1.01
