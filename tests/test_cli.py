@@ -40,7 +40,7 @@ def test_console_script_help():
     assert out.returncode == 0 and "repose" in out.stdout
 
 
-@pytest.mark.parametrize("cmd", [c for c in COMMANDS if c != "poses"])
+@pytest.mark.parametrize("cmd", [c for c in COMMANDS if c not in ("poses", "synth")])
 def test_unbuilt_commands_say_so_and_exit_2(cmd):
     code, out = run(cmd, "--some-flag", "x")
     assert_one_line_error(code, out, "not built yet")
@@ -86,6 +86,14 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, monkeypatch, args, needle):
     code, out = run(*args)
     assert_one_line_error(code, out, needle)
     assert not any(tmp_path.iterdir())  # nothing half-written
+
+
+def test_synth_bad_output_folders(tmp_path):
+    assert_one_line_error(*run("synth", "--out", "/proc/no/such", "--subjects", "1"), "cannot create output folder")
+    (tmp_path / "dataset.json").write_text("{not json")
+    assert_one_line_error(*run("synth", "--out", str(tmp_path), "--subjects", "1"), "not a readable dataset.json")
+    code, out = run("synth", "--out", str(tmp_path / "x"), "--subjects", "0")
+    assert code == 2 and "Traceback" not in out
 
 
 def test_corrupt_pose_and_bvh_files(tmp_path):
