@@ -1,0 +1,304 @@
+"""Forward skinning and its inversion: posed points -> canonical correspondences.
+
+Pure functions over tensors, no I/O (SNARF, Chen et al. 2021; Fast-SNARF, Chen et al. 2023):
+- the forward map d(x) = sum_i w_i(x) B_i x of canonical points, with skinning weights w from a
+  field (MLP) or from a voxel grid of it;
+- roots of d(x) = x' by batched Broyden iterations from the rigid inverses of a few bones,
+  vectorised over subjects, points and candidates;
+- gradients through the roots by implicit differentiation:
+  x* = x*.detach() - J^-1 (d(x*) - d(x*).detach()), J = dd/dx at the root;
+- posed normals n' = (sum_i w_i R_i)^-T n.
+
+Shapes: B subjects, N points, K candidates per point, J bones, G = D*H*W grid voxels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+
+# A skinning field: canonical points (M, 3) and the subject of each row (M,) -> weights (M, J).
+WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+# Blended transforms at canonical points: (M, 3), subject (M,) -> (M, 3, 4).
+BlendedFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclasses.dataclass(frozen=True)
+class BroydenConfig:
+    """Root finding settings. Defaults: Fast-SNARF (10 iterations, 1e-4, diverge 0.5); SNARF uses 50, 1e-5, 1."""
+
+    max_iter: int = 10
+    tol: float = 1e-4  # converged when |d(x) - x'| < tol (m in normalised units of the caller)
+    diverge: float = 0.5  # dropped when |d(x) - x'| stays above this
+    # A denominator below this in the Broyden update skips the update (a degenerate step).
+    eps: float = 1e-9
+
+
+# --------------------------------------------------------------------------------------
+# Linear blend skinning pieces
+# --------------------------------------------------------------------------------------
+
+
+def blend_transforms(weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """Per-point blended transforms. weights: (B, M, J); transforms: (B, J, 4, 4) -> (B, M, 3, 4)."""
+    return torch.einsum("bmj,bjrc->bmrc", weights, transforms[:, :, :3, :])
+
+
+def apply_affine(blended: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """blended: (..., 3, 4); x: (..., 3) -> (..., 3)."""
+    return (blended[..., :3] @ x[..., None])[..., 0] + blended[..., 3]
+
+
+def skin_points(x: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """d(x): x (B, M, 3), weights (B, M, J), transforms (B, J, 4, 4) -> (B, M, 3)."""
+    return apply_affine(blend_transforms(weights, transforms), x)
+
+
+def skin_normals(normals: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """Posed normals n' = (sum_i w_i R_i)^-T n, unit length. normals: (B, M, 3) -> (B, M, 3).
+
+    As in SNARF and gDNA, the variation of the weights is ignored: exact where the weights are
+    locally constant (see :func:`normals_from_jacobian` for the exact version).
+    """
+    rot = blend_transforms(weights, transforms)[..., :3]
+    n = torch.linalg.solve(rot.transpose(-1, -2), normals[..., None])[..., 0]
+    return F.normalize(n, dim=-1)
+
+
+# --------------------------------------------------------------------------------------
+# Voxelised skinning (Fast-SNARF)
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SkinningGrid:
+    """Blended transforms on a voxel grid over a box, evaluated once per subject and step.
+
+    blended: (B, 12, D, H, W) the 3x4 blended transform per voxel; weights: (B, J, D, H, W);
+    box_min, box_max: (3,) the grid's extent (x along W, y along H, z along D).
+    """
+
+    blended: torch.Tensor
+    weights: torch.Tensor
+    box_min: torch.Tensor
+    box_max: torch.Tensor
+
+    def sample(self, field: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Trilinear lookup. field: (B, C, D, H, W); x: (B, M, 3) -> (B, M, C) (border-clamped)."""
+        u = 2.0 * (x - self.box_min) / (self.box_max - self.box_min) - 1.0
+        out = F.grid_sample(field, u[:, :, None, None, :], mode="bilinear", padding_mode="border", align_corners=True)
+        return out[:, :, :, 0, 0].transpose(1, 2)
+
+    def blended_at(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, M, 3) -> (B, M, 3, 4) blended transforms."""
+        return self.sample(self.blended, x).reshape(*x.shape[:2], 3, 4)
+
+    def weights_at(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, M, 3) -> (B, M, J) interpolated weights."""
+        return self.sample(self.weights, x)
+
+
+def per_subject(subject: torch.Tensor):
+    """Yield (subject index, row indices) for rows grouped by subject. subject: (M,) long."""
+    for s in torch.unique(subject).tolist():
+        yield s, (subject == s).nonzero(as_tuple=True)[0]
+
+
+def blend_rows(weights: torch.Tensor, transforms: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
+    """Blended transforms per row. weights: (M, J); transforms: (B, J, 4, 4); subject: (M,) -> (M, 3, 4)."""
+    out = weights.new_empty(len(weights), 3, 4)
+    flat = transforms[:, :, :3, :].reshape(transforms.shape[0], transforms.shape[1], 12)
+    for s, rows in per_subject(subject):
+        out[rows] = (weights[rows] @ flat[s]).reshape(-1, 3, 4)
+    return out
+
+
+def grid_blended_fn(grid: SkinningGrid) -> BlendedFn:
+    """Blended transforms looked up in the voxel grid (Fast-SNARF)."""
+
+    def fn(x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
+        out = x.new_empty(len(x), 3, 4)
+        for s, rows in per_subject(subject):
+            out[rows] = grid.sample(grid.blended[s : s + 1], x[rows][None])[0].reshape(-1, 3, 4)
+        return out
+
+    return fn
+
+
+def field_blended_fn(weights_fn: WeightsFn, transforms: torch.Tensor) -> BlendedFn:
+    """Blended transforms from the skinning field itself at every call (the SNARF-style search)."""
+
+    def fn(x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
+        return blend_rows(weights_fn(x, subject), transforms, subject)
+
+    return fn
+
+
+def grid_points(box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Voxel centres of a (D, H, W) grid over a box, in (z, y, x) raster order -> (D*H*W, 3) xyz."""
+    d, h, w = shape
+    zs = torch.linspace(float(box_min[2]), float(box_max[2]), d, device=box_min.device)
+    ys = torch.linspace(float(box_min[1]), float(box_max[1]), h, device=box_min.device)
+    xs = torch.linspace(float(box_min[0]), float(box_max[0]), w, device=box_min.device)
+    z, y, x = torch.meshgrid(zs, ys, xs, indexing="ij")
+    return torch.stack([x, y, z], dim=-1).reshape(-1, 3)
+
+
+def build_skinning_grid(
+    weights_fn: WeightsFn, transforms: torch.Tensor, box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, int, int]
+) -> SkinningGrid:
+    """Evaluate the skinning field on a grid once per subject and precompute blended transforms.
+
+    transforms: (B, J, 4, 4); box: (3,) corners; shape: (D, H, W) voxels along z, y, x.
+    """
+    b = transforms.shape[0]
+    pts = grid_points(box_min, box_max, shape)  # (G, 3)
+    g = len(pts)
+    subject = torch.arange(b, device=pts.device).repeat_interleave(g)
+    w = weights_fn(pts.repeat(b, 1), subject)  # (B*G, J)
+    blended = blend_rows(w, transforms, subject).reshape(b, g, 12)
+    w = w.reshape(b, g, -1)
+    to_grid = lambda t: t.transpose(1, 2).reshape(b, t.shape[-1], *shape).contiguous()  # noqa: E731
+    return SkinningGrid(to_grid(blended), to_grid(w), box_min, box_max)
+
+
+# --------------------------------------------------------------------------------------
+# Root finding
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Roots:
+    """Canonical correspondences of posed points.
+
+    x: (B, N, K, 3) roots per candidate; valid: (B, N, K) converged; jac_inv: (B, N, K, 3, 3)
+    the inverse Jacobian of d at the roots (Broyden's final estimate); iterations: int.
+    """
+
+    x: torch.Tensor
+    valid: torch.Tensor
+    jac_inv: torch.Tensor
+    iterations: int
+
+
+def rigid_inits(x_posed: torch.Tensor, transforms: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
+    """Initial guesses: each posed point mapped back by the rigid inverse of each candidate bone.
+
+    x_posed: (B, N, 3); transforms: (B, J, 4, 4); bones: (K,) -> (B, N, K, 3).
+    """
+    inv = torch.linalg.inv(transforms[:, bones])  # (B, K, 4, 4)
+    return (inv[:, None, :, :3, :3] @ x_posed[:, :, None, :, None])[..., 0] + inv[:, None, :, :3, 3]
+
+
+def search_roots(
+    x_posed: torch.Tensor,
+    transforms: torch.Tensor,
+    init_bones: torch.Tensor,
+    blended_fn: BlendedFn,
+    config: BroydenConfig,
+) -> Roots:
+    """Canonical roots of d(x) = x' from rigid inits, without gradients.
+
+    x_posed: (B, N, 3); transforms: (B, J, 4, 4); init_bones: (K,);
+    blended_fn(x (M, 3), subject (M,) long) -> (M, 3, 4) blended transforms at x (the grid
+    lookup for Fast-SNARF, or the skinning MLP for the SNARF-style search).
+    """
+    b, n, _ = x_posed.shape
+    k = init_bones.numel()
+    with torch.no_grad():
+        x0 = rigid_inits(x_posed, transforms, init_bones).reshape(-1, 3)  # (B*N*K, 3)
+        target = x_posed[:, :, None, :].expand(b, n, k, 3).reshape(-1, 3)
+        subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)
+        # Start from the inverse of the blended rotation at the init (the exact Jacobian when
+        # the weights are locally constant).
+        jac_inv0 = torch.linalg.inv(blended_fn(x0, subject)[..., :3])
+        x, conv, jac_inv, iters = broyden(x0, jac_inv0, target, subject, blended_fn, config)
+    return Roots(x.reshape(b, n, k, 3), conv.reshape(b, n, k), jac_inv.reshape(b, n, k, 3, 3), iters)
+
+
+def broyden(
+    x0: torch.Tensor,
+    jac_inv0: torch.Tensor,
+    target: torch.Tensor,
+    subject: torch.Tensor,
+    blended_fn: BlendedFn,
+    config: BroydenConfig,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """Batched Broyden ("good" update) for d(x) - x' = 0, one 3D system per row.
+
+    x0: (M, 3) starts; jac_inv0: (M, 3, 3); target: (M, 3) posed points; subject: (M,) the
+    subject of each row; blended_fn(x, subject) -> (M, 3, 4). Returns roots (M, 3), converged
+    (M,), the final inverse Jacobians (M, 3, 3) and the iterations run. Each iteration evaluates
+    only the rows still running, so converged and diverged rows cost nothing more.
+    """
+    x = x0.clone()
+    jac_inv = jac_inv0.clone()
+
+    def residual(rows: torch.Tensor, xr: torch.Tensor) -> torch.Tensor:
+        return apply_affine(blended_fn(xr, subject[rows]), xr) - target[rows]
+
+    all_rows = torch.arange(len(x), device=x.device)
+    g = residual(all_rows, x)
+    norm = g.norm(dim=-1)
+    active = (norm >= config.tol) & (norm <= config.diverge) & torch.isfinite(norm)
+    iters = 0
+    for step in range(1, config.max_iter + 1):
+        idx = active.nonzero(as_tuple=True)[0]
+        if idx.numel() == 0:
+            break
+        iters = step
+        xa, ja, ga = x[idx], jac_inv[idx], g[idx]
+        dx = -(ja @ ga[..., None])[..., 0]
+        xn = xa + dx
+        gn = residual(idx, xn)
+        dg = gn - ga
+        j_dg = (ja @ dg[..., None])[..., 0]
+        denom = (dx * j_dg).sum(-1, keepdim=True)
+        ok = denom.abs() > config.eps
+        u = torch.where(ok, (dx - j_dg) / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(dx))
+        dx_j = (dx[..., None, :] @ ja)[..., 0, :]
+        jac_inv[idx] = ja + u[..., :, None] * dx_j[..., None, :]
+        x[idx], g[idx] = xn, gn
+        nrm = gn.norm(dim=-1)
+        norm[idx] = nrm
+        active[idx] = (nrm >= config.tol) & (nrm <= config.diverge) & torch.isfinite(nrm)
+    return x, norm < config.tol, jac_inv, iters
+
+
+def attach_gradients(
+    roots: Roots, weights_fn: WeightsFn, transforms: torch.Tensor, exact_jacobian: bool = False
+) -> torch.Tensor:
+    """Roots that carry gradients to the skinning field and the transforms (implicit differentiation).
+
+    x* = x*.detach() - J^-1 (d(x*) - d(x*).detach()), so dx*/dtheta = -J^-1 dd/dtheta. J^-1 is
+    Broyden's final estimate (Fast-SNARF; free, a few percent off) or, with exact_jacobian, the
+    inverse of the autograd Jacobian at the root (SNARF; three more backward passes).
+    Returns (B, N, K, 3).
+    """
+    b, n, k, _ = roots.x.shape
+    x = roots.x.detach().reshape(-1, 3)
+    subject = torch.arange(b, device=x.device).repeat_interleave(n * k)
+    if exact_jacobian:
+        jac_inv = torch.linalg.inv(jacobian(weights_fn, transforms, x, subject))
+    else:
+        jac_inv = roots.jac_inv.detach().reshape(-1, 3, 3)
+    d = apply_affine(blend_rows(weights_fn(x, subject), transforms, subject), x)  # differentiable
+    correction = (jac_inv @ (d - d.detach())[..., None])[..., 0]
+    return (x - correction).reshape(b, n, k, 3)
+
+
+def normals_from_jacobian(normals: torch.Tensor, jac: torch.Tensor) -> torch.Tensor:
+    """Exact posed normals J^-T n (unit), including the weights' variation. (M, 3), (M, 3, 3) -> (M, 3)."""
+    return F.normalize(torch.linalg.solve(jac.transpose(-1, -2), normals[..., None])[..., 0], dim=-1)
+
+
+def jacobian(weights_fn: WeightsFn, transforms: torch.Tensor, x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
+    """The exact Jacobian dd/dx (M, 3, 3) at canonical points x (M, 3), by autograd."""
+    x = x.detach().requires_grad_(True)
+    with torch.enable_grad():
+        d = apply_affine(blend_rows(weights_fn(x, subject), transforms, subject), x)
+        rows = [torch.autograd.grad(d[:, i].sum(), x, retain_graph=i < 2)[0] for i in range(3)]
+    return torch.stack(rows, dim=-2)

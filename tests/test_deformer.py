@@ -1,0 +1,185 @@
+"""Forward skinning inversion on an analytic two-bone field: roots, implicit gradients, normals."""
+
+import math
+
+import pytest
+import torch
+
+from gdna_cli.deformer import (
+    BroydenConfig,
+    attach_gradients,
+    build_skinning_grid,
+    field_blended_fn,
+    grid_blended_fn,
+    jacobian,
+    normals_from_jacobian,
+    search_roots,
+    skin_normals,
+    skin_points,
+)
+from gdna_cli.rotations import rotvec_to_matrix
+
+torch.set_default_dtype(torch.float64)
+TIGHT = BroydenConfig(max_iter=50, tol=1e-9, diverge=1.0)
+
+
+def two_bone_weights(sharpness):
+    """An arm along x: bone 0 for x < 0, bone 1 for x > 0, blended smoothly over the elbow."""
+
+    def fn(x, subject):
+        w1 = torch.sigmoid(sharpness * x[:, 0])
+        return torch.stack([1 - w1, w1], dim=-1)
+
+    return fn
+
+
+def two_bone_transforms(angle, batch=1):
+    """Bone 0 fixed; bone 1 bends about z at the elbow (origin). angle: scalar tensor."""
+    t = torch.eye(4).repeat(batch, 2, 1, 1)
+    rv = torch.zeros(3, dtype=angle.dtype) + torch.stack([angle * 0, angle * 0, angle])
+    t = t.clone()
+    t[:, 1, :3, :3] = rotvec_to_matrix(rv)
+    return t
+
+
+def arm_points(n, seed=0):
+    """Points inside a capsule of radius 0.15 along x in [-1, 1]."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, generator=g) * 2 - 1
+    r = 0.15 * torch.rand(n, generator=g).sqrt()
+    phi = torch.rand(n, generator=g) * 2 * math.pi
+    return torch.stack([x, r * torch.cos(phi), r * torch.sin(phi)], -1)
+
+
+def forward(x, weights_fn, transforms):
+    subject = torch.zeros(len(x), dtype=torch.long)
+    return skin_points(x[None], weights_fn(x, subject)[None], transforms)[0]
+
+
+@pytest.mark.parametrize("use_grid", [False, True])
+def test_roots_reproduce_the_posed_points(use_grid):
+    weights_fn = two_bone_weights(torch.tensor(8.0))
+    transforms = two_bone_transforms(torch.tensor(math.radians(70)))
+    canon = arm_points(4000)
+    posed = forward(canon, weights_fn, transforms)
+    bones = torch.tensor([0, 1])
+    if use_grid:
+        grid = build_skinning_grid(weights_fn, transforms, torch.tensor([-1.2, -1.2, -0.3]), torch.tensor([1.2, 1.2, 0.3]), (16, 96, 96))
+        blended_fn = grid_blended_fn(grid)
+        config = BroydenConfig()  # Fast-SNARF settings
+    else:
+        blended_fn = field_blended_fn(weights_fn, transforms)
+        config = BroydenConfig(max_iter=50, tol=1e-5, diverge=1.0)
+    roots = search_roots(posed[None], transforms, bones, blended_fn, config)
+    subject = torch.zeros(roots.x[0].reshape(-1, 3).shape[0], dtype=torch.long)
+    d = (blended_fn(roots.x[0].reshape(-1, 3), subject)[..., :3] @ roots.x[0].reshape(-1, 3, 1))[..., 0] + blended_fn(roots.x[0].reshape(-1, 3), subject)[..., 3]
+    err = (d.reshape(-1, 2, 3) - posed[:, None]).norm(dim=-1)
+    found = (roots.valid[0] & (err < 1e-4)).any(-1)
+    assert found.float().mean() > 0.99
+    if not use_grid:  # with the exact field, a valid root is the true canonical point
+        best = torch.where(roots.valid[0], (roots.x[0] - canon[:, None]).norm(dim=-1), torch.inf).min(-1).values
+        assert (best < 1e-4).float().mean() > 0.99
+
+
+def test_implicit_gradient_matches_finite_differences():
+    canon = arm_points(50, seed=1)
+    canon = canon[canon[:, 0].abs() < 0.4]  # the blend region, where the gradient is interesting
+    bones = torch.tensor([0, 1])
+    weights_target = two_bone_weights(torch.tensor(6.0))
+    posed = forward(canon, weights_target, two_bone_transforms(torch.tensor(0.9)))
+    direction = torch.randn(len(canon), 3, generator=torch.Generator().manual_seed(2))
+
+    def loss_of(sharpness, angle, grad=False):
+        weights_fn = two_bone_weights(sharpness)
+        transforms = two_bone_transforms(angle)
+        roots = search_roots(posed[None], transforms, bones, field_blended_fn(weights_fn, transforms), TIGHT)
+        x = attach_gradients(roots, weights_fn, transforms, exact_jacobian=True) if grad else roots.x
+        # The root from bone 1's init for every point (converged for these points).
+        assert roots.valid[0, :, 1].all()
+        return (x[0, :, 1] * direction).sum()
+
+    sharp = torch.tensor(6.0, requires_grad=True)
+    angle = torch.tensor(0.9, requires_grad=True)
+    loss_of(sharp, angle, grad=True).backward()
+    h = 1e-5
+    for param, grad in ((sharp, sharp.grad), (angle, angle.grad)):
+        with torch.no_grad():
+            base = param.detach().clone()
+            plus = loss_of(base + h if param is sharp else sharp.detach(), base + h if param is angle else angle.detach())
+            minus = loss_of(base - h if param is sharp else sharp.detach(), base - h if param is angle else angle.detach())
+        fd = (plus - minus) / (2 * h)
+        assert abs(float(grad) - float(fd)) <= 1e-3 * abs(float(fd)) + 1e-9, (float(grad), float(fd))
+        assert abs(float(fd)) > 1e-3  # not a vacuous comparison
+
+
+def test_broyden_jacobian_gives_gradients_within_a_few_percent():
+    """Fast-SNARF reuses Broyden's inverse Jacobian in the backward pass: close to the exact gradient."""
+    canon = arm_points(100, seed=5)
+    posed = forward(canon, two_bone_weights(torch.tensor(6.0)), two_bone_transforms(torch.tensor(0.9)))
+    grads = []
+    for exact in (True, False):
+        sharp = torch.tensor(6.0, requires_grad=True)
+        weights_fn, transforms = two_bone_weights(sharp), two_bone_transforms(torch.tensor(0.9))
+        roots = search_roots(posed[None], transforms, torch.tensor([0, 1]), field_blended_fn(weights_fn, transforms), TIGHT)
+        attach_gradients(roots, weights_fn, transforms, exact_jacobian=exact)[0, :, 1].sum().backward()
+        grads.append(float(sharp.grad))
+    assert abs(grads[1] - grads[0]) < 0.1 * abs(grads[0])
+
+
+def test_broyden_inverse_jacobian_matches_the_exact_one():
+    weights_fn = two_bone_weights(torch.tensor(6.0))
+    transforms = two_bone_transforms(torch.tensor(0.7))
+    canon = arm_points(200, seed=3)
+    posed = forward(canon, weights_fn, transforms)
+    roots = search_roots(posed[None], transforms, torch.tensor([0, 1]), field_blended_fn(weights_fn, transforms), TIGHT)
+    ok = roots.valid[0, :, 1]
+    x = roots.x[0, ok, 1]
+    exact = torch.linalg.inv(jacobian(weights_fn, transforms, x, torch.zeros(len(x), dtype=torch.long)))
+    rel = (roots.jac_inv[0, ok, 1] - exact).norm(dim=(-1, -2)) / exact.norm(dim=(-1, -2))
+    assert rel.median() < 0.05
+
+
+def test_multi_subject_batch_matches_single_subjects():
+    weights_fn = two_bone_weights(torch.tensor(8.0))
+    angles = torch.tensor([0.3, 1.1])
+    transforms = torch.cat([two_bone_transforms(a) for a in angles])
+    canon = arm_points(300, seed=4)
+    posed = torch.stack([forward(canon, weights_fn, transforms[i : i + 1]) for i in range(2)])
+    both = search_roots(posed, transforms, torch.tensor([0, 1]), field_blended_fn(weights_fn, transforms), TIGHT)
+    for i in range(2):
+        one = search_roots(posed[i : i + 1], transforms[i : i + 1], torch.tensor([0, 1]),
+                           field_blended_fn(weights_fn, transforms[i : i + 1]), TIGHT)
+        assert torch.equal(one.valid[0], both.valid[i])
+        assert torch.allclose(torch.where(one.valid[0, ..., None], one.x[0], 0), torch.where(both.valid[i, ..., None], both.x[i], 0), atol=1e-8)
+
+
+def test_posed_normals_match_finite_differences_of_a_posed_surface():
+    """A cylinder surface around the arm, posed; normals by the inverse-transpose vs by finite differences."""
+    def weights_fn(x, subject):  # a blend confined to |x| < 0.3: rigid outside
+        t = ((x[:, 0] + 0.3) / 0.6).clamp(0, 1)
+        w1 = t * t * (3 - 2 * t)
+        return torch.stack([1 - w1, w1], dim=-1)
+
+    transforms = two_bone_transforms(torch.tensor(0.8))
+    u = torch.linspace(-0.9, 0.9, 25)
+    v = torch.linspace(0, 2 * math.pi, 24)[:-1]
+    uu, vv = torch.meshgrid(u, v, indexing="ij")
+    r = 0.1
+
+    def surface(uu, vv):
+        return torch.stack([uu, r * torch.cos(vv), r * torch.sin(vv)], -1).reshape(-1, 3)
+
+    x = surface(uu, vv)
+    normal = torch.stack([torch.zeros_like(uu), torch.cos(vv), torch.sin(vv)], -1).reshape(-1, 3)
+    h = 1e-6
+    pu = (forward(surface(uu + h, vv), weights_fn, transforms) - forward(surface(uu - h, vv), weights_fn, transforms)) / (2 * h)
+    pv = (forward(surface(uu, vv + h), weights_fn, transforms) - forward(surface(uu, vv - h), weights_fn, transforms)) / (2 * h)
+    fd = torch.nn.functional.normalize(torch.linalg.cross(pv, pu), dim=-1)  # outward
+    subject = torch.zeros(len(x), dtype=torch.long)
+    ours = skin_normals(normal[None], weights_fn(x, subject)[None], transforms)[0]
+    angle = torch.rad2deg(torch.acos((ours * fd).sum(-1).clamp(-1, 1)))
+    rigid = uu.reshape(-1).abs() > 0.35  # weights constant: the formula is exact there
+    assert angle[rigid].max() < 1e-3
+    assert angle.max() < 20.0  # in the blend, the formula ignores dw/dx (as SNARF/gDNA do) ...
+    exact = normals_from_jacobian(normal, jacobian(weights_fn, transforms, x, subject))
+    assert torch.rad2deg(torch.acos((exact * fd).sum(-1).clamp(-1, 1))).max() < 0.01  # ... the Jacobian does not
