@@ -19,8 +19,16 @@ from gdna_cli.deformer import (
 )
 from gdna_cli.rotations import rotvec_to_matrix
 
-torch.set_default_dtype(torch.float64)
 TIGHT = BroydenConfig(max_iter=50, tol=1e-9, diverge=1.0)
+
+
+@pytest.fixture(autouse=True)
+def float64():
+    """These tests compare against finite differences: run them in double precision, then restore."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def two_bone_weights(sharpness):

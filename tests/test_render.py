@@ -1,14 +1,16 @@
-"""Tests for gdna_cli.render: offscreen normal maps, contact sheets, PNG output."""
+"""Tests for gdna_cli.render: offscreen normal maps (single and multi-view), contact sheets, PNG output."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
 from gdna_cli import render
+from gdna_cli.data.cache import SamplingConfig, compute_scan_cache
 from gdna_cli.render import (
     RendererUnavailable,
     contact_sheet,
@@ -17,6 +19,8 @@ from gdna_cli.render import (
     render_views,
     save_png,
 )
+from test_cache import KEY, _write_mesh
+from test_scans import _pose, _posed
 
 SIZE = 64  # small renders keep the suite fast
 TOL = 0.08  # normal-component tolerance (8-bit quantisation + interpolation)
@@ -174,6 +178,28 @@ def test_renderer_is_reused(renderer_ok: None, sphere: trimesh.Trimesh) -> None:
     first = render._renderers[SIZE]
     render_normal_map(sphere.vertices, sphere.faces, size=SIZE, yaw_deg=45.0)
     assert render._renderers[SIZE] is first
+
+
+# --------------------------------------------------------------------------- multi-view normal maps
+
+
+def test_normal_maps_match_reference_renderer(renderer_ok: None, tmp_path: Path, body) -> None:
+    v = _posed(body, _pose(2, body.num_bones)).astype(np.float64)
+    f = body.faces.numpy()
+    cfg = SamplingConfig(scale=0.02, views=4, view_size=64)
+    c = compute_scan_cache(_write_mesh(tmp_path / "b.ply", v, f), cfg, KEY)
+    assert c["normal_maps"].shape == (4, 64, 64, 3) and c["normal_maps"].dtype == np.uint8
+    np.testing.assert_allclose(c["view_yaws_deg"], [0, 90, 180, 270])
+    frame = (c["view_center"].astype(np.float64), float(c["view_half_extent"]))
+    for i, yaw in enumerate(c["view_yaws_deg"]):
+        ref = render.render_normal_map(v, f, yaw_deg=float(yaw), size=64, frame=frame)
+        ours = c["normal_maps"][i]
+        mask_ref, mask_ours = ref.any(axis=-1), ours.any(axis=-1)
+        assert (mask_ref != mask_ours).mean() < 0.001
+        diff = np.abs(ref.astype(int) - ours.astype(int)).max(axis=-1)[mask_ref | mask_ours]
+        # Sub-pixel triangles: multisampled attributes are extrapolated and clamped, in both
+        # renderers differently, so a few edge pixels differ by more than quantisation.
+        assert diff.mean() < 1.0 and np.percentile(diff, 95) <= 2
 
 
 # --------------------------------------------------------------------------- sheets and PNGs

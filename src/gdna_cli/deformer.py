@@ -20,6 +20,8 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
+from gdna_cli.grids import grid_points, sample_volume
+
 # A skinning field: canonical points (M, 3) and the subject of each row (M,) -> weights (M, J).
 WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 # Blended transforms at canonical points: (M, 3), subject (M,) -> (M, 3, 4).
@@ -88,9 +90,7 @@ class SkinningGrid:
 
     def sample(self, field: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Trilinear lookup. field: (B, C, D, H, W); x: (B, M, 3) -> (B, M, C) (border-clamped)."""
-        u = 2.0 * (x - self.box_min) / (self.box_max - self.box_min) - 1.0
-        out = F.grid_sample(field, u[:, :, None, None, :], mode="bilinear", padding_mode="border", align_corners=True)
-        return out[:, :, :, 0, 0].transpose(1, 2)
+        return sample_volume(field, x, self.box_min, self.box_max)
 
     def blended_at(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, M, 3) -> (B, M, 3, 4) blended transforms."""
@@ -135,16 +135,6 @@ def field_blended_fn(weights_fn: WeightsFn, transforms: torch.Tensor) -> Blended
         return blend_rows(weights_fn(x, subject), transforms, subject)
 
     return fn
-
-
-def grid_points(box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
-    """Voxel centres of a (D, H, W) grid over a box, in (z, y, x) raster order -> (D*H*W, 3) xyz."""
-    d, h, w = shape
-    zs = torch.linspace(float(box_min[2]), float(box_max[2]), d, device=box_min.device)
-    ys = torch.linspace(float(box_min[1]), float(box_max[1]), h, device=box_min.device)
-    xs = torch.linspace(float(box_min[0]), float(box_max[0]), w, device=box_min.device)
-    z, y, x = torch.meshgrid(zs, ys, xs, indexing="ij")
-    return torch.stack([x, y, z], dim=-1).reshape(-1, 3)
 
 
 def build_skinning_grid(
@@ -268,26 +258,31 @@ def broyden(
     return x, norm < config.tol, jac_inv, iters
 
 
-def attach_gradients(
-    roots: Roots, weights_fn: WeightsFn, transforms: torch.Tensor, exact_jacobian: bool = False
+def implicit_correction(
+    x: torch.Tensor, jac_inv: torch.Tensor | None, subject: torch.Tensor, weights_fn: WeightsFn, transforms: torch.Tensor
 ) -> torch.Tensor:
     """Roots that carry gradients to the skinning field and the transforms (implicit differentiation).
 
-    x* = x*.detach() - J^-1 (d(x*) - d(x*).detach()), so dx*/dtheta = -J^-1 dd/dtheta. J^-1 is
-    Broyden's final estimate (Fast-SNARF; free, a few percent off) or, with exact_jacobian, the
-    inverse of the autograd Jacobian at the root (SNARF; three more backward passes).
-    Returns (B, N, K, 3).
+    x* = x*.detach() - J^-1 (d(x*) - d(x*).detach()), so dx*/dtheta = -J^-1 dd/dtheta.
+    x: (M, 3) roots; subject: (M,); jac_inv: (M, 3, 3) Broyden's final estimate (Fast-SNARF;
+    free, a few percent off) or None for the inverse of the exact autograd Jacobian (SNARF;
+    three more backward passes). Returns (M, 3).
     """
-    b, n, k, _ = roots.x.shape
-    x = roots.x.detach().reshape(-1, 3)
-    subject = torch.arange(b, device=x.device).repeat_interleave(n * k)
-    if exact_jacobian:
+    x = x.detach()
+    if jac_inv is None:
         jac_inv = torch.linalg.inv(jacobian(weights_fn, transforms, x, subject))
-    else:
-        jac_inv = roots.jac_inv.detach().reshape(-1, 3, 3)
     d = apply_affine(blend_rows(weights_fn(x, subject), transforms, subject), x)  # differentiable
-    correction = (jac_inv @ (d - d.detach())[..., None])[..., 0]
-    return (x - correction).reshape(b, n, k, 3)
+    return x - (jac_inv.detach() @ (d - d.detach())[..., None])[..., 0]
+
+
+def attach_gradients(
+    roots: Roots, weights_fn: WeightsFn, transforms: torch.Tensor, exact_jacobian: bool = False
+) -> torch.Tensor:
+    """:func:`implicit_correction` for every candidate of a :class:`Roots`. Returns (B, N, K, 3)."""
+    b, n, k, _ = roots.x.shape
+    subject = torch.arange(b, device=roots.x.device).repeat_interleave(n * k)
+    jac_inv = None if exact_jacobian else roots.jac_inv.reshape(-1, 3, 3)
+    return implicit_correction(roots.x.reshape(-1, 3), jac_inv, subject, weights_fn, transforms).reshape(b, n, k, 3)
 
 
 def normals_from_jacobian(normals: torch.Tensor, jac: torch.Tensor) -> torch.Tensor:

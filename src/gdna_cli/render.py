@@ -18,7 +18,9 @@ Conventions
 Rendering is unlit: the mesh carries the encoded camera-space normals as
 vertex colours and is drawn with ``RenderFlags.FLAT``, so the rasteriser
 interpolates the per-vertex normals across each face (smooth shading; the
-interpolated normals are not re-normalised).
+interpolated normals are not re-normalised).  :func:`render_normal_maps`
+uploads a mesh once for many views instead: it carries world-space normals as
+colours, which are turned into camera space per pixel.
 
 OpenGL platform
 ---------------
@@ -66,6 +68,7 @@ __all__ = [
     "view_yaws",
     "render_normal_map",
     "render_views",
+    "render_normal_maps",
     "contact_sheet",
     "save_png",
 ]
@@ -423,6 +426,74 @@ def _rgb01(colour: Sequence[int]) -> list[float]:
 # ---------------------------------------------------------------------------
 
 
+def _normal_scene(
+    pr: Any,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray,
+    colour_normals: np.ndarray,
+    bg_color: list[float],
+) -> Any:
+    """An unlit pyrender scene of one mesh coloured by encoded normals.
+
+    Args:
+        pr: the pyrender module.
+        vertices: (V, 3) positions; faces: (F, 3) vertex indices.
+        normals: (V, 3) world-space vertex normals of the primitive.
+        colour_normals: (V, 3) normals in [-1, 1] encoded as the vertex colours.
+        bg_color: RGBA 0..1 background.
+    """
+    colours = np.ones((len(vertices), 4), dtype=np.float32)
+    colours[:, :3] = encode_normals(colour_normals)
+    primitive = pr.Primitive(
+        positions=vertices.astype(np.float32),
+        normals=normals.astype(np.float32),
+        color_0=colours,
+        indices=faces.astype(np.uint32),
+        material=pr.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0]),
+    )
+    scene = pr.Scene(bg_color=bg_color, ambient_light=[0.0, 0.0, 0.0])
+    scene.add(pr.Mesh([primitive]))
+    return scene
+
+
+def _orthographic_camera(
+    pr: Any, vertices: np.ndarray, center: np.ndarray, half_extent: float
+) -> tuple[Any, float]:
+    """The orthographic camera of a frame, and its distance from the frame centre.
+
+    The camera sits outside the mesh's bounding sphere around the frame centre (so it sees
+    the whole mesh from any yaw), with depth clearance in front of and behind the mesh.
+
+    Args:
+        pr: the pyrender module.
+        vertices: (V, 3) positions.
+        center: (3,) frame centre; half_extent: half side of the square the image shows.
+
+    Returns:
+        (pyrender OrthographicCamera, distance): place it with :func:`_camera_pose`.
+    """
+    radius = float(np.linalg.norm(vertices - center, axis=1).max())
+    clearance = DEPTH_CLEARANCE * max(radius, half_extent)
+    distance = radius + clearance
+    camera = pr.OrthographicCamera(
+        xmag=half_extent,
+        ymag=half_extent,
+        znear=clearance * NEAR_FRACTION,
+        zfar=distance + radius + clearance,
+    )
+    return camera, distance
+
+
+def _camera_pose(rot: np.ndarray, center: np.ndarray, distance: float) -> np.ndarray:
+    """(4, 4) camera-to-world pose: rotation ``rot`` (from :func:`camera_rotation`), placed
+    ``distance`` from ``center`` toward the viewer."""
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[:3, 3] = center + rot[:, 2] * distance
+    return pose
+
+
 def render_normal_map(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -477,35 +548,12 @@ def render_normal_map(
 
     rot = camera_rotation(yaw_deg)
     n_cam = n_world @ rot  # world -> camera: R^T n, row-vector form
-    colours = np.ones((len(v), 4), dtype=np.float32)
-    colours[:, :3] = encode_normals(n_cam)
-
-    # Camera sits outside the mesh's bounding sphere around the frame centre.
-    radius = float(np.linalg.norm(v - center, axis=1).max())
-    clearance = DEPTH_CLEARANCE * max(radius, half_extent)
-    distance = radius + clearance
-    pose = np.eye(4)
-    pose[:3, :3] = rot
-    pose[:3, 3] = center + rot[:, 2] * distance
 
     renderer = _get_renderer(size)
     pr = _pyrender
-    primitive = pr.Primitive(
-        positions=v.astype(np.float32),
-        normals=n_world.astype(np.float32),
-        color_0=colours,
-        indices=f.astype(np.uint32),
-        material=pr.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0]),
-    )
-    scene = pr.Scene(bg_color=bg + [1.0], ambient_light=[0.0, 0.0, 0.0])
-    scene.add(pr.Mesh([primitive]))
-    camera = pr.OrthographicCamera(
-        xmag=half_extent,
-        ymag=half_extent,
-        znear=clearance * NEAR_FRACTION,
-        zfar=distance + radius + clearance,
-    )
-    scene.add(camera, pose=pose)
+    scene = _normal_scene(pr, v, f, n_world, n_cam, bg + [1.0])
+    camera, distance = _orthographic_camera(pr, v, center, half_extent)
+    scene.add(camera, pose=_camera_pose(rot, center, distance))
     with _lock:
         colour, _depth = renderer.render(scene, flags=pr.RenderFlags.FLAT)
     return np.ascontiguousarray(colour[..., :3], dtype=np.uint8)
@@ -539,6 +587,75 @@ def render_views(
         )
         for yaw in yaws
     ]
+
+
+def render_normal_maps(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray,
+    yaws_deg: Sequence[float],
+    size: int,
+    margin: float,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Normal maps of one mesh from several yaws, all with one shared framing.
+
+    Args:
+        vertices: (V, 3) positions in metres, Z up, body facing -Y.
+        faces: (F, 3) integer vertex indices (counter-clockwise from outside).
+        normals: (V, 3) unit world-space vertex normals (used as given).
+        yaws_deg: the view yaws (may be empty: no maps).
+        size: image side in pixels.
+        margin: fraction of the half-extent added around the mesh (:func:`fit_frame`).
+
+    Returns:
+        (maps (len(yaws_deg), size, size, 3) uint8, frame center (3,), half_extent): the
+        framing of :func:`fit_frame` over all yaws, for rendering other meshes alike.
+
+    Same conventions and camera as :func:`render_normal_map` (which the tests compare
+    against), but the mesh is uploaded once per call: it carries its *world* normals as
+    colours, every view only moves the camera, and the decoded world normals are turned into
+    camera space per pixel (edge pixels keep their multisampled coverage). Maps agree with
+    the direct render to within a level on average; where triangles are smaller than a
+    pixel, multisampling extrapolates and clamps colours differently in the two colour spaces,
+    so ~1-2% of pixels differ by more (both are equally far from a supersampled render).
+
+    Raises:
+        RendererUnavailable: no offscreen OpenGL platform works (and ``yaws_deg`` is not empty).
+    """
+    center, half = fit_frame(vertices, yaws_deg, margin)
+    maps = np.empty((len(yaws_deg), size, size, 3), dtype=np.uint8)
+    if len(yaws_deg) == 0:
+        return maps, center, half
+    renderer = _get_renderer(size)  # the process-wide renderer of this size
+    pr = _pyrender
+    # Transparent background: the alpha channel is each pixel's (multisampled) coverage.
+    scene = _normal_scene(pr, vertices, faces, normals, normals, [0.0, 0.0, 0.0, 0.0])
+    camera, distance = _orthographic_camera(pr, vertices, center, half)
+    camera_node = scene.add(camera, pose=np.eye(4))
+    for i, yaw in enumerate(yaws_deg):
+        rot = camera_rotation(yaw)
+        scene.set_pose(camera_node, _camera_pose(rot, center, distance))
+        with _lock:
+            rgba, _depth = renderer.render(scene, flags=pr.RenderFlags.FLAT | pr.RenderFlags.RGBA)
+        maps[i] = _world_to_camera_colours(rgba, rot)
+    scene.remove_node(camera_node)
+    return maps, center, half
+
+
+def _world_to_camera_colours(rgba: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """A render of encoded world normals (H, W, 4) uint8 -> the camera-space normal map (H, W, 3).
+
+    Edge pixels are partly covered (alpha < 1, premultiplied over a transparent background):
+    their normal is recovered from colour / alpha, turned into camera space and blended over
+    the normal-map background with the same coverage, as a direct render would blend it.
+    """
+    alpha = rgba[..., 3:].astype(np.float32) / CHANNEL_MAX  # (H, W, 1) coverage
+    straight = np.zeros((*rgba.shape[:2], 3), np.float32)  # un-premultiplied colours, 0..255
+    np.divide(rgba[..., :3].astype(np.float32), alpha, out=straight, where=alpha > 0)
+    n_cam = decode_normals(straight) @ rot.astype(np.float32)  # world -> camera (row form)
+    background = np.asarray(NORMAL_BACKGROUND, dtype=np.float32)
+    colour = alpha * encode_normals(n_cam) * CHANNEL_MAX + (1.0 - alpha) * background
+    return np.clip(np.rint(colour), 0, CHANNEL_MAX).astype(np.uint8)
 
 
 # ---------------------------------------------------------------------------

@@ -1,0 +1,186 @@
+"""Typed configuration: model sizes, root finding, training schedules; presets and TOML files.
+
+Presets:
+- ``paper``: the reference sizes (gDNA/Fast-SNARF public configs, see ../shared/design/reference.md),
+  for a GPU;
+- ``cpu-small`` (default): sized so that stage one trains on a 2-core CPU in about two hours.
+
+Every field notes its origin. ``load_config`` reads a preset name or a TOML file whose tables
+override a preset (``preset = "cpu-small"`` at the top picks the base); unknown keys and wrong
+types are refused with one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from pathlib import Path
+
+from gdna_cli.errors import GdnaError
+
+# The major bones whose rigid inverses start the correspondence search (reference: 9 on SMPL:
+# pelvis, hips, knees, shoulders, elbows; here with the CMU names of the same joints).
+MAJOR_BONES = ("Hips", "LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg", "LeftArm", "RightArm", "LeftForeArm", "RightForeArm")
+
+
+class ConfigError(GdnaError):
+    """A config file or preset that cannot be used."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    z_shape_dim: int = 64  # reference: 64
+    z_detail_dim: int = 64  # reference: 64
+    # Canonical box (m), body-centred at the rest root, Z up, -Y front: holds the legs-spread
+    # canonical body of 1.5-2.0 m people with clothes and hair (ours; the reference normalises scans).
+    box_min: tuple[float, float, float] = (-0.95, -0.5, -1.05)
+    box_max: tuple[float, float, float] = (0.95, 0.4, 1.15)
+    generator_channels: tuple[int, ...] = (256, 128, 64, 64)  # reference
+    generator_base: tuple[int, int, int] = (8, 2, 8)  # (z, y, x): reference 2x8x8, thin along depth (our y)
+    occupancy_width: int = 256  # reference
+    occupancy_depth: int = 4  # reference
+    occupancy_skip: int | None = None  # reference "skip at layer 4" of a 4-layer net: no inner skip
+    occupancy_activation: str = "softplus"  # reference: Softplus(beta=100)
+    encoding_frequencies: int = 4  # reference: 4 frequencies, 27-d
+    skinning_width: int = 128  # reference
+    skinning_depth: int = 4  # reference
+    skinning_temperature: float = 20.0  # reference: softmax(20 * logits)
+    skinning_activation: str = "softplus"
+    warp_width: int = 128  # reference
+    warp_depth: int = 4  # reference
+    warp_beta_scale: float = 0.1  # reference: conditioned on betas / 10
+    softplus_beta: float = 100.0  # reference
+    weight_norm: bool = True  # reference (occupancy net)
+    skinning_grid: tuple[int, int, int] = (64, 16, 64)  # (z, y, x) voxels: Fast-SNARF 16x64x64, thin along depth
+    init_bones: tuple[str, ...] = MAJOR_BONES
+    broyden_iters: int = 10  # Fast-SNARF
+    broyden_tol: float = 1e-4  # Fast-SNARF (normalised units ~ metres here)
+    broyden_diverge: float = 0.5  # Fast-SNARF
+    invalid_logit: float = -1e3  # occupancy logit of candidates without a valid root (reference: very negative)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    batch_size: int = 16  # reference: 16 per GPU
+    lr: float = 1e-3  # reference: Adam 1e-3
+    lr_decay_steps: int = 100_000  # ours: cosine decay to lr_min over this many steps
+    lr_min_ratio: float = 0.1
+    grad_clip: float = 0.1  # reference
+    near_points: int = 2000  # reference: per step and scan
+    uniform_points: int = 250  # reference
+    w_occupancy: float = 1.0  # reference
+    w_bone_occupancy: float = 1.0  # reference, first epoch only
+    w_joint_skinning: float = 10.0  # reference, first epoch only
+    w_warp: float = 10.0  # reference
+    w_latent: float = 1e-3  # reference
+    aux_epochs: int = 1  # reference: the auxiliary losses run in the first epoch
+    bone_samples_per_bone: int = 10  # points per bone for the bone-occupancy loss (ours)
+    warp_vertices: int = 2000  # body-model vertices per scan for the warp loss (ours)
+    max_steps: int = 300_000  # reference: ~300 epochs of 10 passes over ~500 scans
+    checkpoint_seconds: float = 180.0  # the issue: "every few minutes"
+    log_every: int = 10
+    seed: int = 0
+    workers: int = 0  # DataLoader workers
+    autocast_bf16: bool = False  # CPU bf16 autocast for the MLPs (AMX); off unless measured to help
+    eval_points: int = 20_000  # held-out posed query points per scan for posed IoU
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    name: str = "paper"
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(data: dict) -> "Config":
+        return _build(Config, data, "config")
+
+
+PAPER = Config()
+CPU_SMALL = Config(
+    name="cpu-small",
+    model=dataclasses.replace(
+        ModelConfig(),
+        generator_channels=(64, 32, 16, 16),
+        occupancy_width=128,
+        occupancy_activation="relu",  # Softplus(100) costs ~3x ReLU on this CPU (reference.md)
+        skinning_width=64,
+        skinning_depth=3,
+        warp_width=64,
+        warp_depth=3,
+        skinning_grid=(48, 12, 48),
+    ),
+    train=dataclasses.replace(TrainConfig(), batch_size=8, max_steps=1500, lr_decay_steps=1500, grad_clip=1.0),
+)
+PRESETS = {"paper": PAPER, "cpu-small": CPU_SMALL}
+DEFAULT_PRESET = "cpu-small"
+
+
+def load_config(spec: str | Path | None) -> Config:
+    """A preset name or a TOML file (tables ``[model]``/``[train]`` override the preset named by ``preset``)."""
+    if spec is None:
+        return PRESETS[DEFAULT_PRESET]
+    if str(spec) in PRESETS:
+        return PRESETS[str(spec)]
+    path = Path(spec)
+    if not path.exists():
+        raise ConfigError(f"{spec}: not a preset ({', '.join(PRESETS)}) and no such file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: not a readable TOML file ({str(exc).splitlines()[0]})") from None
+    base_name = data.pop("preset", DEFAULT_PRESET)
+    if base_name not in PRESETS:
+        raise ConfigError(f"{path}: unknown preset {base_name!r} (choose {', '.join(PRESETS)})")
+    merged = PRESETS[base_name].to_dict()
+    for section, values in data.items():
+        if section not in ("model", "train") or not isinstance(values, dict):
+            raise ConfigError(f"{path}: unknown section {section!r} (use [model] and [train])")
+        merged[section].update(values)
+    merged["name"] = f"{base_name}+{path.name}"
+    return _build(Config, merged, str(path))
+
+
+def _build(cls, data: dict, where: str):
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {sorted(unknown)[0]!r} in {cls.__name__}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: {name} must be a table")
+            kwargs[name] = _build(hint, value, where)
+        else:
+            kwargs[name] = _coerce(value, hint, f"{where}: {cls.__name__}.{name}")
+    return cls(**kwargs)
+
+
+def _coerce(value, hint, where: str):
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list")
+        inner = args[0]
+        if len(args) != 2 or args[1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ConfigError(f"{where} must have {len(args)} values")
+            return tuple(_coerce(v, a, where) for v, a in zip(value, args))
+        return tuple(_coerce(v, inner, where) for v in value)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        return _coerce(value, next(a for a in args if a is not type(None)), where)
+    if hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if hint in (int, str, bool) and type(value) is hint:
+        return value
+    raise ConfigError(f"{where} must be {getattr(hint, '__name__', hint)}, got {type(value).__name__}")

@@ -1,0 +1,27 @@
+"""Regular 3D grids over axis-aligned boxes: voxel centres and trilinear lookups.
+
+Volumes are (B, C, D, H, W) with D along z, H along y, W along x, their corners on the box's
+corners (``align_corners=True``).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def grid_points(box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+    """The grid's sample points in (z, y, x) raster order. shape: (D, H, W) -> (D*H*W, 3) xyz."""
+    d, h, w = shape
+    zs = torch.linspace(float(box_min[2]), float(box_max[2]), d, device=box_min.device)
+    ys = torch.linspace(float(box_min[1]), float(box_max[1]), h, device=box_min.device)
+    xs = torch.linspace(float(box_min[0]), float(box_max[0]), w, device=box_min.device)
+    z, y, x = torch.meshgrid(zs, ys, xs, indexing="ij")
+    return torch.stack([x, y, z], dim=-1).reshape(-1, 3)
+
+
+def sample_volume(volume: torch.Tensor, x: torch.Tensor, box_min: torch.Tensor, box_max: torch.Tensor) -> torch.Tensor:
+    """Trilinear values at points, clamped at the border. volume: (B, C, D, H, W); x: (B, N, 3) -> (B, N, C)."""
+    u = 2.0 * (x - box_min) / (box_max - box_min) - 1.0
+    out = F.grid_sample(volume, u[:, :, None, None, :].to(volume.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+    return out[:, :, :, 0, 0].transpose(1, 2)

@@ -1,0 +1,115 @@
+"""The canonical fields of gDNA wired together, and posed queries built on the deformer.
+
+Spaces: *posed* (the scan), *canonical* (the subject's own body shape in the legs-spread
+canonical pose) and *size-neutral* (canonical warped by the body-size warp, where the
+occupancy, feature and skinning fields live). For a subject with betas and bone transforms
+``T`` (canonical -> posed, (B, J, 4, 4)) the forward map of a canonical point is
+d(x) = sum_i w_i(warp(x, betas), z_shape) T_i x.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+import torch.nn as nn
+
+from gdna_cli import deformer
+from gdna_cli.config import ModelConfig
+from gdna_cli.grids import sample_volume
+from gdna_cli.nets.generator import StyleGenerator3D
+from gdna_cli.nets.mlp import ImplicitMLP, SizeWarp, SkinningField, encoded_size, positional_encoding
+
+
+@dataclasses.dataclass
+class PosedQuery:
+    """Posed occupancy at query points: logits (B, N) and the canonical roots behind them."""
+
+    logits: torch.Tensor
+    roots: deformer.Roots
+    candidate_logits: torch.Tensor  # (B, N, K), invalid candidates at ``invalid_logit``
+
+
+class GDNAModel(nn.Module):
+    """Generator, occupancy, skinning and warp fields plus the auto-decoder latent tables."""
+
+    def __init__(self, config: ModelConfig, num_bones: int, num_betas: int, num_latents: int, bone_names: tuple[str, ...]):
+        super().__init__()
+        self.config = config
+        c = config
+        self.generator = StyleGenerator3D(c.z_shape_dim, c.generator_channels, c.generator_base)
+        feat = c.generator_channels[-1]
+        self.occupancy = ImplicitMLP(
+            encoded_size(c.encoding_frequencies) + feat, 1, c.occupancy_width, c.occupancy_depth, c.occupancy_skip,
+            activation=c.occupancy_activation, softplus_beta=c.softplus_beta, weight_norm=c.weight_norm,
+        )
+        self.skinning = SkinningField(num_bones, c.z_shape_dim, c.skinning_width, c.skinning_depth, c.skinning_temperature,
+                                      activation=c.skinning_activation, softplus_beta=c.softplus_beta)
+        self.warp = SizeWarp(num_betas, c.warp_width, c.warp_depth, c.warp_beta_scale,
+                             activation=c.skinning_activation, softplus_beta=c.softplus_beta)
+        self.z_shape = nn.Embedding(num_latents, c.z_shape_dim)
+        self.z_detail = nn.Embedding(num_latents, c.z_detail_dim)
+        nn.init.zeros_(self.z_shape.weight)  # reference: auto-decoder codes start at zero
+        nn.init.zeros_(self.z_detail.weight)
+        self.register_buffer("box_min", torch.tensor(c.box_min), persistent=False)
+        self.register_buffer("box_max", torch.tensor(c.box_max), persistent=False)
+        self.register_buffer("init_bones", torch.tensor([bone_names.index(b) for b in c.init_bones]), persistent=False)
+        self.broyden = deformer.BroydenConfig(max_iter=c.broyden_iters, tol=c.broyden_tol, diverge=c.broyden_diverge)
+
+    # -- canonical fields ----------------------------------------------------------------
+    def features(self, z_shape: torch.Tensor) -> torch.Tensor:
+        """z_shape: (B, Z) -> feature volume (B, C, D, H, W) over the canonical box."""
+        return self.generator(z_shape)
+
+    def occupancy_logits(self, x: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Canonical occupancy logits and features. x: (B, N, 3); betas: (B, 6) -> (B, N), (B, N, width)."""
+        xn = self.warp(x, betas[:, None].expand(-1, x.shape[1], -1))
+        feat = sample_volume(volume, xn, self.box_min, self.box_max)
+        logit, hidden = self.occupancy(torch.cat([positional_encoding(xn, self.config.encoding_frequencies), feat], -1))
+        return logit[..., 0], hidden
+
+    def skinning_weights(self, x: torch.Tensor, betas: torch.Tensor, z_shape: torch.Tensor) -> torch.Tensor:
+        """x: (B, N, 3) canonical -> (B, N, J)."""
+        b, n, _ = x.shape
+        subject = torch.arange(b, device=x.device).repeat_interleave(n)
+        return self.weights_fn(betas, z_shape)(x.reshape(-1, 3), subject).reshape(b, n, -1)
+
+    def weights_fn(self, betas: torch.Tensor, z_shape: torch.Tensor) -> deformer.WeightsFn:
+        """The skinning field as the deformer's row function (x (M, 3), subject (M,)) -> (M, J)."""
+
+        def fn(x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
+            return self.skinning(self.warp(x, betas[subject]), z_shape[subject])
+
+        return fn
+
+    # -- posed queries -------------------------------------------------------------------
+    def posed_occupancy(
+        self, x_posed: torch.Tensor, transforms: torch.Tensor, betas: torch.Tensor, z_shape: torch.Tensor,
+        volume: torch.Tensor, with_gradients: bool = True,
+    ) -> PosedQuery:
+        """Occupancy of posed points: the max over valid canonical roots (SNARF/gDNA).
+
+        x_posed: (B, N, 3); transforms: (B, J, 4, 4) canonical -> posed; betas: (B, 6); z_shape: (B, Z).
+        """
+        weights_fn = self.weights_fn(betas, z_shape)
+        with torch.no_grad():
+            grid = deformer.build_skinning_grid(weights_fn, transforms, self.box_min, self.box_max, self.config.skinning_grid)
+            roots = deformer.search_roots(x_posed, transforms, self.init_bones, deformer.grid_blended_fn(grid), self.broyden)
+        b, n, k, _ = roots.x.shape
+        flat_valid = roots.valid.reshape(-1)
+        rows = flat_valid.nonzero(as_tuple=True)[0]
+        subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)[rows]
+        x = roots.x.reshape(-1, 3)[rows]
+        if with_gradients:
+            x = deformer.implicit_correction(x, roots.jac_inv.reshape(-1, 3, 3)[rows], subject, weights_fn, transforms)
+        logits = torch.full((b * n * k,), self.config.invalid_logit, device=x_posed.device, dtype=x_posed.dtype)
+        logits = logits.index_put((rows,), self._logits_rows(x, subject, betas, volume))
+        candidates = logits.reshape(b, n, k)
+        return PosedQuery(candidates.max(dim=-1).values, roots, candidates)
+
+    def _logits_rows(self, x: torch.Tensor, subject: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
+        """Occupancy logits of canonical points given by rows. x: (M, 3), subject: (M,) -> (M,)."""
+        out = x.new_empty(len(x))
+        for s, rows in deformer.per_subject(subject):
+            out = out.index_put((rows,), self.occupancy_logits(x[rows][None], betas[s : s + 1], volume[s : s + 1])[0][0])
+        return out

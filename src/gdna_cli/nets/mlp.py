@@ -1,0 +1,125 @@
+"""Implicit MLPs over 3D points with positional encoding (SNARF/gDNA style).
+
+All modules take points as (..., 3) and conditioning as (..., C) broadcast to the points.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:
+    """[x, sin(2^k pi x), cos(2^k pi x)] for k < frequencies. (..., 3) -> (..., 3 + 6 * frequencies)."""
+    if frequencies == 0:
+        return x
+    scales = (2.0 ** torch.arange(frequencies, device=x.device, dtype=x.dtype)) * math.pi
+    xs = x[..., None, :] * scales[:, None]  # (..., F, 3)
+    return torch.cat([x, torch.sin(xs).flatten(-2), torch.cos(xs).flatten(-2)], dim=-1)
+
+
+def encoded_size(frequencies: int) -> int:
+    return 3 + 6 * frequencies
+
+
+def make_activation(name: str, softplus_beta: float) -> nn.Module:
+    if name == "softplus":
+        return nn.Softplus(beta=softplus_beta)
+    if name == "relu":
+        return nn.ReLU()
+    raise ValueError(f"unknown activation {name!r}")
+
+
+class ImplicitMLP(nn.Module):
+    """An MLP with one skip connection re-injecting the input, optional weight norm.
+
+    forward(inputs (..., in_dim)) -> (output (..., out_dim), last hidden feature (..., width)).
+    ``geometric_init`` (Atzmon & Lipman 2020) starts the first output near a sphere of radius
+    ``init_radius``'s level set (used for occupancy logits: negative inside is flipped by the
+    caller); otherwise default init.
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        width: int,
+        depth: int,
+        skip_layer: int | None,
+        activation: str = "softplus",
+        softplus_beta: float = 100.0,
+        weight_norm: bool = True,
+        geometric_init: bool = False,
+        init_radius: float = 0.5,
+        xyz_dims: int = 3,
+    ):
+        super().__init__()
+        self.skip_layer = skip_layer
+        self.layers = nn.ModuleList()
+        dims = [in_dim] + [width] * depth
+        for i in range(depth):
+            d_in = dims[i] + (in_dim if skip_layer is not None and i == skip_layer and i > 0 else 0)
+            lin = nn.Linear(d_in, dims[i + 1])
+            if geometric_init:
+                nn.init.normal_(lin.weight, 0.0, math.sqrt(2) / math.sqrt(dims[i + 1]))
+                nn.init.zeros_(lin.bias)
+                if i == 0 and in_dim > xyz_dims:  # only the raw xyz drive the initial sphere
+                    nn.init.zeros_(lin.weight[:, xyz_dims:])
+            self.layers.append(nn.utils.parametrizations.weight_norm(lin) if weight_norm else lin)
+        self.out = nn.Linear(width, out_dim)
+        if geometric_init:
+            nn.init.normal_(self.out.weight, mean=math.sqrt(math.pi) / math.sqrt(width), std=1e-4)
+            nn.init.constant_(self.out.bias, -init_radius)
+        if weight_norm:
+            self.out = nn.utils.parametrizations.weight_norm(self.out)
+        self.act = make_activation(activation, softplus_beta)
+
+    def forward(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = inputs
+        for i, layer in enumerate(self.layers):
+            if self.skip_layer is not None and i == self.skip_layer and i > 0:
+                h = torch.cat([h, inputs], dim=-1) / math.sqrt(2)
+            h = self.act(layer(h))
+        return self.out(h), h
+
+
+class SkinningField(nn.Module):
+    """Skinning weights w(x, z_shape) = softmax(temperature * logits) over the bones.
+
+    forward(x (M, 3), z (M, Z)) -> (M, J).
+    """
+
+    def __init__(self, num_bones: int, z_dim: int, width: int, depth: int, temperature: float,
+                 activation: str = "softplus", softplus_beta: float = 100.0):
+        super().__init__()
+        self.temperature = temperature
+        self.mlp = ImplicitMLP(3 + z_dim, num_bones, width, depth, skip_layer=None, activation=activation,
+                               softplus_beta=softplus_beta, weight_norm=False)
+
+    def forward(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        logits, _ = self.mlp(torch.cat([x, z], dim=-1))
+        return F.softmax(self.temperature * logits, dim=-1)
+
+
+class SizeWarp(nn.Module):
+    """Body-size warp x -> x + disp(x, betas): from the beta-shaped canonical space to a size-neutral one.
+
+    forward(x (M, 3), betas (M, 6)) -> (M, 3). The betas enter scaled by ``beta_scale``
+    (reference: betas / 10). Initialised to the identity (zero last layer).
+    """
+
+    def __init__(self, num_betas: int, width: int, depth: int, beta_scale: float,
+                 activation: str = "softplus", softplus_beta: float = 100.0):
+        super().__init__()
+        self.beta_scale = beta_scale
+        self.mlp = ImplicitMLP(3 + num_betas, 3, width, depth, skip_layer=None, activation=activation,
+                               softplus_beta=softplus_beta, weight_norm=False)
+        nn.init.zeros_(self.mlp.out.weight)
+        nn.init.zeros_(self.mlp.out.bias)
+
+    def forward(self, x: torch.Tensor, betas: torch.Tensor) -> torch.Tensor:
+        disp, _ = self.mlp(torch.cat([x, betas * self.beta_scale], dim=-1))
+        return x + disp
