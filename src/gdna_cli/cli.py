@@ -87,10 +87,33 @@ def synth(
     )
 
 
-@app.command(**_PENDING)
-def train() -> None:
-    """Train the model on a dataset folder (stage one: coarse shape and skinning; stage two: details). [not built yet]"""
-    not_built("train", "the core issue")
+@app.command()
+@user_errors
+def train(
+    data: Path = typer.Argument(..., help="Dataset folder (scans/ with params; see docs/formats.md)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: checkpoint, logs, loss plot, model.pt, metrics.json."),
+    config: str = typer.Option("cpu-small", "--config", "-c", help="Preset (cpu-small, paper) or a TOML file."),
+    stage: str = typer.Option("coarse", "--stage", help="coarse (shape, skinning, warp), detail or all."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="Stop after this many steps (default: the config's)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its checkpoint."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
+) -> None:
+    """Train the model on a dataset folder (stage one: coarse shape, skinning and body-size warp)."""
+    from gdna_cli.config import load_config
+
+    if stage not in ("coarse", "detail", "all"):
+        fail(f"--stage {stage!r}: choose coarse, detail or all")
+    if stage != "coarse":
+        not_built("train --stage detail", "the detail-stage issue")
+    if not data.is_dir():
+        fail(f"{data}: no such dataset folder")
+    cfg = load_config(config)
+    from gdna_cli.train import train as run_training
+
+    metrics = run_training(data, out, cfg, max_steps=max_steps, resume=resume, device=device)
+    if metrics:
+        typer.echo(f"wrote {out}/model.pt, metrics.json, log.jsonl, loss.png: " + ", ".join(
+            f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items()))
 
 
 @app.command(**_PENDING)

@@ -6,7 +6,7 @@ Presets:
 - ``cpu-small`` (default): sized so that stage one trains on a 2-core CPU in about two hours.
 
 Every field notes its origin. ``load_config`` reads a preset name or a TOML file whose tables
-override a preset (``preset = "cpu-small"`` at the top picks the base); unknown keys and wrong
+(``[model]``, ``[train]``, ``[sampling]``) override a preset (``preset = "cpu-small"`` at the top picks the base); unknown keys and wrong
 types are refused with one line.
 """
 
@@ -17,6 +17,7 @@ import tomllib
 import typing
 from pathlib import Path
 
+from gdna_cli.data.cache import SamplingConfig
 from gdna_cli.errors import GdnaError
 
 # The major bones whose rigid inverses start the correspondence search (reference: 9 on SMPL:
@@ -67,14 +68,12 @@ class TrainConfig:
     lr_decay_steps: int = 100_000  # ours: cosine decay to lr_min over this many steps
     lr_min_ratio: float = 0.1
     grad_clip: float = 0.1  # reference
-    near_points: int = 2000  # reference: per step and scan
-    uniform_points: int = 250  # reference
     w_occupancy: float = 1.0  # reference
     w_bone_occupancy: float = 1.0  # reference, first epoch only
     w_joint_skinning: float = 10.0  # reference, first epoch only
     w_warp: float = 10.0  # reference
     w_latent: float = 1e-3  # reference
-    aux_epochs: int = 1  # reference: the auxiliary losses run in the first epoch
+    aux_steps: int = 300  # reference: the auxiliary losses run in the first epoch (~300 steps of 16 on ~500 scans x 10 passes)
     bone_samples_per_bone: int = 10  # points per bone for the bone-occupancy loss (ours)
     warp_vertices: int = 2000  # body-model vertices per scan for the warp loss (ours)
     max_steps: int = 300_000  # reference: ~300 epochs of 10 passes over ~500 scans
@@ -91,6 +90,7 @@ class Config:
     name: str = "paper"
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)  # per-scan caches and per-step points
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -138,8 +138,8 @@ def load_config(spec: str | Path | None) -> Config:
         raise ConfigError(f"{path}: unknown preset {base_name!r} (choose {', '.join(PRESETS)})")
     merged = PRESETS[base_name].to_dict()
     for section, values in data.items():
-        if section not in ("model", "train") or not isinstance(values, dict):
-            raise ConfigError(f"{path}: unknown section {section!r} (use [model] and [train])")
+        if section not in ("model", "train", "sampling") or not isinstance(values, dict):
+            raise ConfigError(f"{path}: unknown section {section!r} (use [model], [train] and [sampling])")
         merged[section].update(values)
     merged["name"] = f"{base_name}+{path.name}"
     return _build(Config, merged, str(path))

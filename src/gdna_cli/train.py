@@ -1,0 +1,396 @@
+"""``gdna train``: stage one (coarse shape, skinning, body-size warp), checkpoints, resume, DDP.
+
+One step over a batch of scans:
+  posed occupancy BCE at 2000 near-surface + 250 uniform points per scan
+  + (first aux_steps steps, the reference's first epoch) bone occupancy (points on bones are inside) and joint skinning (half on each
+    adjacent bone at joints)
+  + warp loss (shaped canonical body vertices -> the neutral body's) + latent L2,
+weighted as in the reference (config.TrainConfig). Adam, gradient clipping, cosine schedule.
+
+Checkpoints (``RUN/checkpoint.pt``) are written atomically every few minutes and at the end;
+``--resume`` continues bit-exactly: sample randomness derives from (seed, epoch, index) and the
+checkpoint keeps the position within the epoch. Under ``torchrun`` the same command runs DDP
+(gloo on CPU, nccl on GPU); only rank 0 logs and writes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from gdna_cli.config import Config
+from gdna_cli.errors import GdnaError
+from gdna_cli.fileio import atomic_output, ensure_output_dir
+
+CHECKPOINT_VERSION = 1
+MODEL_FORMAT_VERSION = 1
+CHECKPOINT_NAME = "checkpoint.pt"
+LOG_NAME = "log.jsonl"
+EVAL_CHUNK = 4096  # posed points per evaluation call
+
+
+@dataclasses.dataclass
+class Distributed:
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device: torch.device) -> Distributed:
+    """Join the process group when started by torchrun (WORLD_SIZE > 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Distributed()
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return Distributed(dist.get_rank(), dist.get_world_size())
+
+
+# --------------------------------------------------------------------------------------
+# Per-scan body data (canonical transforms, auxiliary samples, warp targets)
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class BodyTargets:
+    """Per scan: canonical transforms (S, J, 4, 4), bone points (S, P, 3), joint points (S, Q, 3)
+    with weights (Q, J), shaped and neutral canonical body vertices (S, V, 3)."""
+
+    canonical: torch.Tensor
+    bone_points: torch.Tensor
+    joint_points: torch.Tensor
+    joint_weights: torch.Tensor
+    body_vertices: torch.Tensor
+    neutral_vertices: torch.Tensor
+
+
+def body_targets(body, betas: torch.Tensor, per_bone: int) -> BodyTargets:
+    with torch.no_grad():
+        rest = body.rest(betas)
+        canonical = body.canonical_transforms(rest.joints)
+        bone_points, _ = body.canonical_bone_samples(betas, per_bone)
+        joint_points, joint_weights = body.canonical_joint_targets(betas)
+        verts = body.canonical_vertices(betas)
+        neutral = body.canonical_vertices(body.neutral_betas())
+    return BodyTargets(canonical, bone_points, joint_points, joint_weights, verts, neutral[0])
+
+
+# --------------------------------------------------------------------------------------
+# Losses
+# --------------------------------------------------------------------------------------
+
+
+def step_losses(model, batch: dict, targets: BodyTargets, config: Config, aux: bool, generator: torch.Generator) -> dict:
+    """All stage-one losses for one batch. Returns a dict of scalar tensors incl. 'total'."""
+    t = config.train
+    index = batch["index"]
+    betas = batch["betas"]
+    transforms = batch["bone_transforms"] @ torch.linalg.inv(targets.canonical[index])  # canonical -> posed
+    core = model.module if hasattr(model, "module") else model
+    z = core.z_shape(index)
+    volume = core.features(z)
+    query = core.posed_occupancy(batch["points"], transforms, betas, z, volume)
+    losses = {"occupancy": F.binary_cross_entropy_with_logits(query.logits, batch["occupancy"])}
+    total = t.w_occupancy * losses["occupancy"]
+    if aux:
+        bone_logits, _ = core.occupancy_logits(targets.bone_points[index], betas, volume)
+        losses["bone_occupancy"] = F.binary_cross_entropy_with_logits(bone_logits, torch.ones_like(bone_logits))
+        w = core.skinning_weights(targets.joint_points[index], betas, z)
+        losses["joint_skinning"] = (w - targets.joint_weights).abs().sum(-1).mean()
+        total = total + t.w_bone_occupancy * losses["bone_occupancy"] + t.w_joint_skinning * losses["joint_skinning"]
+    nv = targets.body_vertices.shape[1]
+    pick = torch.randint(nv, (t.warp_vertices,), generator=generator)
+    shaped = targets.body_vertices[index][:, pick]
+    warped = core.warp(shaped, betas[:, None].expand(-1, len(pick), -1))
+    losses["warp"] = F.mse_loss(warped, targets.neutral_vertices[pick].expand_as(warped))
+    losses["latent"] = (z**2).sum(-1).mean()
+    total = total + t.w_warp * losses["warp"] + t.w_latent * losses["latent"]
+    losses["total"] = total
+    losses["valid_roots"] = query.roots.valid.any(-1).float().mean().detach()
+    return losses
+
+
+def learning_rate(step: int, config: Config) -> float:
+    t = config.train
+    progress = min(step / max(t.lr_decay_steps, 1), 1.0)
+    return t.lr * (t.lr_min_ratio + (1 - t.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+# --------------------------------------------------------------------------------------
+# Checkpoints and the model file
+# --------------------------------------------------------------------------------------
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    with atomic_output(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """Read a checkpoint safely; one-line GdnaError if it is missing, corrupt or foreign."""
+    if not path.exists():
+        raise GdnaError(f"{path}: no checkpoint to resume from")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, pickle with objects, not a torch file
+        raise GdnaError(f"{path}: not a readable gdna checkpoint ({type(exc).__name__})") from None
+    if not isinstance(state, dict) or state.get("kind") != "gdna-checkpoint" or state.get("version") != CHECKPOINT_VERSION:
+        raise GdnaError(f"{path}: not a gdna-cli checkpoint (or from another version)")
+    return state
+
+
+def rng_state() -> dict:
+    return {"torch": torch.get_rng_state()}
+
+
+def fit_latent_gaussian(codes: torch.Tensor) -> dict:
+    """Diagonal Gaussian over the learned codes (reference: sampling draws from it). codes: (S, Z)."""
+    return {"mean": codes.mean(0), "std": codes.std(0, unbiased=codes.shape[0] > 1)}
+
+
+def write_model_file(path: Path, core, config: Config, bone_names, train_betas: torch.Tensor, ids: list[str]) -> None:
+    from gdna_cli.body import RIG, anny_version
+
+    state = {
+        "kind": "gdna-model",
+        "format_version": MODEL_FORMAT_VERSION,
+        "config": config.to_dict(),
+        "state_dict": {k: v for k, v in core.state_dict().items()},
+        "latent_gaussian": {
+            "z_shape": fit_latent_gaussian(core.z_shape.weight.detach()),
+            "z_detail": fit_latent_gaussian(core.z_detail.weight.detach()),
+        },
+        "train_latents": {"z_shape": core.z_shape.weight.detach().clone(), "z_detail": core.z_detail.weight.detach().clone()},
+        "train_betas": train_betas.clone(),
+        "train_ids": list(ids),
+        "rig": RIG,
+        "bone_names": list(bone_names),
+        "body_model": f"anny {anny_version()}",
+    }
+    with atomic_output(path) as tmp:
+        torch.save(state, tmp)
+
+
+# --------------------------------------------------------------------------------------
+# Evaluation
+# --------------------------------------------------------------------------------------
+
+
+def posed_iou(core, dataset, targets: BodyTargets, config: Config, seed: int) -> float:
+    """IoU of posed occupancy on the training scans at fresh (held-out) query points."""
+    from gdna_cli.data.cache import sample_surface
+    from gdna_cli.data.scans import load_scan_mesh
+    from gdna_cli.geometry import inside
+
+    ious = []
+    for i, entry in enumerate(dataset.entries):
+        verts, faces = load_scan_mesh(entry.mesh_path)
+        rng = np.random.default_rng([seed, 7919, i])  # distinct from every training draw
+        n = config.train.eval_points
+        near, _, _ = sample_surface(verts, faces, n // 2, rng)
+        near = near + rng.normal(0.0, config.sampling.near_sigma, near.shape)
+        lo, hi = verts.min(0) - config.sampling.uniform_padding, verts.max(0) + config.sampling.uniform_padding
+        pts = np.concatenate([near, rng.uniform(lo, hi, (n - n // 2, 3))])
+        gt = inside(verts, faces, pts)
+        index = torch.tensor([i])
+        betas = dataset.betas[index]
+        transforms = dataset.bone_transforms[index] @ torch.linalg.inv(targets.canonical[index])
+        with torch.no_grad():
+            z = core.z_shape(index)
+            volume = core.features(z)
+            pred = []
+            for s in range(0, len(pts), EVAL_CHUNK):
+                x = torch.from_numpy(pts[s : s + EVAL_CHUNK]).float()[None]
+                pred.append(core.posed_occupancy(x, transforms, betas, z, volume, with_gradients=False).logits[0] > 0)
+        pred = torch.cat(pred).numpy()
+        ious.append((pred & gt).sum() / max((pred | gt).sum(), 1))
+    return float(np.mean(ious))
+
+
+def skinning_l1(core, dataset, data_dir: Path, max_vertices: int = 20000) -> float | None:
+    """Mean L1 between learned and GT weights on the GT canonical surface (synthetic sets only)."""
+    errors = []
+    for i, entry in enumerate(dataset.entries):
+        gt_path = data_dir / "gt" / f"{entry.id}.npz"
+        if not gt_path.exists():
+            continue
+        with np.load(gt_path, allow_pickle=False) as gt:
+            verts = gt["canonical_vertices"]
+            idx, val = gt["weight_index"].astype(np.int64), gt["weight_value"]
+        pick = np.random.default_rng(i).choice(len(verts), size=min(max_vertices, len(verts)), replace=False)
+        dense = np.zeros((len(pick), core.skinning.mlp.out.out_features), np.float32)
+        np.put_along_axis(dense, idx[pick], val[pick], 1)
+        with torch.no_grad():
+            w = core.skinning_weights(torch.from_numpy(verts[pick])[None], dataset.betas[i : i + 1], core.z_shape(torch.tensor([i])))[0]
+        errors.append(float((w - torch.from_numpy(dense)).abs().sum(-1).mean()))
+    return float(np.mean(errors)) if errors else None
+
+
+# --------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------
+
+
+def _batches(loader, epoch: int, skip: int):
+    """Iterate (epoch, position, batch) forever, starting at position ``skip`` of ``epoch``."""
+    from gdna_cli.data.dataset import set_loader_epoch
+
+    while True:
+        set_loader_epoch(loader, epoch)
+        for position, batch in enumerate(loader):
+            if position < skip:
+                continue
+            yield epoch, position, batch
+        epoch, skip = epoch + 1, 0
+
+
+def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | None = None, resume: bool = False,
+          device: str | None = None, progress: bool = True) -> dict:
+    """Stage one. Writes RUN/checkpoint.pt, log.jsonl, loss.png, model.pt and metrics.json."""
+    from gdna_cli.body import RIG, load_body_model
+    from gdna_cli.data.dataset import ScanDataset, make_loader
+    from gdna_cli.model import GDNAModel
+    from gdna_cli.plots import write_loss_plot
+
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dist = setup_distributed(dev)
+    t = config.train
+    steps_total = max_steps if max_steps is not None else t.max_steps
+    out_dir = ensure_output_dir(out_dir) if dist.main else Path(out_dir)
+    ckpt_path = out_dir / CHECKPOINT_NAME
+    state = load_checkpoint(ckpt_path) if resume else None
+    if state is not None and state["config"] != config.to_dict():
+        raise GdnaError(f"{ckpt_path}: was trained with another config; resume with the same --config")
+    if not resume and ckpt_path.exists():
+        raise GdnaError(f"{out_dir}: holds a run already; pass --resume to continue it or choose another --out")
+
+    body = load_body_model()
+    if dist.world > 1 and not dist.main:
+        torch.distributed.barrier()  # rank 0 prepares the caches first
+    dataset = ScanDataset(data_dir, split="train", config=config.sampling, seed=t.seed, body=body,
+                          prepare=dist.main or dist.world == 1, progress=progress and dist.main)
+    if dist.world > 1 and dist.main:
+        torch.distributed.barrier()
+    if dataset.num_scans == 0:
+        raise GdnaError(f"{data_dir}: no training scans")
+    if any(e.params.rig != RIG for e in dataset.entries):
+        raise GdnaError(f"{data_dir}: scans of another rig than {RIG!r}")
+    if state is not None and state["ids"] != dataset.ids:
+        raise GdnaError(f"{ckpt_path}: was trained on other scans than {data_dir}")
+    batch = min(t.batch_size, dataset.num_scans)
+    loader = make_loader(dataset, batch_size=max(batch // dist.world, 1), shuffle=True, seed=t.seed,
+                         num_workers=t.workers, distributed=dist.world > 1, drop_last=True)
+    targets = body_targets(body, dataset.betas, t.bone_samples_per_bone)
+
+    torch.manual_seed(t.seed)
+    model = GDNAModel(config.model, body.num_bones, len(dataset.betas[0]), dataset.num_scans, body.bone_names).to(dev)
+    optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
+    step, epoch, position, seconds = 0, 0, 0, 0.0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        step, epoch, position, seconds = state["step"], state["epoch"], state["position"], state["seconds"]
+        torch.set_rng_state(state["rng"]["torch"])
+    core = model
+    if dist.world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(model)
+    noise = torch.Generator().manual_seed(t.seed + 1)
+    if state is not None:
+        noise.set_state(state["rng"]["warp"])
+
+    def checkpoint() -> None:
+        if dist.main:
+            save_checkpoint(ckpt_path, {
+                "kind": "gdna-checkpoint", "version": CHECKPOINT_VERSION, "config": config.to_dict(),
+                "model": core.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "epoch": epoch,
+                "position": position, "seconds": seconds, "ids": dataset.ids,
+                "rng": {"torch": torch.get_rng_state(), "warp": noise.get_state()},
+            })
+
+    log = (out_dir / LOG_NAME).open("a") if dist.main else None
+    bar = _progress(progress and dist.main, steps_total, step)
+    last_ckpt = time.perf_counter()
+    batches = _batches(loader, epoch, position + 1 if state is not None else 0)
+    try:
+        while step < steps_total:
+            epoch, position, data = next(batches)
+            started = time.perf_counter()
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(step, config)
+            aux = step < t.aux_steps
+            data = {k: v.to(dev) for k, v in data.items()}
+            losses = step_losses(model, data, targets, config, aux, noise)
+            if not torch.isfinite(losses["total"]):
+                raise GdnaError(f"training stopped at step {step}: the loss became non-finite "
+                                f"({ {k: float(v) for k, v in losses.items()} }); the last good checkpoint is {ckpt_path}")
+            optimizer.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
+            optimizer.step()
+            step += 1
+            seconds += time.perf_counter() - started
+            if log is not None and (step % t.log_every == 0 or step == steps_total):
+                record = {"step": step, "epoch": epoch, "lr": learning_rate(step - 1, config),
+                          "seconds_per_step": seconds / step, **{k: round(float(v.detach()), 6) for k, v in losses.items()}}
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+            if bar is not None:
+                bar.update(step, losses, seconds / max(step, 1))
+            if time.perf_counter() - last_ckpt > t.checkpoint_seconds:
+                checkpoint()
+                last_ckpt = time.perf_counter()
+    finally:
+        if bar is not None:
+            bar.close()
+        if log is not None:
+            log.close()
+    checkpoint()
+    if not dist.main:
+        return {}
+    write_loss_plot(out_dir / LOG_NAME, out_dir / "loss.png")
+    write_model_file(out_dir / "model.pt", core, config, body.bone_names, dataset.betas, dataset.ids)
+    core.eval()
+    metrics = {"steps": step, "seconds_per_step": seconds / max(step, 1), "scans": dataset.num_scans,
+               "posed_iou_train": posed_iou(core, dataset, targets, config, t.seed),
+               "skinning_l1_vs_gt": skinning_l1(core, dataset, Path(data_dir))}
+    with atomic_output(out_dir / "metrics.json") as tmp:
+        tmp.write_text(json.dumps(metrics, indent=1) + "\n")
+    return metrics
+
+
+class _progress:
+    """A rich progress bar with step, losses, steps per second and ETA (None when disabled)."""
+
+    def __new__(cls, enabled: bool, total: int, start: int):
+        if not enabled:
+            return None
+        return super().__new__(cls)
+
+    def __init__(self, enabled: bool, total: int, start: int):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.progress = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                                 TextColumn("ETA"), TimeRemainingColumn())
+        self.task = self.progress.add_task("train", total=total, completed=start, info="")
+        self.progress.start()
+
+    def update(self, step: int, losses: dict, seconds_per_step: float) -> None:
+        total, occ = float(losses["total"].detach()), float(losses["occupancy"].detach())
+        info = f"loss {total:.4f} occ {occ:.4f} {1 / max(seconds_per_step, 1e-9):.2f} it/s"
+        self.progress.update(self.task, completed=step, info=info)
+
+    def close(self) -> None:
+        self.progress.stop()
