@@ -75,6 +75,7 @@ class BodyTargets:
     joint_weights: torch.Tensor
     body_vertices: torch.Tensor
     neutral_vertices: torch.Tensor
+    body_weights: torch.Tensor  # (V, J) the body model's skinning weights
 
 
 def body_targets(body, betas: torch.Tensor, per_bone: int) -> BodyTargets:
@@ -85,7 +86,7 @@ def body_targets(body, betas: torch.Tensor, per_bone: int) -> BodyTargets:
         joint_points, joint_weights = body.canonical_joint_targets(betas)
         verts = body.canonical_vertices(betas)
         neutral = body.canonical_vertices(body.neutral_betas())
-    return BodyTargets(canonical, bone_points, joint_points, joint_weights, verts, neutral[0])
+    return BodyTargets(canonical, bone_points, joint_points, joint_weights, verts, neutral[0], body.skinning_weights)
 
 
 # --------------------------------------------------------------------------------------
@@ -103,14 +104,22 @@ def step_losses(model, batch: dict, targets: BodyTargets, config: Config, aux: b
     z = core.z_shape(index)
     volume = core.features(z)
     query = core.posed_occupancy(batch["points"], transforms, betas, z, volume)
-    losses = {"occupancy": F.binary_cross_entropy_with_logits(query.logits, batch["occupancy"])}
+    # Points without any valid root carry no gradient (their logit is a constant): leave them out,
+    # so the loss measures what the model can learn at this step.
+    found = query.roots.valid.any(-1)
+    losses = {"occupancy": F.binary_cross_entropy_with_logits(query.logits[found], batch["occupancy"][found])}
     total = t.w_occupancy * losses["occupancy"]
     if aux:
         bone_logits, _ = core.occupancy_logits(targets.bone_points[index], betas, volume)
         losses["bone_occupancy"] = F.binary_cross_entropy_with_logits(bone_logits, torch.ones_like(bone_logits))
         w = core.skinning_weights(targets.joint_points[index], betas, z)
-        losses["joint_skinning"] = (w - targets.joint_weights).abs().sum(-1).mean()
+        losses["joint_skinning"] = F.mse_loss(w, targets.joint_weights.expand_as(w))  # as SNARF's joint loss
         total = total + t.w_bone_occupancy * losses["bone_occupancy"] + t.w_joint_skinning * losses["joint_skinning"]
+        if t.w_body_skinning > 0:
+            pick = torch.randint(targets.body_vertices.shape[1], (t.warp_vertices,), generator=generator)
+            w_body = core.skinning_weights(targets.body_vertices[index][:, pick], betas, z)
+            losses["body_skinning"] = F.mse_loss(w_body, targets.body_weights[pick].expand_as(w_body))
+            total = total + t.w_body_skinning * losses["body_skinning"]
     nv = targets.body_vertices.shape[1]
     pick = torch.randint(nv, (t.warp_vertices,), generator=generator)
     shaped = targets.body_vertices[index][:, pick]
@@ -119,7 +128,7 @@ def step_losses(model, batch: dict, targets: BodyTargets, config: Config, aux: b
     losses["latent"] = (z**2).sum(-1).mean()
     total = total + t.w_warp * losses["warp"] + t.w_latent * losses["latent"]
     losses["total"] = total
-    losses["valid_roots"] = query.roots.valid.any(-1).float().mean().detach()
+    losses["valid_roots"] = found.float().mean().detach()
     return losses
 
 

@@ -1,0 +1,107 @@
+"""Stage-one training: a short smoke run whose loss falls, bit-exact resume, the run's files, bad input."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gdna_cli.config import CPU_SMALL, Config, ConfigError, load_config
+from gdna_cli.data.cache import SamplingConfig
+from gdna_cli.data.synth import SynthConfig, synthesize
+from gdna_cli.errors import GdnaError
+from gdna_cli.train import load_checkpoint, train
+
+TINY = dataclasses.replace(
+    CPU_SMALL,
+    name="tiny-test",
+    model=dataclasses.replace(CPU_SMALL.model, generator_channels=(16, 8, 8), generator_base=(4, 1, 4), occupancy_width=32,
+                              occupancy_depth=3, skinning_width=32, skinning_depth=2, warp_width=16, warp_depth=2,
+                              skinning_grid=(16, 4, 16), init_bones=("Hips", "LeftUpLeg", "RightUpLeg", "LeftArm", "RightArm")),
+    train=dataclasses.replace(CPU_SMALL.train, batch_size=2, lr=3e-3, max_steps=40, lr_decay_steps=40, aux_steps=10,
+                              log_every=1, eval_points=2000, checkpoint_seconds=1e9),
+    sampling=SamplingConfig(near_count=4000, uniform_count=2000, surface_count=500, views=0, near_per_step=500, uniform_per_step=100),
+)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory, body):
+    out = tmp_path_factory.mktemp("train") / "data"
+    synthesize(out, subjects=2, poses_per_subject=2, seed=3, workers=1, config=SynthConfig(voxel=0.01), progress=False)
+    (out / "dataset.json").unlink()  # every scan its own subject, all in train
+    return out
+
+
+def losses(run):
+    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+def test_smoke_run_loss_falls_and_writes_the_run(data, tmp_path):
+    run = tmp_path / "run"
+    metrics = train(data, run, TINY, progress=False)
+    log = losses(run)
+    assert len(log) == 40
+    occ = np.array([r["occupancy"] for r in log])
+    assert occ[-5:].mean() < 0.8 * occ[:5].mean()
+    assert all(np.isfinite(r["total"]) for r in log)
+    for name in ("checkpoint.pt", "model.pt", "metrics.json", "loss.png", "log.jsonl"):
+        assert (run / name).exists(), name
+    assert metrics["steps"] == 40 and 0.0 <= metrics["posed_iou_train"] <= 1.0
+    assert metrics["skinning_l1_vs_gt"] is not None and metrics["skinning_l1_vs_gt"] < 2.0
+    model = torch.load(run / "model.pt", weights_only=True)
+    assert model["kind"] == "gdna-model" and model["rig"] == "cmu_mb" and len(model["bone_names"]) == 31
+    assert model["latent_gaussian"]["z_shape"]["mean"].shape == (TINY.model.z_shape_dim,)
+    assert Config.from_dict(model["config"]) == TINY
+
+
+def test_resume_is_bit_exact(data, tmp_path):
+    full = tmp_path / "full"
+    train(data, full, dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=12)), progress=False)
+    part = tmp_path / "part"
+    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=12))
+    train(data, part, cfg, max_steps=5, progress=False)
+    train(data, part, cfg, max_steps=12, resume=True, progress=False)
+    a, b = losses(full), losses(part)
+    assert [r["total"] for r in a] == [r["total"] for r in b]
+    wa = load_checkpoint(full / "checkpoint.pt")["model"]
+    wb = load_checkpoint(part / "checkpoint.pt")["model"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_bad_resume_and_config(data, tmp_path):
+    with pytest.raises(GdnaError, match="no checkpoint"):
+        train(data, tmp_path / "none", TINY, resume=True, progress=False)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(GdnaError, match="not a readable gdna checkpoint"):
+        train(data, bad, TINY, resume=True, progress=False)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    torch.save({"hello": torch.zeros(1)}, foreign / "checkpoint.pt")
+    with pytest.raises(GdnaError, match="not a gdna-cli checkpoint"):
+        train(data, foreign, TINY, resume=True, progress=False)
+    with pytest.raises(GdnaError, match="holds a run already"):
+        train(data, foreign, TINY, progress=False)
+
+
+def test_config_files(tmp_path):
+    assert load_config(None).name == "cpu-small" and load_config("paper").model.occupancy_width == 256
+    good = tmp_path / "c.toml"
+    good.write_text('preset = "cpu-small"\n[train]\nlr = 0.002\nbatch_size = 4\n[model]\nskinning_grid = [32, 8, 32]\n')
+    cfg = load_config(good)
+    assert cfg.train.lr == 0.002 and cfg.train.batch_size == 4 and cfg.model.skinning_grid == (32, 8, 32)
+    for text, msg in [("[train]\nno_such_key = 1\n", "unknown key 'no_such_key'"),
+                      ("[train]\nlr = 'fast'\n", "must be float"),
+                      ("[train]\nbatch_size = 2.5\n", "must be int"),
+                      ("[model]\nskinning_grid = [1, 2]\n", "must have 3 values"),
+                      ("[other]\nx = 1\n", "unknown section"),
+                      ("preset = 'huge'\n", "unknown preset"),
+                      ("not toml [", "not a readable TOML")]:
+        path = tmp_path / "bad.toml"
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=msg):
+            load_config(path)
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config(tmp_path / "missing.toml")
