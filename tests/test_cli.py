@@ -40,7 +40,7 @@ def test_console_script_help():
     assert out.returncode == 0 and "repose" in out.stdout
 
 
-@pytest.mark.parametrize("cmd", [c for c in COMMANDS if c not in ("poses", "synth")])
+@pytest.mark.parametrize("cmd", [c for c in COMMANDS if c not in ("poses", "synth", "train")])
 def test_unbuilt_commands_say_so_and_exit_2(cmd):
     code, out = run(cmd, "--some-flag", "x")
     assert_one_line_error(code, out, "not built yet")
@@ -94,6 +94,18 @@ def test_synth_bad_output_folders(tmp_path):
     assert_one_line_error(*run("synth", "--out", str(tmp_path), "--subjects", "1"), "not a readable dataset.json")
     code, out = run("synth", "--out", str(tmp_path / "x"), "--subjects", "0")
     assert code == 2 and "Traceback" not in out
+
+
+def test_train_bad_input(tmp_path):
+    assert_one_line_error(*run("train", str(tmp_path / "nope"), "--out", str(tmp_path / "r")), "no such dataset folder")
+    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "fine"), "choose coarse, detail or all")
+    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "detail"), "not built yet")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train]\nwhat = 1\n")
+    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--config", str(bad)), "unknown key 'what'")
+    empty = tmp_path / "empty"
+    (empty / "scans").mkdir(parents=True)
+    assert_one_line_error(*run("train", str(empty), "--out", str(tmp_path / "r2")), "no usable scans")
 
 
 def test_corrupt_pose_and_bvh_files(tmp_path):
