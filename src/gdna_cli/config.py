@@ -82,7 +82,6 @@ class TrainConfig:
     log_every: int = 10
     seed: int = 0
     workers: int = 0  # DataLoader workers
-    autocast_bf16: bool = False  # CPU bf16 autocast for the MLPs (AMX); off unless measured to help
     eval_points: int = 20_000  # held-out posed query points per scan for posed IoU
 
 
