@@ -19,7 +19,7 @@ TINY = dataclasses.replace(
     model=dataclasses.replace(CPU_SMALL.model, generator_channels=(16, 8, 8), generator_base=(4, 1, 4), occupancy_width=32,
                               occupancy_depth=3, skinning_width=32, skinning_depth=2, warp_width=16, warp_depth=2,
                               skinning_grid=(16, 4, 16), init_bones=("Hips", "LeftUpLeg", "RightUpLeg", "LeftArm", "RightArm")),
-    train=dataclasses.replace(CPU_SMALL.train, batch_size=2, lr=3e-3, max_steps=40, lr_decay_steps=40, aux_steps=10,
+    train=dataclasses.replace(CPU_SMALL.train, batch_size=2, lr=3e-3, max_steps=40, lr_decay_steps=40, aux_steps=10, skinning_warmup_steps=20,
                               log_every=1, eval_points=2000, checkpoint_seconds=1e9),
     sampling=SamplingConfig(near_count=4000, uniform_count=2000, surface_count=500, views=0, near_per_step=500, uniform_per_step=100),
 )
@@ -122,6 +122,20 @@ def test_bad_resume_and_config(data, tmp_path):
         train(data, foreign, TINY, resume=True, progress=False)
     with pytest.raises(GdnaError, match="holds a run already"):
         train(data, foreign, TINY, progress=False)
+
+
+def test_skinning_warm_up_fits_the_body_weights(body):
+    from gdna_cli.model import GDNAModel
+    from gdna_cli.train import body_targets, warm_up_skinning
+
+    betas = torch.full((2, 6), 0.5)
+    targets = body_targets(body, betas, 2)
+    model = GDNAModel(TINY.model, 31, 6, 2, body.bone_names)
+    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, skinning_warmup_steps=1))
+    first = warm_up_skinning(model, targets, betas, cfg, torch.Generator().manual_seed(0))
+    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, skinning_warmup_steps=150))
+    last = warm_up_skinning(model, targets, betas, cfg, torch.Generator().manual_seed(0))
+    assert last < 0.5 * first
 
 
 def test_config_files(tmp_path):

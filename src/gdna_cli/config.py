@@ -72,6 +72,8 @@ class TrainConfig:
     w_bone_occupancy: float = 1.0  # reference, first epoch only
     w_joint_skinning: float = 10.0  # reference, first epoch only
     w_body_skinning: float = 10.0  # ours: Anny's own weights at canonical body vertices, during aux_steps (0 = the reference)
+    skinning_warmup_steps: int = 300  # ours: fit the skinning field to the body model's weights before step 1 (0 = the reference)
+    skinning_warmup_lr: float = 1e-2
     w_warp: float = 10.0  # reference
     w_latent: float = 1e-3  # reference
     aux_steps: int = 300  # reference: the auxiliary losses run in the first epoch (~300 steps of 16 on ~500 scans x 10 passes)
@@ -100,7 +102,7 @@ class Config:
         return _build(Config, data, "config")
 
 
-PAPER = Config(train=dataclasses.replace(TrainConfig(), w_body_skinning=0.0))
+PAPER = Config(train=dataclasses.replace(TrainConfig(), w_body_skinning=0.0, skinning_warmup_steps=0))
 CPU_SMALL = Config(
     name="cpu-small",
     model=dataclasses.replace(

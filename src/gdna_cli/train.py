@@ -132,6 +132,32 @@ def step_losses(model, batch: dict, targets: BodyTargets, config: Config, aux: b
     return losses
 
 
+def warm_up_skinning(core, targets: BodyTargets, betas: torch.Tensor, config: Config, generator: torch.Generator) -> float:
+    """Fit the skinning field (and nothing else) to the body model's weights at canonical body vertices.
+
+    Ours, not the reference's: with random initial weights the first correspondences are
+    meaningless and the occupancy cannot start to learn; a few hundred cheap steps on the naked
+    body's weights give it sensible correspondences from step one. Returns the final MSE.
+    """
+    t = config.train
+    if t.skinning_warmup_steps <= 0:
+        return float("nan")
+    params = list(core.skinning.parameters())
+    opt = torch.optim.Adam(params, lr=t.skinning_warmup_lr)
+    z = core.z_shape.weight.detach()
+    loss = torch.tensor(float("nan"))
+    for _ in range(t.skinning_warmup_steps):
+        pick = torch.randint(targets.body_vertices.shape[1], (t.warp_vertices,), generator=generator)
+        with torch.no_grad():
+            x = core.warp(targets.body_vertices[:, pick], betas[:, None].expand(-1, len(pick), -1))
+        w = core.skinning(x, z[:, None].expand(-1, len(pick), -1))
+        loss = F.mse_loss(w, targets.body_weights[pick].expand_as(w))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return float(loss.detach())
+
+
 def learning_rate(step: int, config: Config) -> float:
     t = config.train
     progress = min(step / max(t.lr_decay_steps, 1), 1.0)
@@ -313,6 +339,8 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
         optimizer.load_state_dict(state["optimizer"])
         step, epoch, position, seconds = state["step"], state["epoch"], state["position"], state["seconds"]
         torch.set_rng_state(state["rng"]["torch"])
+    if state is None:
+        warm_up_skinning(model, targets, dataset.betas.to(dev), config, torch.Generator().manual_seed(t.seed + 2))
     core = model
     if dist.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model)
