@@ -39,13 +39,13 @@ class atomic_output:
         return False
 
 
-def ensure_output_dir(path: Path | str) -> Path:
-    """Create an output folder (and parents); one-line GdnaError if that is impossible."""
+def ensure_output_dir(path: Path | str, what: str = "output folder") -> Path:
+    """Create a folder (and parents) to write to; one-line GdnaError naming ``what`` if impossible."""
     path = Path(path)
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise GdnaError(f"{path}: cannot create output folder ({exc.strerror})") from None
+        raise GdnaError(f"{path}: cannot create {what} ({exc.strerror})") from None
     if not os.access(path, os.W_OK):
-        raise GdnaError(f"{path}: output folder is not writable")
+        raise GdnaError(f"{path}: {what} is not writable")
     return path

@@ -52,6 +52,7 @@ from gdna_cli.data.scans import (
     one_line,
 )
 from gdna_cli.errors import GdnaError
+from gdna_cli.fileio import ensure_output_dir
 
 __all__ = [
     "SamplingConfig",
@@ -427,7 +428,7 @@ def _prepare_entries(
         else:
             tasks.append(_CacheTask(e.id, str(e.mesh_path), str(paths[e.id]), key, config))
     if tasks:
-        _check_cache_dir(paths[tasks[0].scan_id].parent)
+        ensure_output_dir(paths[tasks[0].scan_id].parent, "the cache folder")
         if config.views:
             from gdna_cli.render import select_platform
 
@@ -452,15 +453,6 @@ def _prepare_entries(
     )
     logger.info(summary.summary())
     return summary
-
-
-def _check_cache_dir(folder: Path) -> None:
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise GdnaError(f"{folder}: cannot create the cache folder ({exc.strerror})") from None
-    if not os.access(folder, os.W_OK):
-        raise GdnaError(f"{folder}: the cache folder is not writable")
 
 
 def _run_tasks(tasks: list[_CacheTask], workers: int, progress: bool) -> list[tuple[str, float, str | None]]:
