@@ -187,10 +187,6 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
-def rng_state() -> dict:
-    return {"torch": torch.get_rng_state()}
-
-
 def fit_latent_gaussian(codes: torch.Tensor) -> dict:
     """Diagonal Gaussian over the learned codes (reference: sampling draws from it). codes: (S, Z)."""
     return {"mean": codes.mean(0), "std": codes.std(0, unbiased=codes.shape[0] > 1)}
