@@ -157,3 +157,27 @@ def test_config_files(tmp_path):
             load_config(path)
     with pytest.raises(ConfigError, match="no such file"):
         load_config(tmp_path / "missing.toml")
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path, monkeypatch):
+    from gdna_cli import train as train_module
+
+    real = train_module.step_losses
+    calls = {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        out = real(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 4:
+            out["total"] = out["total"] * float("nan")
+        return out
+
+    monkeypatch.setattr(train_module, "step_losses", poisoned)
+    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=8, checkpoint_seconds=0.0))
+    run = tmp_path / "nan"
+    with pytest.raises(GdnaError, match="non-finite"):
+        train(data, run, cfg, progress=False)
+    state = load_checkpoint(run / "checkpoint.pt")
+    assert state["step"] == 3
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+    assert not (run / "model.pt").exists()

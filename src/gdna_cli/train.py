@@ -367,8 +367,9 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
             data = {k: v.to(dev) for k, v in data.items()}
             losses = step_losses(model, data, targets, config, aux, noise)
             if not torch.isfinite(losses["total"]):
-                raise GdnaError(f"training stopped at step {step}: the loss became non-finite "
-                                f"({ {k: float(v) for k, v in losses.items()} }); the last good checkpoint is {ckpt_path}")
+                values = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
+                raise GdnaError(f"training stopped at step {step + 1}: the loss became non-finite ({values}); "
+                                f"the last good checkpoint is {ckpt_path}")
             optimizer.zero_grad(set_to_none=True)
             losses["total"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
