@@ -92,14 +92,6 @@ class SkinningGrid:
         """Trilinear lookup. field: (B, C, D, H, W); x: (B, M, 3) -> (B, M, C) (border-clamped)."""
         return sample_volume(field, x, self.box_min, self.box_max)
 
-    def blended_at(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (B, M, 3) -> (B, M, 3, 4) blended transforms."""
-        return self.sample(self.blended, x).reshape(*x.shape[:2], 3, 4)
-
-    def weights_at(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (B, M, 3) -> (B, M, J) interpolated weights."""
-        return self.sample(self.weights, x)
-
 
 def per_subject(subject: torch.Tensor):
     """Yield (subject index, row indices) for rows grouped by subject. subject: (M,) long."""

@@ -108,20 +108,25 @@ class CanonicalSubject:
     queries: int
 
 
+def closest_body_points(frame: BodyFrame, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Body signed distance (N,), closest face (N,), closest point (N, 3) and its barycentrics (N, 3)."""
+    s_body, face, closest = signed_distance(frame.vertices, frame.faces, x)
+    tri = frame.faces[face]
+    bary = barycentric(closest, frame.vertices[tri[:, 0]], frame.vertices[tri[:, 1]], frame.vertices[tri[:, 2]])
+    return s_body, face, closest, bary
+
+
 def clothed_field(frame: BodyFrame, outfit: Outfit, max_offset: float = MAX_GARMENT_OFFSET):
     """The clothed implicit as a MISE field: points (N, 3) -> values (N,), positive inside."""
 
     def field(x: np.ndarray) -> np.ndarray:
-        s_body, face, closest = signed_distance(frame.vertices, frame.faces, x)
+        s_body, face, closest, bary = closest_body_points(frame, x)
         # Garments only move the surface within [0, max_offset] outside the body. Deeper inside
         # the body, the offset does not matter; far outside, s_body - max_offset is a lower bound
         # of the true value that stays above MISE's coarsest band, so no cell is wrongly skipped.
         s = np.where(s_body > 0, s_body - max_offset, s_body)
         near = np.flatnonzero((s_body > -OFFSET_BAND_INSIDE) & (s_body < max_offset + OFFSET_BAND_OUTSIDE))
-        tri = frame.faces[face[near]]
-        c = closest[near]
-        bary = barycentric(c, frame.vertices[tri[:, 0]], frame.vertices[tri[:, 1]], frame.vertices[tri[:, 2]])
-        o, _ = outfit.offset(frame, Query.at(frame, c, face[near], bary))
+        o, _ = outfit.offset(frame, Query.at(frame, closest[near], face[near], bary[near]))
         s[near] = s_body[near] - o
         for vol in outfit.volumes:
             s = np.minimum(s, vol.signed_distance(x))
@@ -132,16 +137,14 @@ def clothed_field(frame: BodyFrame, outfit: Outfit, max_offset: float = MAX_GARM
 
 def vertex_attributes(frame: BodyFrame, outfit: Outfit, weights: np.ndarray, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Carried skinning weights (V, J) and garment labels (V,) at clothed vertices."""
-    s_body, face, closest = signed_distance(frame.vertices, frame.faces, verts)
-    tri = frame.faces[face]
-    bary = barycentric(closest, frame.vertices[tri[:, 0]], frame.vertices[tri[:, 1]], frame.vertices[tri[:, 2]])
-    w = (weights[tri] * bary[..., None]).sum(1)
+    s_body, face, closest, bary = closest_body_points(frame, verts)
+    w = (weights[frame.faces[face]] * bary[..., None]).sum(1)
     o, labels = outfit.offset(frame, Query.at(frame, closest, face, bary))
     s_offset = s_body - o
     for vol in outfit.volumes:
-        on_volume = vol.signed_distance(verts) < s_offset
-        labels = np.where(on_volume, LABEL[vol.label], labels)
-        s_offset = np.minimum(s_offset, vol.signed_distance(verts))
+        s_vol = vol.signed_distance(verts)
+        labels = np.where(s_vol < s_offset, LABEL[vol.label], labels)
+        s_offset = np.minimum(s_offset, s_vol)
     return w, labels
 
 
