@@ -1,0 +1,257 @@
+"""Sampling avatars from a model file: latent and body-shape draws, MISE meshing of the canonical
+occupancy, skinning weights and normals at the vertices, the avatar file.
+
+Every sample k of a run draws from its own random stream, seeded by (seed, k), so a sample does
+not depend on how many others are drawn or on which shard draws it (``--shard i/n``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import math
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from gdna_cli import __version__
+from gdna_cli.avatar import Avatar, make_avatar
+from gdna_cli.errors import GdnaError
+from gdna_cli.mise import IsosurfaceStats, extract_isosurface, largest_component
+
+
+@dataclasses.dataclass(frozen=True)
+class InferenceConfig:
+    """How a canonical mesh is extracted and queried."""
+
+    resolution: int = 256  # finest cells along the canonical box's longest side (the issue: 256^3)
+    base_resolution: int = 32  # MISE starts at 32^3 (reference)
+    level: float = 0.0  # occupancy logit of the surface: probability 0.5 (reference)
+    chunk: int = 32768  # points per network call (fits caches; larger is not faster on CPU)
+    bf16: bool = False  # bf16 autocast for occupancy queries (CPU or CUDA); normals and weights stay float32
+    keep_largest: bool = True  # keep the largest connected component (the issue)
+    # A sampled body shape is clipped into [0, 1] (Anny's phenotype range).
+    betas_range: tuple[float, float] = (0.0, 1.0)
+
+
+def mise_steps(config: InferenceConfig) -> int:
+    """Subdivision steps from the base to the final resolution; one-line GdnaError unless a power-of-two multiple."""
+    ratio = config.resolution / config.base_resolution
+    steps = round(math.log2(ratio)) if ratio >= 1 else -1
+    if steps < 0 or config.base_resolution * 2**steps != config.resolution:
+        raise GdnaError(f"--resolution {config.resolution}: must be {config.base_resolution} times a power of two "
+                        f"({', '.join(str(config.base_resolution * 2**k) for k in range(5))})")
+    return steps
+
+
+def model_id(path: Path) -> str:
+    """'<file name> sha256:<first 16 hex digits>' of a model file: which model made an avatar."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return f"{Path(path).name} sha256:{digest.hexdigest()[:16]}"
+
+
+# --------------------------------------------------------------------------------------
+# Random draws
+# --------------------------------------------------------------------------------------
+
+
+def sample_rng(seed: int, index: int) -> np.random.Generator:
+    """The random stream of sample ``index`` of a run with ``seed``."""
+    return np.random.default_rng([int(seed), int(index)])
+
+
+def draw_latent(gaussian: dict, rng: np.random.Generator, truncation: float | None) -> np.ndarray:
+    """z = mean + std * eps with eps standard normal, optionally truncated to |eps| <= truncation (resampled).
+
+    gaussian: {mean (Z,), std (Z,)} -> (Z,) float32.
+    """
+    mean = np.asarray(gaussian["mean"], np.float64)
+    std = np.asarray(gaussian["std"], np.float64)
+    eps = rng.standard_normal(mean.shape)
+    if truncation is not None:
+        bad = np.abs(eps) > truncation
+        while bad.any():
+            eps[bad] = rng.standard_normal(int(bad.sum()))
+            bad = np.abs(eps) > truncation
+    return (mean + std * eps).astype(np.float32)
+
+
+def draw_betas(train_betas: np.ndarray, rng: np.random.Generator, config: InferenceConfig) -> np.ndarray:
+    """A body shape from a Gaussian fitted to the training betas (full covariance), clipped into range.
+
+    train_betas: (S, 6) -> (6,) float32. One training subject gives its betas.
+    """
+    b = np.asarray(train_betas, np.float64)
+    mean = b.mean(0)
+    cov = np.cov(b, rowvar=False) if len(b) > 1 else np.zeros((b.shape[1],) * 2)
+    draw = rng.multivariate_normal(mean, cov, method="eigh")
+    return np.clip(draw, *config.betas_range).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------
+# Canonical fields as chunked functions
+# --------------------------------------------------------------------------------------
+
+
+def _autocast(device: torch.device, enabled: bool):
+    if not enabled:
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def occupancy_field(model, betas: torch.Tensor, volume: torch.Tensor, config: InferenceConfig) -> Callable[[np.ndarray], np.ndarray]:
+    """The canonical occupancy logit as a numpy field for MISE. betas: (1, 6); volume: (1, C, D, H, W).
+
+    Returns fn(points (N, 3) float64) -> logits (N,) float32.
+    """
+    device = betas.device
+
+    def field(points: np.ndarray) -> np.ndarray:
+        out = np.empty(len(points), np.float32)
+        with torch.inference_mode(), _autocast(device, config.bf16):
+            for s in range(0, len(points), config.chunk):
+                x = torch.as_tensor(points[s:s + config.chunk], dtype=torch.float32, device=device)[None]
+                logit, _ = model.occupancy_logits(x, betas, volume)
+                out[s:s + config.chunk] = logit[0].float().cpu().numpy()
+        return out
+
+    return field
+
+
+def occupancy_normals(model, x: np.ndarray, betas: torch.Tensor, volume: torch.Tensor, config: InferenceConfig) -> np.ndarray:
+    """Outward unit normals from the occupancy gradient: n = -grad(logit) / |grad(logit)|. x: (V, 3) -> (V, 3).
+
+    Points where the gradient vanishes get a zero row (the caller falls back to mesh normals).
+    """
+    out = np.zeros((len(x), 3), np.float32)
+    for s in range(0, len(x), config.chunk):
+        pts = torch.as_tensor(x[s:s + config.chunk], dtype=torch.float32, device=betas.device)[None].requires_grad_(True)
+        with torch.enable_grad():
+            logit, _ = model.occupancy_logits(pts, betas, volume)
+            (grad,) = torch.autograd.grad(logit.sum(), pts)
+        g = -grad[0]
+        norm = g.norm(dim=-1, keepdim=True)
+        out[s:s + config.chunk] = torch.where(norm > 0, g / norm.clamp_min(1e-30), torch.zeros_like(g)).cpu().numpy()
+    return out
+
+
+def vertex_skinning_weights(model, x: np.ndarray, betas: torch.Tensor, z_shape: torch.Tensor, config: InferenceConfig) -> np.ndarray:
+    """Skinning weights at canonical points. x: (V, 3); betas: (1, 6); z_shape: (1, Z) -> (V, J) float32 rows summing to 1."""
+    parts = []
+    with torch.inference_mode():
+        for s in range(0, len(x), config.chunk):
+            pts = torch.as_tensor(x[s:s + config.chunk], dtype=torch.float32, device=betas.device)[None]
+            parts.append(model.skinning_weights(pts, betas, z_shape)[0].float().cpu().numpy())
+    w = np.concatenate(parts).astype(np.float64)
+    return (w / w.sum(1, keepdims=True)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------
+# One canonical mesh, one avatar
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class CanonicalMesh:
+    """vertices: (V, 3), faces: (F, 3), normals: (V, 3), weights: (V, J); the MISE query counts."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    weights: np.ndarray
+    stats: IsosurfaceStats
+
+
+def extract_canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: InferenceConfig,
+                           bounds: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, IsosurfaceStats]:
+    """MISE over the canonical box (or ``bounds``) at ``config.resolution``. betas: (1, 6); z_shape: (1, Z).
+
+    Returns vertices (V, 3) float64, faces (F, 3) (largest component when configured), stats.
+    """
+    with torch.inference_mode():
+        volume = model.features(z_shape)
+    lo, hi = bounds if bounds is not None else (model.box_min.cpu().numpy(), model.box_max.cpu().numpy())
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    base = float((hi - lo).max()) / config.base_resolution
+    verts, faces, _, stats = extract_isosurface(occupancy_field(model, betas, volume, config), lo, hi,
+                                                base_spacing=base, steps=mise_steps(config), level=config.level)
+    if config.keep_largest:
+        verts, faces = largest_component(verts, faces)
+    return verts, faces, stats
+
+
+def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: InferenceConfig) -> CanonicalMesh:
+    """The canonical mesh of one subject with its vertex normals and skinning weights. betas: (1, 6); z_shape: (1, Z)."""
+    from gdna_cli.render import vertex_normals
+
+    verts, faces, stats = extract_canonical_mesh(model, betas, z_shape, config)
+    if len(faces) == 0:
+        raise GdnaError("the model's canonical occupancy has no surface for this sample (an untrained model?)")
+    with torch.inference_mode():
+        volume = model.features(z_shape)
+    normals = occupancy_normals(model, verts, betas, volume.clone(), config)
+    mesh_n = vertex_normals(verts, faces).astype(np.float32)
+    # Where the field's gradient vanishes or points inward (a ReLU net's flat or folded spots), use the mesh's.
+    bad = (np.abs(np.linalg.norm(normals, axis=1) - 1) > 1e-3) | ((normals * mesh_n).sum(1) <= 0)
+    normals[bad] = mesh_n[bad]
+    weights = vertex_skinning_weights(model, verts, betas, z_shape, config)
+    return CanonicalMesh(verts.astype(np.float32), faces, normals, weights, stats)
+
+
+def sample_avatar(modelfile, body, index: int, seed: int, *, truncation: float | None = None,
+                  betas: np.ndarray | None = None, config: InferenceConfig = InferenceConfig(),
+                  model_identity: str = "") -> Avatar:
+    """Sample ``index`` of a run: draw latents (and betas unless given (6,)), mesh, query, build the avatar."""
+    rng = sample_rng(seed, index)
+    z_shape = draw_latent(modelfile.latent_gaussian["z_shape"], rng, truncation)
+    z_detail = draw_latent(modelfile.latent_gaussian["z_detail"], rng, truncation)
+    drawn = draw_betas(modelfile.train_betas.numpy(), rng, config)
+    b = drawn if betas is None else np.asarray(betas, np.float32).reshape(-1)
+    device = modelfile.model.box_min.device
+    bt = torch.from_numpy(b)[None].to(device)
+    mesh = canonical_mesh(modelfile.model, bt, torch.from_numpy(z_shape)[None].to(device), config)
+    with torch.no_grad():
+        rest = body.rest(torch.from_numpy(b)[None])
+        a_c = body.canonical_transforms(rest.joints)
+    return make_avatar(
+        mesh.vertices, mesh.faces, mesh.normals, mesh.weights, bone_names=body.bone_names, parents=body.parents,
+        rest_joints=rest.joints[0].cpu().numpy(), canonical_transforms=a_c[0].cpu().numpy(), betas=b, z_shape=z_shape,
+        z_detail=z_detail, model_id=model_identity or str(modelfile.path), rig=modelfile.rig,
+        provenance={"gdna_cli": __version__, "seed": int(seed), "index": int(index), "truncation": truncation,
+                    "resolution": config.resolution, "bf16": config.bf16, "mise_queries": int(mesh.stats.queries),
+                    "normals": "occupancy gradient (no detail network yet)", "body_model": modelfile.body_model},
+        name=f"sample {index}",
+    )
+
+
+def check_model_rig(modelfile, body) -> None:
+    """The model must be for the body model's rig and bones."""
+    from gdna_cli.body import RIG
+
+    if modelfile.rig != RIG or tuple(modelfile.bone_names) != tuple(body.bone_names):
+        raise GdnaError(f"{modelfile.path}: made for rig {modelfile.rig!r} with other bones than this body model's")
+
+
+def parse_shard(text: str | None) -> tuple[int, int]:
+    """'i/n' -> (i, n) with 0 <= i < n; None -> (0, 1)."""
+    if text is None:
+        return 0, 1
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise GdnaError(f"--shard {text!r}: expected i/n, e.g. 0/4") from None
+    if n < 1 or not 0 <= i < n:
+        raise GdnaError(f"--shard {text!r}: need 0 <= i < n")
+    return i, n
+
+
+def shard_indices(count: int, shard: tuple[int, int]) -> list[int]:
+    """The sample indices a shard writes: k with k mod n == i."""
+    i, n = shard
+    return [k for k in range(count) if k % n == i]

@@ -1,0 +1,124 @@
+"""Sampling: latent and betas draws, MISE meshing of a model's canonical occupancy, vertex queries, avatars."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from gdna_cli.errors import GdnaError
+from gdna_cli.inference import (
+    InferenceConfig, draw_betas, draw_latent, extract_canonical_mesh, mise_steps, parse_shard, sample_avatar, sample_rng,
+    shard_indices,
+)
+from gdna_cli.modelfile import load_model_file
+
+LOW = InferenceConfig(resolution=64)
+
+
+@pytest.fixture(scope="module")
+def modelfile(dev_model_file):
+    return load_model_file(dev_model_file)
+
+
+@pytest.fixture(scope="module")
+def avatar(modelfile, body):
+    return sample_avatar(modelfile, body, 0, 7, config=LOW)
+
+
+def test_resolution_must_be_a_power_of_two_multiple_of_the_base():
+    assert mise_steps(InferenceConfig(resolution=256)) == 3
+    assert mise_steps(InferenceConfig(resolution=32)) == 0
+    for bad in (100, 16, 0, 48):
+        with pytest.raises(GdnaError, match="power of two"):
+            mise_steps(InferenceConfig(resolution=bad))
+
+
+def test_latent_draws_follow_the_gaussian_and_the_truncation():
+    g = {"mean": torch.full((64,), 0.3), "std": torch.full((64,), 2.0)}
+    draws = np.stack([draw_latent(g, sample_rng(1, k), None) for k in range(400)])
+    assert abs(draws.mean() - 0.3) < 0.05 and abs(draws.std() - 2.0) < 0.05
+    trunc = np.stack([draw_latent(g, sample_rng(1, k), 0.5) for k in range(50)])
+    assert np.abs((trunc - 0.3) / 2.0).max() <= 0.5 + 1e-6
+    np.testing.assert_array_equal(draw_latent(g, sample_rng(3, 4), None), draw_latent(g, sample_rng(3, 4), None))
+    assert not np.array_equal(draw_latent(g, sample_rng(3, 4), None), draw_latent(g, sample_rng(3, 5), None))
+
+
+def test_betas_draws():
+    one = np.array([[0.2, 0.3, 0.4, 0.5, 0.6, 0.7]])
+    np.testing.assert_allclose(draw_betas(one, sample_rng(0, 0), LOW), one[0], atol=1e-6)
+    rng = np.random.default_rng(0)
+    many = np.clip(rng.normal(0.5, 0.15, (200, 6)), 0, 1)
+    draws = np.stack([draw_betas(many, sample_rng(0, k), LOW) for k in range(300)])
+    assert draws.min() >= 0 and draws.max() <= 1
+    assert np.abs(draws.mean(0) - many.mean(0)).max() < 0.03
+
+
+def test_sampled_avatar_is_a_closed_rigged_body(avatar, modelfile, body):
+    from gdna_cli.render import vertex_normals
+
+    mesh = trimesh.Trimesh(avatar.vertices, avatar.faces, process=False)
+    assert mesh.is_watertight and mesh.volume > 0.02  # one closed component, outward (a body is ~0.07 m^3)
+    assert len(trimesh.graph.connected_components(mesh.edges)) == 1
+    lo, hi = modelfile.model.box_min.numpy(), modelfile.model.box_max.numpy()
+    assert (avatar.vertices >= lo - 0.05).all() and (avatar.vertices <= hi + 0.05).all()
+    assert np.abs(avatar.weights.sum(1) - 1).max() < 1e-5
+    cos = (avatar.normals * vertex_normals(avatar.vertices, avatar.faces)).sum(1)
+    assert np.median(cos) > 0.95
+    # Weights follow the fitted body: vertices low on the left leg (+X, low Z) belong to left-leg bones.
+    left_foot = (avatar.vertices[:, 0] > 0.2) & (avatar.vertices[:, 2] < avatar.vertices[:, 2].min() + 0.2)
+    leg_bones = [body.bone_index(n) for n in ("LeftLeg", "LeftFoot", "LeftToeBase", "LeftUpLeg")]
+    assert left_foot.sum() > 10 and np.isin(avatar.weights[left_foot].argmax(1), leg_bones).mean() > 0.8
+    with torch.no_grad():
+        rest = body.rest(torch.from_numpy(avatar.betas).float()[None])
+    np.testing.assert_allclose(avatar.rest_joints, rest.joints[0].numpy(), atol=1e-6)
+    assert avatar.z_shape.shape == (modelfile.config.model.z_shape_dim,)
+
+
+def test_samples_are_reproducible_and_distinct(avatar, modelfile, body):
+    again = sample_avatar(modelfile, body, 0, 7, config=LOW)
+    np.testing.assert_array_equal(again.vertices, avatar.vertices)
+    other = sample_avatar(modelfile, body, 1, 7, config=LOW)
+    assert not np.array_equal(other.z_shape, avatar.z_shape)
+    assert len(other.vertices) != len(avatar.vertices) or not np.allclose(other.vertices, avatar.vertices)
+
+
+def test_given_betas_are_used(modelfile, body):
+    betas = np.array([0.9, 0.5, 0.5, 0.5, 0.9, 0.5], np.float32)
+    a = sample_avatar(modelfile, body, 0, 0, betas=betas, config=LOW)
+    np.testing.assert_array_equal(a.betas.astype(np.float32), betas)
+
+
+def test_mise_gives_the_dense_mesh(modelfile):
+    m = modelfile.model
+    betas, z = modelfile.train_betas[:1], modelfile.train_latents["z_shape"][:1]
+    v_mise, f_mise, stats = extract_canonical_mesh(m, betas, z, LOW)
+    v_dense, f_dense, dense = extract_canonical_mesh(m, betas, z, dataclasses.replace(LOW, base_resolution=64))
+    assert dense.queries == dense.dense_queries and stats.queries < dense.queries / 3
+    # Values MISE never evaluated are interpolated; where the level crosses them the vertex moves a little.
+    from gdna_cli.metrics import chamfer
+
+    assert chamfer(v_mise, f_mise, v_dense, f_dense) < 1e-4
+    assert abs(len(f_mise) - len(f_dense)) <= 0.001 * len(f_dense)
+
+
+def test_bf16_changes_the_mesh_by_under_a_millimetre(modelfile):
+    from gdna_cli.metrics import chamfer
+
+    m = modelfile.model
+    betas, z = modelfile.train_betas[:1], modelfile.train_latents["z_shape"][:1]
+    v32, f32, _ = extract_canonical_mesh(m, betas, z, LOW)
+    v16, f16, _ = extract_canonical_mesh(m, betas, z, dataclasses.replace(LOW, bf16=True))
+    assert chamfer(v32, f32, v16, f16) < 1e-3
+
+
+def test_shards_partition_the_run():
+    parts = [shard_indices(10, (i, 3)) for i in range(3)]
+    assert sorted(sum(parts, [])) == list(range(10)) and parts[1] == [1, 4, 7]
+    assert parse_shard(None) == (0, 1) and parse_shard("2/5") == (2, 5)
+    for bad in ("5/5", "1", "a/b", "0/0", "-1/2"):
+        with pytest.raises(GdnaError):
+            parse_shard(bad)
