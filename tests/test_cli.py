@@ -40,7 +40,7 @@ def test_console_script_help():
     assert out.returncode == 0 and "repose" in out.stdout
 
 
-@pytest.mark.parametrize("cmd", [c for c in COMMANDS if c not in ("poses", "synth", "train")])
+@pytest.mark.parametrize("cmd", ["fit"])
 def test_unbuilt_commands_say_so_and_exit_2(cmd):
     code, out = run(cmd, "--some-flag", "x")
     assert_one_line_error(code, out, "not built yet")

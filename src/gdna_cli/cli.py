@@ -116,16 +116,62 @@ def train(
             f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items()))
 
 
-@app.command(**_PENDING)
-def sample() -> None:
-    """Sample new avatars from a trained model and write rigged meshes and renders. [not built yet]"""
-    not_built("sample", "the inference issue")
+@app.command()
+@user_errors
+def sample(
+    model: Optional[Path] = typer.Option(
+        None, "--model", "-m", help="Model file written by gdna train (RUN/model.pt). Required for now: "
+        "no default model is shipped yet."),
+    count: int = typer.Option(..., "--count", "-n", help="Number of avatars (at least 1)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for avatar_000.ply, renders and extras."),
+    seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same avatars."),
+    resolution: int = typer.Option(256, "--resolution", help="Mesh resolution along the canonical box's longest side "
+                                   "(32 x a power of two; MISE from 32)."),
+    pose: Optional[str] = typer.Option(None, "--pose", help="Also pose every avatar: a pose file, BVH or library name."),
+    fmt: str = typer.Option("ply", "--format", help="ply|obj|glb: posed meshes with --pose (one per frame); glb "
+                            "writes avatar_000.glb, rigged (animated with --pose)."),
+    truncation: Optional[float] = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
+                                               "standard deviations (e.g. 1.5: less variety, fewer failures)."),
+    no_render: bool = typer.Option(False, "--no-render", help="Write no normal-map renders (avatar PNGs, contact sheet)."),
+    shard: Optional[str] = typer.Option(None, "--shard", help="i/n: write only samples k with k mod n = i, so n "
+                                        "machines together write one run's output."),
+    betas: Optional[str] = typer.Option(
+        None, "--betas", help="Body shape of every avatar, 6 comma-separated values in [0, 1] (gender, age, muscle, "
+        "weight, height, proportions). Default: drawn from the training subjects' distribution."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
+    bf16: bool = typer.Option(False, "--bf16/--no-bf16", help="bf16 autocast for the occupancy queries (faster on "
+                              "CPUs with AMX/AVX512-BF16; benchmarks/sample.py measures the mesh change)."),
+) -> None:
+    """Sample new avatars from a trained model: rigged canonical avatar files, renders, posed meshes."""
+    from gdna_cli.commands import SampleRequest, run_sample
+
+    parsed = parse_betas(betas)[0].numpy() if betas is not None else None
+    written = run_sample(SampleRequest(model=model, count=count, out=out, seed=seed, resolution=resolution, pose=pose,
+                                       fmt=fmt, truncation=truncation, render=not no_render, shard=shard, betas=parsed,
+                                       device=device, bf16=bf16))
+    avatars = [p for p in written if p.suffix == ".ply" and p.parent == out]
+    typer.echo(f"wrote {len(written)} files to {out}: {len(avatars)} avatars"
+               + (f" ({avatars[0].name} ... {avatars[-1].name})" if avatars else "")
+               + (", renders and contact_sheet.png" if any(p.name == "contact_sheet.png" for p in written) else ""))
 
 
-@app.command(**_PENDING)
-def repose() -> None:
-    """Repose an avatar file to a pose, a BVH clip or a library motion. [not built yet]"""
-    not_built("repose", "the inference issue")
+@app.command()
+@user_errors
+def repose(
+    avatar: Path = typer.Argument(..., help="An avatar file (.ply) written by gdna sample or gdna fit."),
+    pose: str = typer.Option(..., "--pose", "-p", help="A pose file (.npz), a CMU BVH file or a library name (gdna poses)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for frame_0000.ply ... or the .glb."),
+    frames: Optional[str] = typer.Option(None, "--frames", help="Frames to use, a:b:step (Python slice)."),
+    fmt: str = typer.Option("ply", "--format", help="ply|obj: one mesh per frame; glb: one rigged, animated file."),
+) -> None:
+    """Repose an avatar file to a pose, a BVH clip or a library motion (linear blend skinning; no network)."""
+    from gdna_cli.commands import run_repose
+
+    written, seq = run_repose(avatar, pose, out, frames=frames, fmt=fmt)
+    if len(written) == 1:
+        typer.echo(f"wrote {written[0]} ({seq.num_frames} frames at {seq.fps:g} fps)")
+    else:
+        typer.echo(f"wrote {len(written)} meshes to {out} ({written[0].name} ... {written[-1].name}, {seq.fps:g} fps)")
 
 
 @app.command(**_PENDING)
@@ -134,10 +180,22 @@ def fit() -> None:
     not_built("fit", "the body-registration issue")
 
 
-@app.command(**_PENDING)
-def render() -> None:
-    """Render meshes as normal maps (front/back, N views, turntable). [not built yet]"""
-    not_built("render", "the inference issue")
+@app.command()
+@user_errors
+def render(
+    meshes: list[Path] = typer.Argument(..., help="Mesh files: avatar .ply (stored normals) or any mesh trimesh reads."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for <name>.png (or <name>.gif with --turntable)."),
+    views: Optional[int] = typer.Option(None, "--views", help="Evenly spaced views from the front: 1, 2 (front, back; "
+                                        "the default), 4 or any N; a turntable's frames (default 36)."),
+    size: int = typer.Option(512, "--size", help="Image side in pixels."),
+    turntable: bool = typer.Option(False, "--turntable", help="Write an animated GIF turning around the mesh."),
+) -> None:
+    """Render meshes as camera-space normal maps (orthographic, framed on the body; gDNA's colours)."""
+    from gdna_cli.commands import run_render
+
+    written = run_render(meshes, out, views=views, size=size, turntable=turntable)
+    typer.echo(f"wrote {len(written)} renders to {out}: " + ", ".join(p.name for p in written[:8])
+               + (" ..." if len(written) > 8 else ""))
 
 
 # --------------------------------------------------------------------------------------

@@ -1,0 +1,270 @@
+"""The work behind ``gdna sample``, ``gdna repose`` and ``gdna render``: output naming, progress bars, renders.
+
+Each ``run_*`` function validates everything it can before any expensive work or any write,
+writes every file atomically, and returns the list of paths it wrote.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from gdna_cli.errors import GdnaError
+
+FORMATS = ("ply", "obj", "glb")
+# Yaws of the per-avatar render: front and back (render.py's convention).
+FRONT_BACK = (0.0, 180.0)
+# Frame margin of renders (fraction of the half extent), as render.fit_frame's default.
+RENDER_MARGIN = 0.05
+# Views of a turntable when --views is not given.
+TURNTABLE_VIEWS = 36
+# Seconds per turntable frame.
+TURNTABLE_FRAME_S = 0.08
+
+
+def check_format(fmt: str) -> str:
+    fmt = fmt.lower()
+    if fmt not in FORMATS:
+        raise GdnaError(f"--format {fmt!r}: choose {', '.join(FORMATS)}")
+    return fmt
+
+
+def progress_bar(enabled: bool = True):
+    """A rich progress bar (description, bar, n/m, elapsed, ETA), or a no-op context when disabled."""
+    if not enabled:
+        return contextlib.nullcontext(None)
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TextColumn("ETA"), TimeRemainingColumn(), transient=True)
+
+
+def _advance(bar, task) -> None:
+    if bar is not None:
+        bar.advance(task)
+
+
+# --------------------------------------------------------------------------------------
+# Posed outputs shared by sample and repose
+# --------------------------------------------------------------------------------------
+
+
+def write_posed_frames(avatar, seq, folder: Path, fmt: str, *, show_progress: bool = True, label: str = "repose") -> list[Path]:
+    """One posed mesh per frame (frame_0000.<fmt> ...) in folder. seq: a validated PoseSequence."""
+    from gdna_cli.avatar import iter_reposed, write_mesh
+
+    written = []
+    with progress_bar(show_progress) as bar:
+        task = bar.add_task(label, total=seq.num_frames) if bar is not None else None
+        for t, (v, n) in enumerate(iter_reposed(avatar, seq.rotvec, seq.transl)):
+            written.append(write_mesh(folder / f"frame_{t:04d}.{fmt}", v, avatar.faces, n))
+            _advance(bar, task)
+    return written
+
+
+def load_pose_for(avatar, pose: str, frames: str | None):
+    """A pose (file, BVH or library name) checked against the avatar's rig and bones, sliced by frames."""
+    from gdna_cli.avatar import check_pose_for
+    from gdna_cli.poses import load_pose
+
+    seq = load_pose(pose, rig=avatar.rig, bone_names=avatar.bone_names).frames(frames)
+    check_pose_for(avatar, seq, pose)
+    return seq
+
+
+def pose_label(pose: str) -> str:
+    return Path(pose).stem or "pose"
+
+
+# --------------------------------------------------------------------------------------
+# gdna repose
+# --------------------------------------------------------------------------------------
+
+
+def run_repose(avatar_path: Path, pose: str, out: Path, *, frames: str | None = None, fmt: str = "ply",
+               show_progress: bool = True) -> tuple[list[Path], object]:
+    """Repose an avatar file; returns (written paths, the pose sequence used)."""
+    from gdna_cli.avatar import read_avatar
+    from gdna_cli.fileio import ensure_output_dir
+    from gdna_cli.gltf import write_glb
+
+    fmt = check_format(fmt)
+    avatar = read_avatar(avatar_path)
+    seq = load_pose_for(avatar, pose, frames)
+    ensure_output_dir(out)
+    if fmt == "glb":
+        return [write_glb(out / f"{Path(avatar_path).stem}_{pose_label(pose)}.glb", avatar, seq.rotvec, seq.transl, seq.fps)], seq
+    return write_posed_frames(avatar, seq, out, fmt, show_progress=show_progress), seq
+
+
+# --------------------------------------------------------------------------------------
+# gdna render
+# --------------------------------------------------------------------------------------
+
+
+def render_strip(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None, yaws: Sequence[float], size: int
+                 ) -> np.ndarray:
+    """Normal maps from several yaws, all framed alike -> (len(yaws), size, size, 3) uint8."""
+    from gdna_cli.render import render_normal_maps, vertex_normals
+
+    n = vertex_normals(vertices, faces) if normals is None else normals
+    maps, _, _ = render_normal_maps(np.asarray(vertices, np.float64), faces, np.asarray(n, np.float64), list(yaws), size,
+                                    RENDER_MARGIN)
+    return maps
+
+
+def side_by_side(images: Sequence[np.ndarray], labels: Sequence[str] | None = None) -> np.ndarray:
+    from gdna_cli.render import contact_sheet
+
+    return contact_sheet(list(images), labels=list(labels) if labels else None, columns=len(images))
+
+
+def write_gif(path: Path, frames: np.ndarray, seconds_per_frame: float) -> Path:
+    """An endlessly looping animated GIF of frames (N, H, W, 3) uint8, atomically."""
+    from PIL import Image
+
+    from gdna_cli.fileio import atomic_output
+
+    images = [Image.fromarray(f) for f in frames]
+    with atomic_output(path) as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], loop=0,
+                       duration=int(round(seconds_per_frame * 1000)))
+    return path
+
+
+def run_render(meshes: Sequence[Path], out: Path, *, views: int | None = None, size: int = 512, turntable: bool = False,
+               show_progress: bool = True) -> list[Path]:
+    """Normal-map renders of mesh files: <stem>.png (the views side by side), or <stem>.gif with turntable."""
+    from gdna_cli.avatar import read_mesh
+    from gdna_cli.fileio import ensure_output_dir
+    from gdna_cli.render import save_png, select_platform, view_yaws
+
+    if not meshes:
+        raise GdnaError("give at least one mesh file")
+    n_views = views if views is not None else (TURNTABLE_VIEWS if turntable else 2)
+    if n_views < 1:
+        raise GdnaError(f"--views {n_views}: must be at least 1")
+    if size < 16:
+        raise GdnaError(f"--size {size}: must be at least 16 pixels")
+    stems = [Path(m).stem for m in meshes]
+    dup = next((s for s in stems if stems.count(s) > 1), None)
+    if dup is not None:
+        raise GdnaError(f"two meshes are named {dup!r}: their renders would overwrite each other")
+    for m in meshes:
+        if not Path(m).is_file():
+            raise GdnaError(f"{m}: no such mesh file")
+    ensure_output_dir(out)
+    select_platform()  # fail early, with the package names, when no offscreen OpenGL works
+    yaws = view_yaws(n_views)
+    written = []
+    with progress_bar(show_progress) as bar:
+        task = bar.add_task("render", total=len(meshes)) if bar is not None else None
+        for mesh_path, stem in zip(meshes, stems):
+            v, f, n = read_mesh(mesh_path)
+            maps = render_strip(v, f, n, yaws, size)
+            if turntable:
+                written.append(write_gif(out / f"{stem}.gif", maps, TURNTABLE_FRAME_S))
+            else:
+                labels = [f"{y:g} deg" for y in yaws] if n_views > 1 else None
+                written.append(save_png(out / f"{stem}.png", side_by_side(maps, labels) if n_views > 1 else maps[0]))
+            _advance(bar, task)
+    return written
+
+
+# --------------------------------------------------------------------------------------
+# gdna sample
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SampleRequest:
+    model: Path
+    count: int
+    out: Path
+    seed: int = 0
+    resolution: int = 256
+    pose: str | None = None
+    fmt: str = "ply"
+    truncation: float | None = None
+    render: bool = True
+    shard: str | None = None
+    betas: object | None = None  # (6,) or None: drawn from the training betas
+    device: str | None = None
+    bf16: bool = False
+    size: int = 512
+
+
+def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
+    """Sample avatars (see :func:`gdna_cli.inference.sample_avatar`) and write them, their renders and extras.
+
+    Per sample k (written by shard k mod n): avatar_<k>.ply; with --format glb avatar_<k>.glb (rigged, animated
+    by --pose when given); with --pose and ply/obj, avatar_<k>_<pose>/frame_0000.<fmt> ...; without --pose and
+    obj, avatar_<k>.obj (canonical). Unless rendering is off: avatar_<k>.png (front, back) and, for an unsharded
+    run, contact_sheet.png.
+    """
+    import torch
+
+    from gdna_cli.avatar import write_avatar, write_mesh
+    from gdna_cli.body import load_body_model
+    from gdna_cli.fileio import ensure_output_dir
+    from gdna_cli.gltf import write_glb
+    from gdna_cli.inference import (InferenceConfig, check_model_rig, mise_steps, model_id, parse_shard, sample_avatar,
+                                    shard_indices)
+    from gdna_cli.modelfile import load_model_file
+    from gdna_cli.render import save_png, select_platform
+
+    fmt = check_format(req.fmt)
+    if req.count < 1:
+        raise GdnaError(f"--count {req.count}: must be at least 1")
+    if req.truncation is not None and not req.truncation > 0:
+        raise GdnaError(f"--truncation {req.truncation:g}: must be positive (a bound on |eps| of the latent draw)")
+    config = InferenceConfig(resolution=req.resolution, bf16=req.bf16)
+    mise_steps(config)
+    shard = parse_shard(req.shard)
+    device = torch.device(req.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if req.model is None:
+        raise GdnaError("--model is required: no default model is shipped yet (train one with gdna train)")
+    modelfile = load_model_file(req.model, device)
+    body = load_body_model()
+    check_model_rig(modelfile, body)
+    seq = None
+    if req.pose is not None:
+        from gdna_cli.poses import load_pose
+
+        seq = load_pose(req.pose, rig=modelfile.rig, bone_names=tuple(modelfile.bone_names))
+    ensure_output_dir(req.out)
+    if req.render:
+        select_platform()
+    identity = model_id(req.model)
+    written: list[Path] = []
+    renders: list[tuple[str, np.ndarray]] = []
+    todo = shard_indices(req.count, shard)
+    with progress_bar(show_progress) as bar:
+        task = bar.add_task("sample", total=len(todo)) if bar is not None else None
+        for k in todo:
+            stem = f"avatar_{k:03d}"
+            avatar = sample_avatar(modelfile, body, k, req.seed, truncation=req.truncation, betas=req.betas,
+                                   config=config, model_identity=identity)
+            written.append(write_avatar(req.out / f"{stem}.ply", avatar))
+            if fmt == "glb":
+                pose_args = (seq.rotvec, seq.transl, seq.fps) if seq is not None else (None, None, 30.0)
+                written.append(write_glb(req.out / f"{stem}.glb", avatar, *pose_args))
+            elif seq is not None:
+                folder = ensure_output_dir(req.out / f"{stem}_{pose_label(req.pose)}")
+                written += write_posed_frames(avatar, seq, folder, fmt, show_progress=False)
+            elif fmt == "obj":
+                written.append(write_mesh(req.out / f"{stem}.obj", avatar.vertices, avatar.faces, avatar.normals))
+            if req.render:
+                strip = side_by_side(render_strip(avatar.vertices, avatar.faces, avatar.normals, FRONT_BACK, req.size))
+                written.append(save_png(req.out / f"{stem}.png", strip))
+                renders.append((stem, strip))
+            _advance(bar, task)
+    if req.render and shard[1] == 1 and renders:
+        from gdna_cli.render import contact_sheet
+
+        written.append(save_png(req.out / "contact_sheet.png", contact_sheet([r for _, r in renders], [s for s, _ in renders])))
+    return written
