@@ -131,3 +131,11 @@ def test_blender_style_hierarchy(canon, tmp_path):
     assert names == list(canon.bone_names)
     assert doc["scenes"][0]["nodes"][0] == 0 and "skin" in doc["nodes"][0]
     assert "animations" not in doc
+
+
+def test_reading_a_glb_back_gives_the_bind_pose_in_our_axes(canon, tmp_path):
+    from gdna_cli.avatar import read_mesh
+
+    v, f, _ = read_mesh(write_glb(tmp_path / "a.glb", canon))
+    np.testing.assert_allclose(v, canon.vertices, atol=1e-6)
+    np.testing.assert_array_equal(f, canon.faces)

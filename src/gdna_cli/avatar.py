@@ -343,6 +343,7 @@ def read_mesh(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray | No
     """Any mesh file trimesh reads (avatar files included) -> vertices (V, 3), faces (F, 3), normals (V, 3) or None.
 
     Avatar files keep their stored normals; other meshes return None (the renderer computes them).
+    glTF files are converted back to our axes and read in their bind pose (no animation).
     """
     path = Path(path)
     if not path.is_file():
@@ -360,7 +361,12 @@ def read_mesh(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray | No
         raise GdnaError(f"{path}: not a readable mesh ({type(exc).__name__})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise GdnaError(f"{path}: no triangles in this mesh file")
-    return np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int64), None
+    vertices = np.asarray(mesh.vertices, np.float64)
+    if path.suffix.lower() in (".glb", ".gltf"):  # glTF is Y up, front +Z: back to Z up, front -Y (bind pose)
+        from gdna_cli.gltf import TO_GLTF
+
+        vertices = vertices @ TO_GLTF
+    return vertices.astype(np.float32), np.asarray(mesh.faces, np.int64), None
 
 
 # --------------------------------------------------------------------------------------
