@@ -149,3 +149,18 @@ def test_render_bad_input(avatar_file, tmp_path):
     assert_one_line_error(*run("render", junk, "--out", tmp_path), "junk.obj")
     assert_one_line_error(*run("render", avatar_file, "--out", tmp_path, "--views", 0), "--views 0")
     assert_one_line_error(*run("render", avatar_file, avatar_file, "--out", tmp_path), "named 'body'")
+
+
+def test_sample_from_a_model_without_a_surface_says_so(body, tmp_path):
+    from gdna_cli.devmodels import TINY
+    from gdna_cli.model import GDNAModel
+    from gdna_cli.modelfile import write_model_file
+
+    model = GDNAModel(TINY.model, body.num_bones, 6, 1, body.bone_names)
+    with torch.no_grad():
+        model.occupancy.out.bias.fill_(-100.0)  # empty everywhere
+    path = tmp_path / "empty.pt"
+    write_model_file(path, model, TINY, body.bone_names, body.neutral_betas(), ["a"])
+    out = tmp_path / "out"
+    assert_one_line_error(*run("sample", "--model", path, "--count", 2, "--out", out, "--resolution", 32), "no surface")
+    assert not any(out.glob("*.ply"))

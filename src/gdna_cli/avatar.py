@@ -42,8 +42,11 @@ MAX_HEADER_BYTES = 1 << 20
 WEIGHT_SUM_TOL = 1e-3
 # Stored normals must be unit length within this.
 NORMAL_NORM_TOL = 1e-3
-# Reposing works on frame chunks whose (V, frames, 3, 4) blended transforms stay under this many floats.
-REPOSE_CHUNK_FLOATS = 1 << 25
+# Reposing works on frame chunks whose (frames, 3, 4, V) blended transforms stay under this many floats
+# (4 frames of a 100k-vertex avatar: measured fastest on a 2-core CPU, benchmarks/repose.py).
+REPOSE_CHUNK_FLOATS = 1 << 22
+# Smallest normal length divided by when re-normalising posed normals.
+NORMAL_EPS = 1e-12
 _BASE_PROPS = ("x", "y", "z", "nx", "ny", "nz")
 _FACE_DTYPE = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
 
@@ -402,15 +405,19 @@ def skin(vertices: torch.Tensor, normals: torch.Tensor, weights: torch.Tensor, t
     """Linear blend skinning of points and normals for many frames at once.
 
     vertices, normals: (V, 3); weights: (V, J); transforms: (T, J, 4, 4) -> posed (T, V, 3), unit normals (T, V, 3).
-    Normals turn with the blended linear part (re-normalised), as is usual for LBS.
+    Normals turn with the blended linear part (re-normalised), as is usual for LBS. One GEMM blends
+    every frame's transforms into a (T, 3, 4, V) block whose rows run over vertices, so the rest is
+    a few contiguous multiply-adds.
     """
     t, j = transforms.shape[:2]
-    rows = transforms[:, :, :3, :].permute(1, 0, 2, 3).reshape(j, t * 12).to(weights.dtype)
-    blended = (weights @ rows).reshape(-1, t, 3, 4)  # (V, T, 3, 4): one GEMM for all frames
-    lin = blended[..., :3]
-    pos = (lin * vertices[:, None, None, :]).sum(-1) + blended[..., 3]
-    nrm = torch.nn.functional.normalize((lin * normals[:, None, None, :]).sum(-1), dim=-1)
-    return pos.transpose(0, 1), nrm.transpose(0, 1)
+    rows = transforms[:, :, :3, :].permute(0, 2, 3, 1).reshape(t * 12, j).to(weights.dtype)
+    blended = (rows @ weights.T).view(t, 3, 4, -1)  # (T, 3, 4, V)
+    x, n = vertices.T, normals.T  # (3, V)
+    pos = blended[:, :, 0] * x[0] + blended[:, :, 1] * x[1] + blended[:, :, 2] * x[2] + blended[:, :, 3]  # (T, 3, V)
+    nrm = blended[:, :, 0] * n[0] + blended[:, :, 1] * n[1] + blended[:, :, 2] * n[2]
+    length = (nrm[:, 0] * nrm[:, 0] + nrm[:, 1] * nrm[:, 1] + nrm[:, 2] * nrm[:, 2]).sqrt_().clamp_min_(NORMAL_EPS)
+    nrm = nrm / length[:, None]
+    return pos.transpose(1, 2), nrm.transpose(1, 2)
 
 
 def frames_per_chunk(num_vertices: int) -> int:
@@ -431,7 +438,7 @@ def iter_reposed(avatar: Avatar, rotvec: np.ndarray, transl: np.ndarray, chunk: 
     for s in range(0, len(transforms), step):
         pos, nrm = skin(v, n, w, transforms[s:s + step])
         for i in range(len(pos)):
-            yield pos[i].numpy(), nrm[i].numpy()
+            yield pos[i].contiguous().numpy(), nrm[i].contiguous().numpy()
 
 
 def repose(avatar: Avatar, rotvec: np.ndarray, transl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -168,14 +168,20 @@ class CanonicalMesh:
     stats: IsosurfaceStats
 
 
+def feature_volume(model, z_shape: torch.Tensor) -> torch.Tensor:
+    """z_shape: (1, Z) -> the generator's feature volume (1, C, D, H, W), without gradients."""
+    with torch.no_grad():
+        return model.features(z_shape)
+
+
 def extract_canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: InferenceConfig,
-                           bounds: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, IsosurfaceStats]:
+                           bounds: tuple[np.ndarray, np.ndarray] | None = None, volume: torch.Tensor | None = None
+                           ) -> tuple[np.ndarray, np.ndarray, IsosurfaceStats]:
     """MISE over the canonical box (or ``bounds``) at ``config.resolution``. betas: (1, 6); z_shape: (1, Z).
 
     Returns vertices (V, 3) float64, faces (F, 3) (largest component when configured), stats.
     """
-    with torch.inference_mode():
-        volume = model.features(z_shape)
+    volume = feature_volume(model, z_shape) if volume is None else volume
     lo, hi = bounds if bounds is not None else (model.box_min.cpu().numpy(), model.box_max.cpu().numpy())
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     base = float((hi - lo).max()) / config.base_resolution
@@ -190,12 +196,11 @@ def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: In
     """The canonical mesh of one subject with its vertex normals and skinning weights. betas: (1, 6); z_shape: (1, Z)."""
     from gdna_cli.render import vertex_normals
 
-    verts, faces, stats = extract_canonical_mesh(model, betas, z_shape, config)
+    volume = feature_volume(model, z_shape)
+    verts, faces, stats = extract_canonical_mesh(model, betas, z_shape, config, volume=volume)
     if len(faces) == 0:
         raise GdnaError("the model's canonical occupancy has no surface for this sample (an untrained model?)")
-    with torch.inference_mode():
-        volume = model.features(z_shape)
-    normals = occupancy_normals(model, verts, betas, volume.clone(), config)
+    normals = occupancy_normals(model, verts, betas, volume, config)
     mesh_n = vertex_normals(verts, faces).astype(np.float32)
     # Where the field's gradient vanishes or points inward (a ReLU net's flat or folded spots), use the mesh's.
     bad = (np.abs(np.linalg.norm(normals, axis=1) - 1) > 1e-3) | ((normals * mesh_n).sum(1) <= 0)
