@@ -120,6 +120,7 @@ def _rewrite_meta(data: bytes, change) -> bytes:
     ("betas", "outside [0, 1]"),
     ("ascii", "binary little-endian"),
     ("bones", "unexpected PLY layout"),
+    ("count", "bad PLY element count"),
 ])
 def test_bad_avatar_files_get_one_line(avatar_file, rest_avatar, tmp_path, case, needle):
     data = avatar_file.read_bytes()
@@ -150,6 +151,8 @@ def test_bad_avatar_files_get_one_line(avatar_file, rest_avatar, tmp_path, case,
         path.write_bytes(_rewrite_meta(data, lambda m: m.update(betas=[0.5, 0.5, 1.5, 0.5, 0.5, 0.5])))
     elif case == "ascii":
         path.write_bytes(data.replace(b"binary_little_endian", b"ascii", 1))
+    elif case == "count":
+        path.write_bytes(data.replace(b"element face ", b"element face -", 1))
     elif case == "bones":
         path.write_bytes(_rewrite_meta(data, lambda m: (m["bone_names"].pop(), m["parents"].pop())))
     with pytest.raises(AvatarError) as info:

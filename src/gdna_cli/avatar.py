@@ -270,6 +270,8 @@ def _parse_elements(lines: list[str], name: str) -> list[tuple[str, int, list[tu
         if not words:
             continue
         if words[0] == "element" and len(words) == 3:
+            if not words[2].isdigit():
+                raise AvatarError(f"{name}: bad PLY element count {words[2]!r}")
             elements.append((words[1], int(words[2]), []))
         elif words[0] == "property":
             if not elements:

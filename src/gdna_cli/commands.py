@@ -34,13 +34,16 @@ def check_format(fmt: str) -> str:
 
 
 def progress_bar(enabled: bool = True):
-    """A rich progress bar (description, bar, n/m, elapsed, ETA), or a no-op context when disabled."""
+    """A rich progress bar on stderr (description, bar, n/m, elapsed, ETA); off when disabled or not a terminal."""
     if not enabled:
         return contextlib.nullcontext(None)
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+    console = Console(stderr=True)  # stdout keeps only what was written
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("ETA"), TimeRemainingColumn(), transient=True)
+                    TextColumn("ETA"), TimeRemainingColumn(), console=console, transient=True,
+                    disable=not console.is_terminal)
 
 
 def _advance(bar, task) -> None:
