@@ -1,0 +1,127 @@
+"""Settings of body registration (``gdna fit --body-only``), each constant with its origin."""
+
+from __future__ import annotations
+
+import dataclasses
+
+# Scan units the extent test tries, as metres per unit. "free" (no unit fits) is handled apart.
+UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+AXES = ("x", "y", "z", "-x", "-y", "-z")
+
+
+@dataclasses.dataclass(frozen=True)
+class StageConfig:
+    """One coarse-to-fine stage of the optimisation (all hypotheses that survive run batched)."""
+
+    name: str
+    steps: int
+    body_points: int  # body vertices used (0: all); a fixed random subset per stage
+    scan_points: int  # scan samples used for the scan-to-body term
+    sigma: float  # Geman-McClure scale (metres) of the distance terms; shrinks stage by stage
+    lr_rot: float  # Adam step of the global rotation (radians)
+    lr_transl: float  # Adam step of the translation (metres)
+    lr_pose: float  # Adam step of the local rotations (radians); 0 freezes the pose
+    lr_betas: float  # Adam step of the betas (phenotype units); 0 freezes them
+    keep: int  # hypotheses kept (lowest loss) after the stage
+
+
+# Chosen by measuring on synthetic scans (benchmarks/register.py): few points and large sigma
+# while the hypotheses are many and far off, all vertices and a tight sigma for the last stage.
+DEFAULT_STAGES = (
+    StageConfig("orient", steps=60, body_points=600, scan_points=1000, sigma=0.10,
+                lr_rot=0.05, lr_transl=0.02, lr_pose=0.03, lr_betas=0.02, keep=4),
+    StageConfig("pose", steps=120, body_points=2500, scan_points=3000, sigma=0.05,
+                lr_rot=0.02, lr_transl=0.01, lr_pose=0.03, lr_betas=0.02, keep=1),
+    StageConfig("refine", steps=80, body_points=0, scan_points=8000, sigma=0.02,
+                lr_rot=0.005, lr_transl=0.003, lr_pose=0.01, lr_betas=0.01, keep=1),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """Everything body registration needs; defaults are the measured settings."""
+
+    # -- reading the scan ---------------------------------------------------------------
+    # Surface samples drawn area-weighted from the mesh (a point cloud is subsampled to this).
+    # 20k samples leave ~1 cm between neighbours on a 1.8 m^2 body: finer than the last sigma.
+    sample_points: int = 20000
+    # Fewer points than this is not a scan (the issue's bad-input list).
+    min_points: int = 100
+    # Faces above this are subsampled with a notice (the issue: "> 2M faces").
+    max_faces: int = 2_000_000
+    # A scan whose second (third) principal extent is below this fraction of the first is a
+    # line (a plane): degenerate input. A person's thinnest extent is ~15% of their height.
+    degenerate_ratio: float = 1e-3
+    # Statistical outlier removal: a sample whose distance to its k-th neighbour exceeds
+    # factor x the median of that distance is dropped (scale-free, so before the units are known).
+    outlier_neighbours: int = 8
+    outlier_factor: float = 4.0
+    # Robust extent: quantiles of the samples along the principal axis (drops stray points).
+    extent_quantile: float = 0.002
+
+    # -- units and orientation ----------------------------------------------------------
+    # The issue: people between 0.5 and 2.5 m; among fitting units the one nearest (in log
+    # scale) to a typical adult's 1.7 m wins (decides cm vs inches).
+    min_height_m: float = 0.5
+    max_height_m: float = 2.5
+    typical_height_m: float = 1.7
+    # Yaw hypotheses about the up axis (degrees): the principal axes fix up to a sign and the
+    # facing to one of four directions (the depth axis is not always the thinnest when posed).
+    yaws_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
+    # Start poses: library names (a-pose is the rig's rest pose).
+    start_poses: tuple[str, ...] = ("a-pose", "t-pose", "arms-down")
+    # "arms-down": the rest A-pose with both upper arms lowered by this angle (radians) about
+    # the forward axis, the relaxed standing pose (without it hanging arms were lost inside the torso).
+    arms_down_rad: float = 0.6
+
+    # -- inside/outside -----------------------------------------------------------------
+    # Winding-number grid spacing and padding (metres): 2.5 cm keeps the grid ~150k points.
+    grid_spacing: float = 0.025
+    grid_padding: float = 0.10
+
+    # -- loss weights (dimensionless: distance terms are Geman-McClure values in [0, 1)) ----
+    # Body points outside the scan cost this much more than inside: loose clothes must not
+    # inflate the body (the issue). Outside also uses a 2x wider sigma so it keeps pulling.
+    weight_outside: float = 1.0
+    weight_inside: float = 0.15
+    outside_sigma_factor: float = 2.0
+    weight_scan_to_body: float = 1.0
+    # The scan-to-body term sees 2x the stage sigma: a limb hidden inside the torso still
+    # feels the scan's limb pulling (measured on synthetic scans; 1x left arms inside).
+    scan_sigma_factor: float = 2.0
+    # Hinges (knees, elbows) bend one way: squared flexion below -margin and squared sideways
+    # bend beyond its limit (rad^2). Without this a body facing backwards fits almost as well.
+    weight_hinge: float = 1.0
+    hinge_margin: float = 0.1
+    hinge_side_limit: float = 0.4
+    # Pose prior: squared local rotation (rad^2) summed over bones; weak, mostly against twist.
+    weight_pose: float = 0.002
+    # Soft joint limits: squared excess (rad^2) of |rotation| over the bone's limit.
+    weight_limits: float = 1.0
+    # Betas prior: squared distance from the neutral 0.5 (phenotype units^2), per value.
+    weight_betas: float = 0.01
+
+    # -- optimisation -------------------------------------------------------------------
+    stages: tuple[StageConfig, ...] = DEFAULT_STAGES
+    # Finite-difference step for the betas Jacobian of the rest vertices and joints (the
+    # body's shape is linearised around the current betas at each stage start).
+    betas_fd_step: float = 0.05
+    seed: int = 0
+
+
+# Per-bone limits on the local rotation angle (radians), by bone-name fragment (first match
+# wins). Human range of motion, rounded up (e.g. shoulder ~180 deg, knee ~150 deg, spine
+# segments ~30-45 deg each, neck/head ~60 deg, wrists/ankles ~80 deg); fingers barely move.
+JOINT_LIMITS: tuple[tuple[str, float], ...] = (
+    ("Finger", 0.5), ("Thumb", 0.8), ("Toe", 0.6), ("HipJoint", 0.9),
+    ("Shoulder", 0.6), ("ForeArm", 2.7), ("Arm", 3.0), ("UpLeg", 2.6), ("Leg", 2.7),
+    ("Foot", 1.3), ("Hand", 1.4), ("LowerBack", 0.8), ("Spine", 0.6), ("Neck", 0.9), ("Head", 0.9),
+    ("Hips", 3.2),
+)
+
+
+def joint_limit(bone: str) -> float:
+    for fragment, limit in JOINT_LIMITS:
+        if fragment in bone:
+            return limit
+    return 3.2

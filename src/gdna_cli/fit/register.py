@@ -1,0 +1,470 @@
+"""Body registration: Anny's betas, local rotations, a global rotation and translation (and a
+free scale when no unit fits) optimised against a scan, many starts batched, coarse to fine.
+
+Frames:
+- *scan frame*: the file's coordinates and units;
+- *working frame*: ``x_w = s (x - c)``: metres (s metres per scan unit), centred on the scan;
+  the optimisation runs here;
+- *normalised frame*: ``x_n = s P x``: metres, the chosen up axis as +Z and front as -Y
+  (P a signed permutation); the output params live here (the dataset contract's frame).
+
+The body of a hypothesis in the working frame is ``k R (b - h0) + t``: b the body posed by its
+local rotations with the root at rest, h0 its rest root joint, R = R_h exp(delta) with R_h the
+start orientation, k = 1 unless the scale is free.
+
+Losses (per hypothesis, so hypotheses are ranked by them):
+- body-to-scan: Geman-McClure of each body point's distance to the nearest scan sample,
+  weighted by whether the point is outside the scan (winding-number grid) or inside: outside
+  costs more, so loose clothing does not inflate the body;
+- scan-to-body: Geman-McClure of each scan sample's distance to the nearest body point;
+- pose prior (squared rotations), soft joint limits, betas prior.
+Betas enter through a linearisation of Anny's rest vertices and joints, re-taken at the start
+of every stage; the result is evaluated with the exact body model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+
+from gdna_cli.body import BodyModel, linear_blend_skinning, forward_kinematics
+from gdna_cli.fit.config import FitConfig, StageConfig, joint_limit
+from gdna_cli.fit.scan import (RawScan, ScanError, axis_vector, infer_units, inlier_mask, nearest_axis,
+                               principal_axes, robust_extent, surface_samples)
+from gdna_cli.rotations import matrix_to_rotvec, rotvec_to_matrix
+
+
+@dataclasses.dataclass
+class Problem:
+    """A scan ready to fit.
+
+    points: (N, 3) working-frame inlier samples (metres); scale: metres per scan unit (start
+    value when free); centre: (3,) scan-frame centre; hyp_rot: (H, 3, 3) start orientations
+    (body frame -> working frame); hyp_pose: (H, J, 3) start local rotations;
+    grid: winding-number grid (1, 1, D, H, W) over [grid_lo, grid_hi] or None for point clouds.
+    """
+
+    points: torch.Tensor
+    scale: float
+    units: str
+    centre: np.ndarray
+    hyp_rot: torch.Tensor
+    hyp_pose: torch.Tensor
+    hyp_labels: list[str]
+    grid: torch.Tensor | None
+    grid_lo: torch.Tensor
+    grid_hi: torch.Tensor
+    up_guess: str
+    outliers: int
+
+
+@dataclasses.dataclass
+class Fit:
+    """The registration result. betas: (6,); rotvec: (J, 3) local rotations (root zero);
+    rot: (3, 3) body -> working frame; transl: (3,) = t - k R h0 in the working frame
+    (body point b goes to k R b + transl); k: free-scale factor (1 unless units are free)."""
+
+    betas: torch.Tensor
+    rotvec: torch.Tensor
+    rot: torch.Tensor
+    transl: torch.Tensor
+    k: float
+    loss: float
+    label: str
+    stage_seconds: dict
+
+
+# --------------------------------------------------------------------------------------
+# Problem setup
+# --------------------------------------------------------------------------------------
+
+
+def prepare(scan: RawScan, body: BodyModel, config: FitConfig, *, units: str = "auto", up: str = "auto",
+            front: str = "auto", start_poses: dict[str, np.ndarray] | None = None) -> Problem:
+    """Samples, outlier removal, units, centre, the winding-number grid and the start hypotheses."""
+    rng = np.random.default_rng(config.seed)
+    samples = surface_samples(scan, config.sample_points, rng)
+    keep = inlier_mask(samples, config.outlier_neighbours, config.outlier_factor)
+    inliers = samples[keep]
+    if len(inliers) < config.min_points:
+        raise ScanError(f"{scan.path}: fewer than {config.min_points} points left after removing stray points")
+    axes = principal_axes(inliers)
+    up_dirs = [axis_vector(up)] if up != "auto" else [axes[0], -axes[0]]
+    height = robust_extent(inliers, up_dirs[0], config.extent_quantile)
+    if units == "auto":
+        unit_name, scale = infer_units(height, config)
+    elif units == "free":
+        unit_name, scale = "free", config.typical_height_m / height
+    else:
+        from gdna_cli.fit.config import UNITS
+
+        if units not in UNITS:
+            raise ScanError(f"--units {units!r}: choose auto, {', '.join(UNITS)} or free")
+        unit_name, scale = units, UNITS[units]
+    lo, hi = np.quantile(inliers, [config.extent_quantile, 1 - config.extent_quantile], axis=0)
+    centre = (lo + hi) / 2
+    work = (inliers - centre) * scale
+    rots, labels = start_orientations(up_dirs, work, front, config.yaws_deg)
+    poses = start_poses or {"a-pose": np.zeros((body.num_bones, 3), np.float32)}
+    hyp_rot = torch.tensor(np.repeat(rots, len(poses), 0), dtype=torch.float32)
+    hyp_pose = torch.tensor(np.stack([p for _ in rots for p in poses.values()]), dtype=torch.float32)
+    hyp_labels = [f"{lab}, {name}" for lab in labels for name in poses]
+    grid, glo, ghi = (None, None, None)
+    if scan.faces is not None:
+        grid, glo, ghi = winding_grid((scan.vertices - centre) * scale, scan.faces, work, config)
+    else:
+        glo, ghi = torch.zeros(3), torch.ones(3)
+    return Problem(points=torch.tensor(work, dtype=torch.float32), scale=float(scale), units=unit_name,
+                   centre=centre, hyp_rot=hyp_rot, hyp_pose=hyp_pose, hyp_labels=hyp_labels, grid=grid,
+                   grid_lo=glo, grid_hi=ghi, up_guess=nearest_axis(up_dirs[0]), outliers=int((~keep).sum()))
+
+
+def start_orientations(up_dirs: list[np.ndarray], points: np.ndarray, front: str, yaws_deg) -> tuple[np.ndarray, list[str]]:
+    """(H, 3, 3) body -> working rotations and labels: each up direction x each facing.
+
+    The facing starts along the thinnest horizontal principal direction of points (N, 3) and
+    turns by every yaw (or is the --front axis).
+    """
+    rots, labels = [], []
+    for up in up_dirs:
+        up = up / np.linalg.norm(up)
+        if front != "auto":
+            f = axis_vector(front)
+            if abs(f @ up) > 1e-6:
+                raise ScanError(f"--front {front} is not perpendicular to the up axis")
+            fronts = [(f, front)]
+        else:
+            flat = points - np.outer(points @ up, up)
+            axes = principal_axes(flat)
+            base = axes[1] - (axes[1] @ up) * up  # the thinner horizontal spread: front-back
+            base /= np.linalg.norm(base)
+            fronts = [(rotate_about(base, up, math.radians(y)), f"yaw {y:g}") for y in yaws_deg]
+        for f, lab in fronts:
+            r = np.empty((3, 3))
+            r[:, 2] = up
+            r[:, 1] = -f  # the body faces -Y
+            r[:, 0] = np.cross(r[:, 1], r[:, 2])
+            rots.append(r)
+            labels.append(f"up {nearest_axis(up)} ({'+' if up[np.argmax(np.abs(up))] > 0 else '-'}pc1), {lab}")
+    return np.stack(rots), labels
+
+
+def rotate_about(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues rotation of v (3,) about a unit axis (3,) by angle (radians)."""
+    return v * math.cos(angle) + np.cross(axis, v) * math.sin(angle) + axis * (axis @ v) * (1 - math.cos(angle))
+
+
+def winding_grid(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, config: FitConfig
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Winding numbers of the scan mesh on a grid around points (N, 3), all in the working frame.
+
+    Returns grid (1, 1, D, H, W) (z, y, x order, for grid_sample) and its corners lo, hi (3,).
+    """
+    from gdna_cli.geometry import winding_numbers
+
+    lo = points.min(0) - config.grid_padding
+    hi = points.max(0) + config.grid_padding
+    n = np.maximum(np.ceil((hi - lo) / config.grid_spacing).astype(int) + 1, 2)
+    axes = [np.linspace(lo[i], hi[i], n[i]) for i in range(3)]
+    zz, yy, xx = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    query = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1)
+    w = np.clip(winding_numbers(vertices, faces, query), 0.0, 1.0).reshape(n[2], n[1], n[0])
+    return (torch.tensor(w, dtype=torch.float32)[None, None], torch.tensor(lo, dtype=torch.float32),
+            torch.tensor(hi, dtype=torch.float32))
+
+
+def inside_weight(problem: Problem, points: torch.Tensor) -> torch.Tensor:
+    """Interpolated winding number in [0, 1] at points (B, N, 3); 0.5 everywhere for point clouds."""
+    if problem.grid is None:
+        return torch.full(points.shape[:-1], 0.5)
+    g = (points - problem.grid_lo) / (problem.grid_hi - problem.grid_lo) * 2 - 1
+    out = torch.nn.functional.grid_sample(problem.grid.expand(points.shape[0], -1, -1, -1, -1),
+                                          g[:, :, None, None, :], align_corners=True, padding_mode="zeros")
+    return out[:, 0, :, 0, 0]
+
+
+# --------------------------------------------------------------------------------------
+# The body, linear in betas around a point
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class LinearBody:
+    """Rest vertices and joints linearised in betas around betas0 (B, 6).
+
+    verts0: (B, V, 3); dverts: (B, 6, V, 3); joints0: (B, J, 3); djoints: (B, 6, J, 3).
+    """
+
+    betas0: torch.Tensor
+    verts0: torch.Tensor
+    dverts: torch.Tensor
+    joints0: torch.Tensor
+    djoints: torch.Tensor
+
+    def rest(self, betas: torch.Tensor, index: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """betas (B, 6); index (n,) vertex subset or None -> rest vertices (B, n, 3), joints (B, J, 3)."""
+        d = betas - self.betas0
+        v0 = self.verts0 if index is None else self.verts0[:, index]
+        dv = self.dverts if index is None else self.dverts[:, :, index]
+        verts = v0 + torch.einsum("bk,bkvc->bvc", d, dv)
+        joints = self.joints0 + torch.einsum("bk,bkjc->bjc", d, self.djoints)
+        return verts, joints
+
+
+@torch.no_grad()
+def linearise(body: BodyModel, betas: torch.Tensor, step: float) -> LinearBody:
+    """Finite-difference Jacobians of Anny's rest shape at betas (B, 6), one batch of 7B bodies.
+
+    Central differences where both sides are in [0, 1], one-sided at the bounds.
+    """
+    b = betas.shape[0]
+    eye = torch.eye(6) * step
+    plus = (betas[:, None] + eye).clamp(0, 1)
+    minus = (betas[:, None] - eye).clamp(0, 1)
+    batch = torch.cat([betas[:, None], plus, minus], 1).reshape(-1, 6)
+    rest = body.rest(batch)
+    v = rest.vertices.reshape(b, 13, -1, 3)
+    j = rest.joints.reshape(b, 13, -1, 3)
+    h = (plus - minus).diagonal(dim1=1, dim2=2)[:, :, None, None]  # (B, 6, 1, 1)
+    dv = (v[:, 1:7] - v[:, 7:]) / h
+    dj = (j[:, 1:7] - j[:, 7:]) / h
+    return LinearBody(betas.clone(), v[:, 0], dv, j[:, 0], dj)
+
+
+# --------------------------------------------------------------------------------------
+# Optimisation
+# --------------------------------------------------------------------------------------
+
+
+def geman_mcclure(d: torch.Tensor, sigma: float) -> torch.Tensor:
+    """rho(d) = d^2 / (d^2 + sigma^2), in [0, 1)."""
+    d2 = d * d
+    return d2 / (d2 + sigma * sigma)
+
+
+def nearest(query: np.ndarray, tree) -> np.ndarray:
+    return tree.query(query, k=1, workers=1)[1]
+
+
+@dataclasses.dataclass
+class State:
+    """Per-hypothesis variables (B = hypotheses). delta: (B, 3); transl: (B, 3); pose: (B, J, 3);
+    betas: (B, 6); log_k: (B,)."""
+
+    rot0: torch.Tensor
+    delta: torch.Tensor
+    transl: torch.Tensor
+    pose: torch.Tensor
+    betas: torch.Tensor
+    log_k: torch.Tensor
+    labels: list[str]
+
+    def select(self, idx: list[int]) -> "State":
+        t = lambda x: x.detach()[idx].clone()  # noqa: E731
+        return State(t(self.rot0), t(self.delta), t(self.transl), t(self.pose), t(self.betas), t(self.log_k),
+                     [self.labels[i] for i in idx])
+
+
+def world_points(body: BodyModel, lin: LinearBody, state: State, index: torch.Tensor | None,
+                 movable: torch.Tensor) -> torch.Tensor:
+    """Working-frame body points (B, n, 3) of every hypothesis (vertex subset ``index`` or all)."""
+    verts, joints = lin.rest(state.betas, index)
+    pose = state.pose * movable[None, :, None]  # the root's rotation is the global rotation
+    zeros = torch.zeros(pose.shape[0], 3)
+    transforms = forward_kinematics(pose, zeros, joints, body.parents)
+    weights = body.skinning_weights if index is None else body.skinning_weights[index]
+    posed = linear_blend_skinning(verts, weights, transforms) - joints[:, :1]
+    rot = state.rot0 @ rotvec_to_matrix(state.delta)
+    return state.log_k.exp()[:, None, None] * (posed @ rot.transpose(1, 2)) + state.transl[:, None]
+
+
+@dataclasses.dataclass
+class Priors:
+    """limits: (J,) max rotation angle per bone; hinge_index: (K,) knee and elbow bones;
+    hinge_flex, hinge_side: (K, 3) their flexion axes and sideways-bend axes (world-aligned)."""
+
+    limits: torch.Tensor
+    hinge_index: torch.Tensor
+    hinge_flex: torch.Tensor
+    hinge_side: torch.Tensor
+
+
+# Hinge bones, the bone they point to, and where flexion moves them: the shin backward (+Y),
+# the forearm forward (-Y) (docs/formats.md: +X bends a knee).
+HINGES = (("LeftLeg", "LeftFoot", 1.0), ("RightLeg", "RightFoot", 1.0),
+          ("LeftForeArm", "LeftHand", -1.0), ("RightForeArm", "RightHand", -1.0))
+
+
+def make_priors(body: BodyModel) -> Priors:
+    """Joint limits and hinge axes, from the neutral body's rest bone directions."""
+    joints = body.rest(body.neutral_betas()).joints[0]
+    idx, flex, side = [], [], []
+    for bone, child, toward in HINGES:
+        j, c = body.bone_index(bone), body.bone_index(child)
+        d = torch.nn.functional.normalize(joints[c] - joints[j], dim=0)
+        a = torch.nn.functional.normalize(torch.linalg.cross(d, torch.tensor([0.0, toward, 0.0])), dim=0)
+        idx.append(j)
+        flex.append(a)
+        side.append(torch.linalg.cross(d, a))
+    limits = torch.tensor([joint_limit(n) for n in body.bone_names])
+    return Priors(limits, torch.tensor(idx), torch.stack(flex), torch.stack(side))
+
+
+def start_poses(body: BodyModel, config: FitConfig) -> dict[str, np.ndarray]:
+    """The start poses of config.start_poses: library names, or "arms-down". Each (J, 3)."""
+    from gdna_cli.poses import load_pose
+
+    out = {}
+    for name in config.start_poses:
+        if name == "arms-down":
+            pose = np.zeros((body.num_bones, 3), np.float32)
+            pose[body.bone_index("LeftArm"), 1] = config.arms_down_rad  # +Y lowers the left arm
+            pose[body.bone_index("RightArm"), 1] = -config.arms_down_rad
+        else:
+            pose = np.asarray(load_pose(name).rotvec[0], np.float32)
+        out[name] = pose
+    return out
+
+
+def pose_prior(state: State, config: FitConfig, priors: Priors) -> torch.Tensor:
+    """(B,) pose prior, joint limits, hinge constraints and betas prior."""
+    angle = state.pose.norm(dim=-1)  # (B, J)
+    hinge = state.pose[:, priors.hinge_index]  # (B, K, 3)
+    flex = (hinge * priors.hinge_flex).sum(-1)
+    side = (hinge * priors.hinge_side).sum(-1)
+    return (config.weight_pose * (state.pose[:, 1:] ** 2).sum((1, 2))
+            + config.weight_limits * (torch.relu(angle - priors.limits) ** 2).sum(1)
+            + config.weight_hinge * ((torch.relu(-flex - config.hinge_margin) ** 2).sum(1)
+                                     + (torch.relu(side.abs() - config.hinge_side_limit) ** 2).sum(1))
+            + config.weight_betas * ((state.betas - 0.5) ** 2).sum(1))
+
+
+def stage_losses(problem: Problem, config: FitConfig, stage: StageConfig, pts: torch.Tensor,
+                 scan_sub: torch.Tensor, scan_tree, state: State, priors: Priors) -> torch.Tensor:
+    """(B,) loss of every hypothesis. pts: (B, n, 3) body points; scan_sub: (M, 3) scan samples."""
+    from scipy.spatial import cKDTree
+
+    b, n, _ = pts.shape
+    flat = pts.detach().reshape(-1, 3).numpy()
+    nn = torch.from_numpy(nearest(flat, scan_tree)).reshape(b, n)
+    d_bs = (pts - problem.points[nn]).norm(dim=-1)  # (B, n)
+    w = inside_weight(problem, pts.detach())
+    sig_out = stage.sigma * config.outside_sigma_factor
+    body_term = (config.weight_outside * (1 - w) * geman_mcclure(d_bs, sig_out)
+                 + config.weight_inside * w * geman_mcclure(d_bs, stage.sigma)).mean(1)
+    sb = []
+    sub = scan_sub.numpy()
+    for i in range(b):
+        idx = torch.from_numpy(nearest(sub, cKDTree(pts[i].detach().numpy())))
+        d = (scan_sub - pts[i, idx]).norm(dim=-1)
+        sb.append(geman_mcclure(d, stage.sigma * config.scan_sigma_factor).mean())
+    scan_term = config.weight_scan_to_body * torch.stack(sb)
+    return body_term + scan_term + pose_prior(state, config, priors)
+
+
+def run_stage(body: BodyModel, problem: Problem, config: FitConfig, stage: StageConfig, state: State,
+              free_scale: bool, rng: np.random.Generator) -> tuple[State, torch.Tensor]:
+    """Optimise every hypothesis of ``state`` for one stage; returns the state and (B,) final losses."""
+    from scipy.spatial import cKDTree
+
+    lin = linearise_unique(body, state.betas, config.betas_fd_step)
+    index = None if stage.body_points <= 0 or stage.body_points >= body.num_vertices else torch.from_numpy(
+        np.sort(rng.choice(body.num_vertices, stage.body_points, replace=False)))
+    m = min(stage.scan_points, len(problem.points))
+    scan_sub = problem.points[torch.from_numpy(rng.choice(len(problem.points), m, replace=False))]
+    scan_tree = cKDTree(problem.points.numpy())
+    priors = make_priors(body)
+    movable = torch.ones(body.num_bones)
+    movable[0] = 0.0
+    groups = [(state.delta, stage.lr_rot), (state.transl, stage.lr_transl)]
+    if stage.lr_pose > 0:
+        groups.append((state.pose, stage.lr_pose))
+    if stage.lr_betas > 0 and not free_scale:
+        groups.append((state.betas, stage.lr_betas))
+    if free_scale:
+        groups.append((state.log_k, stage.lr_transl))
+    for p, _ in groups:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [p], "lr": lr} for p, lr in groups])
+    for _ in range(stage.steps):
+        opt.zero_grad()
+        pts = world_points(body, lin, state, index, movable)
+        loss = stage_losses(problem, config, stage, pts, scan_sub, scan_tree, state, priors)
+        loss.sum().backward()
+        opt.step()
+        with torch.no_grad():
+            state.betas.clamp_(0.0, 1.0)
+    with torch.no_grad():
+        pts = world_points(body, lin, state, index, movable)
+        final = stage_losses(problem, config, stage, pts, scan_sub, scan_tree, state, priors)
+    for p, _ in groups:
+        p.requires_grad_(False)
+    return state, final.detach()
+
+
+def linearise_unique(body: BodyModel, betas: torch.Tensor, step: float) -> LinearBody:
+    """Linearise once per distinct betas row (the first stage's hypotheses all share one)."""
+    betas = betas.detach()
+    if (betas == betas[:1]).all():
+        one = linearise(body, betas[:1], step)
+        b = betas.shape[0]
+        return LinearBody(betas.clone(), one.verts0.expand(b, -1, -1), one.dverts.expand(b, -1, -1, -1),
+                          one.joints0.expand(b, -1, -1), one.djoints.expand(b, -1, -1, -1))
+    return linearise(body, betas, step)
+
+
+def register(body: BodyModel, problem: Problem, config: FitConfig, progress=None) -> Fit:
+    """Run all stages over the hypotheses of ``problem``, keeping the best few after each."""
+    import time
+
+    h = problem.hyp_rot.shape[0]
+    state = State(rot0=problem.hyp_rot.clone(), delta=torch.zeros(h, 3), transl=torch.zeros(h, 3),
+                  pose=problem.hyp_pose.clone(), betas=torch.full((h, 6), 0.5), log_k=torch.zeros(h),
+                  labels=list(problem.hyp_labels))
+    free_scale = problem.units == "free"
+    rng = np.random.default_rng(config.seed)
+    seconds = {}
+    for stage in config.stages:
+        start = time.perf_counter()
+        state, losses = run_stage(body, problem, config, stage, state, free_scale, rng)
+        order = torch.argsort(losses).tolist()[: stage.keep]
+        best_loss = float(losses[order[0]])
+        state = state.select(order)
+        seconds[stage.name] = round(time.perf_counter() - start, 2)
+        if progress is not None:
+            progress(stage.name, best_loss, state.labels[0])
+    rot = state.rot0[0] @ rotvec_to_matrix(state.delta[0])
+    k = float(state.log_k[0].exp())
+    joints0 = body.rest(state.betas[:1]).joints[0, 0]
+    pose = state.pose[0].clone()
+    pose[0] = 0.0
+    transl = state.transl[0] - k * rot @ joints0
+    return Fit(betas=state.betas[0].clone(), rotvec=pose, rot=rot, transl=transl, k=k, loss=best_loss,
+               label=state.labels[0], stage_seconds=seconds)
+
+
+@torch.no_grad()
+def fitted_vertices(body: BodyModel, fit: Fit) -> torch.Tensor:
+    """The fitted body's vertices (V, 3) in the working frame, with the exact body model."""
+    b = body.posed_vertices(fit.betas[None], fit.rotvec[None], torch.zeros(1, 3))[0]
+    return fit.k * b @ fit.rot.T + fit.transl
+
+
+def normalised_params(body: BodyModel, fit: Fit, problem: Problem, perm: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Params in the normalised frame x_n = s_f P x (s_f = scale / k metres per scan unit).
+
+    Returns rotvec (J, 3) with the root rotation, transl (3,) in the pose-file convention, s_f.
+    """
+    s_f = problem.scale / fit.k
+    p = torch.tensor(perm, dtype=torch.float32)
+    r = p @ fit.rot  # body -> normalised
+    # x_w = k R b + T and x_w = s (x - c) give x_n = s_f P x = P R b + P (T / k + s_f c).
+    t = p @ (fit.transl / fit.k + s_f * torch.tensor(problem.centre, dtype=torch.float32))
+    h0 = body.rest(fit.betas[None]).joints[0, 0]
+    rotvec = fit.rotvec.clone()
+    rotvec[0] = matrix_to_rotvec(r)
+    transl = t - h0 + r @ h0  # A_0 = [R | h0 + transl - R h0] = [R | t]
+    return rotvec.numpy(), transl.numpy(), s_f
