@@ -191,3 +191,35 @@ def test_posed_normals_match_finite_differences_of_a_posed_surface():
     assert angle.max() < 20.0  # in the blend, the formula ignores dw/dx (as SNARF/gDNA do) ...
     exact = normals_from_jacobian(normal, jacobian(weights_fn, transforms, x, subject))
     assert torch.rad2deg(torch.acos((exact * fd).sum(-1).clamp(-1, 1))).max() < 0.01  # ... the Jacobian does not
+
+
+def test_polished_grid_roots_match_the_field_roots():
+    """A coarse grid's roots are off the field's; a few polish steps on the field bring them back."""
+    from gdna_cli.deformer import polish_roots
+
+    weights_fn = two_bone_weights(torch.tensor(8.0))
+    transforms = two_bone_transforms(torch.tensor(math.radians(70)))
+    canon = arm_points(3000, seed=1)
+    posed = forward(canon, weights_fn, transforms)[None]
+    grid = build_skinning_grid(weights_fn, transforms, torch.tensor([-1.2, -1.2, -0.3]), torch.tensor([1.2, 1.2, 0.3]), (4, 12, 12))
+    roots = search_roots(posed, transforms, torch.tensor([0, 1]), grid_blended_fn(grid), BroydenConfig())
+
+    def field_error(r):
+        x = r.x[0][r.valid[0]]
+        rows = r.valid[0].nonzero()[:, 0]
+        return (forward(x, weights_fn, transforms) - posed[0][rows]).norm(dim=-1)
+
+    before = field_error(roots)
+    after = field_error(polish_roots(roots, posed, weights_fn, transforms, steps=3))
+    assert before.median() > 1e-3  # the coarse grid really is off
+    assert (after < 1e-4).float().mean() > 0.99  # the search tolerance
+
+
+def test_unique_roots_keeps_one_of_each_distinct_root():
+    from gdna_cli.deformer import unique_roots
+
+    x = torch.tensor([[[[0.0, 0, 0], [0.0, 0, 0.0005], [0.5, 0, 0], [0.0, 0, 0]]]])  # (1, 1, 4, 3)
+    valid = torch.tensor([[[False, True, True, True]]])
+    keep = unique_roots(x, valid, tol=1e-3)
+    # candidate 0 is invalid so it cannot shadow candidate 3; candidate 3 repeats candidate 1
+    assert keep.tolist() == [[[False, True, True, False]]]

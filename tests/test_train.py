@@ -11,6 +11,7 @@ from gdna_cli.config import CPU_SMALL, Config, ConfigError, load_config
 from gdna_cli.data.cache import SamplingConfig
 from gdna_cli.data.synth import SynthConfig, synthesize
 from gdna_cli.errors import GdnaError
+from gdna_cli.targets import PriorSampling
 from gdna_cli.train import load_checkpoint, train
 
 TINY = dataclasses.replace(
@@ -20,6 +21,7 @@ TINY = dataclasses.replace(
                               occupancy_depth=3, skinning_width=32, skinning_depth=2, warp_width=16, warp_depth=2,
                               skinning_grid=(16, 4, 16), init_bones=("Hips", "LeftUpLeg", "RightUpLeg", "LeftArm", "RightArm")),
     train=dataclasses.replace(CPU_SMALL.train, batch_size=2, lr=3e-3, max_steps=40, lr_decay_steps=40, aux_steps=10, skinning_warmup_steps=20,
+                              occupancy_warmup_steps=20, skinning_prior=PriorSampling(count=2000, occupancy_count=2000),
                               log_every=1, eval_points=2000, checkpoint_seconds=1e9),
     sampling=SamplingConfig(near_count=4000, uniform_count=2000, surface_count=500, views=0, near_per_step=500, uniform_per_step=100),
 )
@@ -124,18 +126,63 @@ def test_bad_resume_and_config(data, tmp_path):
         train(data, foreign, TINY, progress=False)
 
 
-def test_skinning_warm_up_fits_the_body_weights(body):
+def test_warm_ups_fit_the_body_weights_and_occupancy(body):
     from gdna_cli.model import GDNAModel
-    from gdna_cli.train import body_targets, warm_up_skinning
+    from gdna_cli.targets import PriorSampling, body_targets
+    from gdna_cli.train import warm_up_occupancy, warm_up_skinning
 
-    betas = torch.full((2, 6), 0.5)
-    targets = body_targets(body, betas, 2)
+    betas = torch.tensor([[0.5] * 6, [0.2, 0.6, 0.3, 0.8, 0.9, 0.4]])
+    targets = body_targets(body, betas, 2, PriorSampling(count=3000, occupancy_count=3000), seed=0)
+    assert targets.prior_points.shape == (2, 3000, 3) and targets.prior_weights.shape == (2, 3000, 31)
+    torch.testing.assert_close(targets.prior_weights.sum(-1), torch.ones(2, 3000))
+    assert 0.2 < float(targets.occupancy_labels.mean()) < 0.8
     model = GDNAModel(TINY.model, 31, 6, 2, body.bone_names)
-    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, skinning_warmup_steps=1))
-    first = warm_up_skinning(model, targets, betas, cfg, torch.Generator().manual_seed(0))
-    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, skinning_warmup_steps=150))
-    last = warm_up_skinning(model, targets, betas, cfg, torch.Generator().manual_seed(0))
+
+    def run(fn, **steps):
+        cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, **steps))
+        return fn(model, targets, betas, cfg, torch.Generator().manual_seed(0))
+
+    first = run(warm_up_skinning, skinning_warmup_steps=1)
+    last = run(warm_up_skinning, skinning_warmup_steps=150)
     assert last < 0.5 * first
+    first = run(warm_up_occupancy, occupancy_warmup_steps=1)
+    last = run(warm_up_occupancy, occupancy_warmup_steps=100)
+    assert last < 0.6 * first
+    empty = body_targets(body, betas, 2)  # no prior sampled: the warm-ups do nothing
+    assert np.isnan(warm_up_skinning(model, empty, betas, TINY, torch.Generator()))
+
+
+def test_two_process_ddp_run_ends_with_identical_weights(data, tmp_path):
+    """torchrun with 2 CPU processes (gloo): only rank 0 writes, both ranks end with the same weights."""
+    import subprocess
+    import sys
+
+    cfg_path = tmp_path / "ddp.toml"
+    cfg_path.write_text(
+        'preset = "cpu-small"\n[train]\nbatch_size = 2\nmax_steps = 3\nskinning_warmup_steps = 2\noccupancy_warmup_steps = 2\n'
+        "eval_points = 500\nlog_every = 1\n[train.skinning_prior]\ncount = 500\noccupancy_count = 500\n"
+        "[model]\ngenerator_channels = [16, 8]\noccupancy_width = 32\nskinning_width = 32\nskinning_grid = [16, 4, 16]\n"
+        "[sampling]\nnear_count = 4000\nuniform_count = 2000\nsurface_count = 500\nviews = 0\nnear_per_step = 300\n"
+        "uniform_per_step = 50\n"
+    )
+    script = tmp_path / "worker.py"
+    script.write_text(
+        "import json, os, sys\nfrom pathlib import Path\nfrom gdna_cli.config import load_config\nfrom gdna_cli.train import train\n"
+        "out = train(Path(sys.argv[1]), Path(sys.argv[2]), load_config(sys.argv[3]), progress=False)\n"
+        "Path(sys.argv[4], f\"rank{os.environ['RANK']}.json\").write_text(json.dumps(out))\n"
+    )
+    run = tmp_path / "run"
+    env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29531",
+                           str(script), str(data), str(run), str(cfg_path), str(tmp_path)],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rank0 = json.loads((tmp_path / "rank0.json").read_text())
+    rank1 = json.loads((tmp_path / "rank1.json").read_text())
+    assert rank0["world_size"] == 2 and rank1["rank"] == 1
+    assert rank0["weights_sha256"] == rank1["weights_sha256"]
+    assert len(losses(run)) == 3  # one log, written by rank 0 only
+    assert (run / "model.pt").exists() and (run / "checkpoint.pt").exists()
 
 
 def test_config_files(tmp_path):

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from gdna_cli.data.cache import SamplingConfig
 from gdna_cli.errors import GdnaError
+from gdna_cli.targets import PriorSampling
 
 # The major bones whose rigid inverses start the correspondence search (reference: 9 on SMPL:
 # pelvis, hips, knees, shoulders, elbows; here with the CMU names of the same joints).
@@ -47,7 +48,8 @@ class ModelConfig:
     skinning_width: int = 128  # reference
     skinning_depth: int = 4  # reference
     skinning_temperature: float = 20.0  # reference: softmax(20 * logits)
-    skinning_activation: str = "softplus"
+    skinning_activation: str = "softplus"  # reference
+    skinning_encoding_frequencies: int = 0  # reference: raw xyz
     warp_width: int = 128  # reference
     warp_depth: int = 4  # reference
     warp_beta_scale: float = 0.1  # reference: conditioned on betas / 10
@@ -58,6 +60,7 @@ class ModelConfig:
     broyden_iters: int = 10  # Fast-SNARF
     broyden_tol: float = 1e-4  # Fast-SNARF (normalised units ~ metres here)
     broyden_diverge: float = 0.5  # Fast-SNARF
+    duplicate_root_tol: float = 1e-3  # ours: candidates converging within this (m) are evaluated once (max unchanged)
     invalid_logit: float = -1e3  # occupancy logit of candidates without a valid root (reference: very negative)
 
 
@@ -71,9 +74,13 @@ class TrainConfig:
     w_occupancy: float = 1.0  # reference
     w_bone_occupancy: float = 1.0  # reference, first epoch only
     w_joint_skinning: float = 10.0  # reference, first epoch only
-    w_body_skinning: float = 10.0  # ours: Anny's own weights at canonical body vertices, during aux_steps (0 = the reference)
+    w_body_skinning: float = 10.0  # ours: the skinning prior (body weights around the body) (0 = the reference)
+    body_skinning_steps: int = 1_000_000  # ours: ... for this many steps (the whole run; the reference's auxiliaries stop after aux_steps)
     skinning_warmup_steps: int = 300  # ours: fit the skinning field to the body model's weights before step 1 (0 = the reference)
+    skinning_prior: PriorSampling = dataclasses.field(default_factory=PriorSampling)  # ours: where those weights are sampled
     skinning_warmup_lr: float = 1e-2
+    occupancy_warmup_steps: int = 300  # ours: fit the occupancy to the naked canonical body before step 1 (0 = the reference)
+    occupancy_warmup_lr: float = 3e-3
     w_warp: float = 10.0  # reference
     w_latent: float = 1e-3  # reference
     aux_steps: int = 300  # reference: the auxiliary losses run in the first epoch (~300 steps of 16 on ~500 scans x 10 passes)
@@ -84,6 +91,7 @@ class TrainConfig:
     log_every: int = 10
     seed: int = 0
     workers: int = 0  # DataLoader workers
+    bf16_autocast: bool = False  # ours: generator and occupancy net under bfloat16 autocast (benchmarks/train_step.py)
     eval_points: int = 20_000  # held-out posed query points per scan for posed IoU
 
 
@@ -102,16 +110,19 @@ class Config:
         return _build(Config, data, "config")
 
 
-PAPER = Config(train=dataclasses.replace(TrainConfig(), w_body_skinning=0.0, skinning_warmup_steps=0))
+PAPER = Config(train=dataclasses.replace(TrainConfig(), w_body_skinning=0.0, skinning_warmup_steps=0,
+                                         occupancy_warmup_steps=0,
+                                         skinning_prior=PriorSampling(count=0, occupancy_count=0)))
 CPU_SMALL = Config(
     name="cpu-small",
     model=dataclasses.replace(
         ModelConfig(),
-        generator_channels=(64, 32, 16, 16),
+        generator_channels=(64, 32, 16),  # two upsamplings: a (32, 8, 32) volume; the third cost 3/4 of a CPU step
         occupancy_width=128,
         occupancy_activation="relu",  # Softplus(100) costs ~3x ReLU on this CPU (reference.md)
         skinning_width=64,
         skinning_depth=3,
+        skinning_encoding_frequencies=3,  # ours: a 64x3 net on raw xyz is too smooth (skinning L1 vs GT 0.46 -> 0.17 after warm-up)
         warp_width=64,
         warp_depth=3,
         skinning_grid=(48, 12, 48),

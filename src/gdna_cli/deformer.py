@@ -250,6 +250,40 @@ def broyden(
     return x, norm < config.tol, jac_inv, iters
 
 
+def polish_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, transforms: torch.Tensor, steps: int) -> Roots:
+    """Quasi-Newton steps on the skinning field itself for the converged roots of a grid search.
+
+    x <- x - J^-1 (d(x) - x') with Broyden's final J^-1 and d from the field, not the grid: one
+    field evaluation per step takes the roots from the grid's approximation to the field's.
+    x_posed: (B, N, 3); returns new Roots (same validity).
+    """
+    b, n, k, _ = roots.x.shape
+    rows = roots.valid.reshape(-1).nonzero(as_tuple=True)[0]
+    subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)[rows]
+    target = x_posed[:, :, None, :].expand(b, n, k, 3).reshape(-1, 3)[rows]
+    jac_inv = roots.jac_inv.reshape(-1, 3, 3)[rows]
+    x = roots.x.reshape(-1, 3)[rows]
+    blended = field_blended_fn(weights_fn, transforms)
+    for _ in range(steps):
+        x = x - (jac_inv @ (apply_affine(blended(x, subject), x) - target)[..., None])[..., 0]
+    out = roots.x.reshape(-1, 3).clone()
+    out[rows] = x
+    return Roots(out.reshape(b, n, k, 3), roots.valid, roots.jac_inv, roots.iterations)
+
+
+def unique_roots(x: torch.Tensor, valid: torch.Tensor, tol: float) -> torch.Tensor:
+    """Drop candidates whose root repeats an earlier valid candidate of the same point.
+
+    Several init bones often converge to the same root; the max over candidates is unchanged
+    when each distinct root is evaluated once. x: (B, N, K, 3); valid: (B, N, K) -> (B, N, K).
+    """
+    k = x.shape[2]
+    close = torch.cdist(x, x) < tol  # (B, N, K, K)
+    earlier = torch.ones(k, k, dtype=torch.bool, device=x.device).tril(-1)  # [j, i]: i < j
+    repeat = (close & earlier & valid[..., None, :]).any(-1)
+    return valid & ~repeat
+
+
 def implicit_correction(
     x: torch.Tensor, jac_inv: torch.Tensor | None, subject: torch.Tensor, weights_fn: WeightsFn, transforms: torch.Tensor
 ) -> torch.Tensor:

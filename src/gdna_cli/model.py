@@ -27,7 +27,7 @@ class PosedQuery:
 
     logits: torch.Tensor
     roots: deformer.Roots
-    candidate_logits: torch.Tensor  # (B, N, K), invalid candidates at ``invalid_logit``
+    candidate_logits: torch.Tensor  # (B, N, K), invalid and repeated candidates at ``invalid_logit``
 
 
 class GDNAModel(nn.Module):
@@ -44,7 +44,8 @@ class GDNAModel(nn.Module):
             activation=c.occupancy_activation, softplus_beta=c.softplus_beta, weight_norm=c.weight_norm,
         )
         self.skinning = SkinningField(num_bones, c.z_shape_dim, c.skinning_width, c.skinning_depth, c.skinning_temperature,
-                                      activation=c.skinning_activation, softplus_beta=c.softplus_beta)
+                                      activation=c.skinning_activation, softplus_beta=c.softplus_beta,
+                                      frequencies=c.skinning_encoding_frequencies)
         self.warp = SizeWarp(num_betas, c.warp_width, c.warp_depth, c.warp_beta_scale,
                              activation=c.skinning_activation, softplus_beta=c.softplus_beta)
         self.z_shape = nn.Embedding(num_latents, c.z_shape_dim)
@@ -85,25 +86,28 @@ class GDNAModel(nn.Module):
     # -- posed queries -------------------------------------------------------------------
     def posed_occupancy(
         self, x_posed: torch.Tensor, transforms: torch.Tensor, betas: torch.Tensor, z_shape: torch.Tensor,
-        volume: torch.Tensor, with_gradients: bool = True,
+        volume: torch.Tensor, with_gradients: bool = True, bf16: bool = False,
     ) -> PosedQuery:
         """Occupancy of posed points: the max over valid canonical roots (SNARF/gDNA).
 
         x_posed: (B, N, 3); transforms: (B, J, 4, 4) canonical -> posed; betas: (B, 6); z_shape: (B, Z).
+        ``bf16`` runs the occupancy network under bfloat16 autocast (the root search stays float32).
         """
         weights_fn = self.weights_fn(betas, z_shape)
         with torch.no_grad():
             grid = deformer.build_skinning_grid(weights_fn, transforms, self.box_min, self.box_max, self.config.skinning_grid)
             roots = deformer.search_roots(x_posed, transforms, self.init_bones, deformer.grid_blended_fn(grid), self.broyden)
         b, n, k, _ = roots.x.shape
-        flat_valid = roots.valid.reshape(-1)
+        flat_valid = deformer.unique_roots(roots.x, roots.valid, self.config.duplicate_root_tol).reshape(-1)
         rows = flat_valid.nonzero(as_tuple=True)[0]
         subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)[rows]
         x = roots.x.reshape(-1, 3)[rows]
         if with_gradients:
             x = deformer.implicit_correction(x, roots.jac_inv.reshape(-1, 3, 3)[rows], subject, weights_fn, transforms)
         logits = torch.full((b * n * k,), self.config.invalid_logit, device=x_posed.device, dtype=x_posed.dtype)
-        logits = logits.index_put((rows,), self._logits_rows(x, subject, betas, volume))
+        with torch.autocast(x_posed.device.type, dtype=torch.bfloat16, enabled=bf16):
+            row_logits = self._logits_rows(x, subject, betas, volume)
+        logits = logits.index_put((rows,), row_logits.to(logits.dtype))
         candidates = logits.reshape(b, n, k)
         return PosedQuery(candidates.max(dim=-1).values, roots, candidates)
 

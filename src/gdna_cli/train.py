@@ -29,9 +29,10 @@ import torch.nn.functional as F
 from gdna_cli.config import Config
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir
+from gdna_cli.modelfile import write_model_file
+from gdna_cli.targets import BodyTargets, body_targets
 
 CHECKPOINT_VERSION = 1
-MODEL_FORMAT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "log.jsonl"
 EVAL_CHUNK = 4096  # posed points per evaluation call
@@ -60,71 +61,37 @@ def setup_distributed(device: torch.device) -> Distributed:
 
 
 # --------------------------------------------------------------------------------------
-# Per-scan body data (canonical transforms, auxiliary samples, warp targets)
-# --------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class BodyTargets:
-    """Per scan: canonical transforms (S, J, 4, 4), bone points (S, P, 3), joint points (S, Q, 3)
-    with weights (Q, J), shaped and neutral canonical body vertices (S, V, 3)."""
-
-    canonical: torch.Tensor
-    bone_points: torch.Tensor
-    joint_points: torch.Tensor
-    joint_weights: torch.Tensor
-    body_vertices: torch.Tensor
-    neutral_vertices: torch.Tensor
-    body_weights: torch.Tensor  # (V, J) the body model's skinning weights
-
-
-def body_targets(body, betas: torch.Tensor, per_bone: int) -> BodyTargets:
-    with torch.no_grad():
-        rest = body.rest(betas)
-        canonical = body.canonical_transforms(rest.joints)
-        bone_points, _ = body.canonical_bone_samples(betas, per_bone)
-        joint_points, joint_weights = body.canonical_joint_targets(betas)
-        verts = body.canonical_vertices(betas)
-        neutral = body.canonical_vertices(body.neutral_betas())
-    return BodyTargets(canonical, bone_points, joint_points, joint_weights, verts, neutral[0], body.skinning_weights)
-
-
-# --------------------------------------------------------------------------------------
 # Losses
 # --------------------------------------------------------------------------------------
 
 
-def step_losses(model, batch: dict, targets: BodyTargets, config: Config, aux: bool, generator: torch.Generator) -> dict:
-    """All stage-one losses for one batch. Returns a dict of scalar tensors incl. 'total'."""
+def step_losses(core, batch: dict, targets: BodyTargets, config: Config, step: int, generator: torch.Generator) -> dict:
+    """All stage-one losses for one batch at a step (0-based). Returns a dict of scalar tensors incl. 'total'."""
     t = config.train
     index = batch["index"]
     betas = batch["betas"]
     transforms = batch["bone_transforms"] @ torch.linalg.inv(targets.canonical[index])  # canonical -> posed
-    core = model.module if hasattr(model, "module") else model
     z = core.z_shape(index)
-    volume = core.features(z)
-    query = core.posed_occupancy(batch["points"], transforms, betas, z, volume)
+    with torch.autocast(betas.device.type, dtype=torch.bfloat16, enabled=t.bf16_autocast):
+        volume = core.features(z).float()
+    query = core.posed_occupancy(batch["points"], transforms, betas, z, volume, bf16=t.bf16_autocast)
     # Points without any valid root carry no gradient (their logit is a constant): leave them out,
     # so the loss measures what the model can learn at this step.
     found = query.roots.valid.any(-1)
     losses = {"occupancy": F.binary_cross_entropy_with_logits(query.logits[found], batch["occupancy"][found])}
     total = t.w_occupancy * losses["occupancy"]
-    if aux:
+    if step < t.aux_steps:
         bone_logits, _ = core.occupancy_logits(targets.bone_points[index], betas, volume)
         losses["bone_occupancy"] = F.binary_cross_entropy_with_logits(bone_logits, torch.ones_like(bone_logits))
         w = core.skinning_weights(targets.joint_points[index], betas, z)
         losses["joint_skinning"] = F.mse_loss(w, targets.joint_weights.expand_as(w))  # as SNARF's joint loss
         total = total + t.w_bone_occupancy * losses["bone_occupancy"] + t.w_joint_skinning * losses["joint_skinning"]
-        if t.w_body_skinning > 0:
-            pick = torch.randint(targets.body_vertices.shape[1], (t.warp_vertices,), generator=generator)
-            w_body = core.skinning_weights(targets.body_vertices[index][:, pick], betas, z)
-            losses["body_skinning"] = F.mse_loss(w_body, targets.body_weights[pick].expand_as(w_body))
-            total = total + t.w_body_skinning * losses["body_skinning"]
-    nv = targets.body_vertices.shape[1]
-    pick = torch.randint(nv, (t.warp_vertices,), generator=generator)
-    shaped = targets.body_vertices[index][:, pick]
-    warped = core.warp(shaped, betas[:, None].expand(-1, len(pick), -1))
-    losses["warp"] = F.mse_loss(warped, targets.neutral_vertices[pick].expand_as(warped))
+    if step < t.body_skinning_steps and t.w_body_skinning > 0 and targets.prior_points.shape[1] > 0:
+        pick = torch.randint(targets.prior_points.shape[1], (t.warp_vertices,), generator=generator)
+        w_body = core.skinning_weights(targets.prior_points[index][:, pick], betas, z)
+        losses["body_skinning"] = F.mse_loss(w_body, targets.prior_weights[index][:, pick])
+        total = total + t.w_body_skinning * losses["body_skinning"]
+    losses["warp"] = warp_loss(core, targets, index, betas, t.warp_vertices, generator)
     losses["latent"] = (z**2).sum(-1).mean()
     total = total + t.w_warp * losses["warp"] + t.w_latent * losses["latent"]
     losses["total"] = total
@@ -132,26 +99,81 @@ def step_losses(model, batch: dict, targets: BodyTargets, config: Config, aux: b
     return losses
 
 
+class StageOneLoss(torch.nn.Module):
+    """The model with its stage-one losses as one module, so that DDP wraps a single forward.
+
+    forward(batch, step) -> the dict of :func:`step_losses`.
+    """
+
+    def __init__(self, core, targets: BodyTargets, config: Config, generator: torch.Generator):
+        super().__init__()
+        self.core = core
+        self.targets = targets
+        self.config = config
+        self.generator = generator
+
+    def forward(self, batch: dict, step: int) -> dict:
+        return step_losses(self.core, batch, self.targets, self.config, step, self.generator)
+
+
+def warp_loss(core, targets: BodyTargets, index: torch.Tensor, betas: torch.Tensor, count: int,
+              generator: torch.Generator) -> torch.Tensor:
+    """MSE between warped shaped body vertices and the neutral body's (reference). index, betas: (B,), (B, 6)."""
+    pick = torch.randint(targets.body_vertices.shape[1], (count,), generator=generator)
+    warped = core.warp(targets.body_vertices[index][:, pick], betas[:, None].expand(-1, count, -1))
+    return F.mse_loss(warped, targets.neutral_vertices[pick].expand_as(warped))
+
+
 def warm_up_skinning(core, targets: BodyTargets, betas: torch.Tensor, config: Config, generator: torch.Generator) -> float:
-    """Fit the skinning field (and nothing else) to the body model's weights at canonical body vertices.
+    """Fit the size warp and the skinning field (nothing else) to the body before step one.
 
     Ours, not the reference's: with random initial weights the first correspondences are
-    meaningless and the occupancy cannot start to learn; a few hundred cheap steps on the naked
-    body's weights give it sensible correspondences from step one. Returns the final MSE.
+    meaningless and the occupancy cannot start to learn. A few hundred cheap steps fit the warp
+    to its loss and the skinning field, on warped points, to the skinning prior (body weights
+    around the body), so the search finds sensible roots from step one. With the warp still the
+    identity, one field could not serve bodies of different sizes. Returns the final prior MSE.
     """
     t = config.train
-    if t.skinning_warmup_steps <= 0:
+    if t.skinning_warmup_steps <= 0 or targets.prior_points.shape[1] == 0:
         return float("nan")
-    params = list(core.skinning.parameters())
-    opt = torch.optim.Adam(params, lr=t.skinning_warmup_lr)
+    opt = torch.optim.Adam([*core.skinning.parameters(), *core.warp.parameters()], lr=t.skinning_warmup_lr)
     z = core.z_shape.weight.detach()
+    everyone = torch.arange(len(betas), device=betas.device)
     loss = torch.tensor(float("nan"))
     for _ in range(t.skinning_warmup_steps):
-        pick = torch.randint(targets.body_vertices.shape[1], (t.warp_vertices,), generator=generator)
+        pick = torch.randint(targets.prior_points.shape[1], (t.warp_vertices,), generator=generator)
         with torch.no_grad():
-            x = core.warp(targets.body_vertices[:, pick], betas[:, None].expand(-1, len(pick), -1))
+            x = core.warp(targets.prior_points[:, pick], betas[:, None].expand(-1, len(pick), -1))
         w = core.skinning(x, z[:, None].expand(-1, len(pick), -1))
-        loss = F.mse_loss(w, targets.body_weights[pick].expand_as(w))
+        loss = F.mse_loss(w, targets.prior_weights[:, pick])
+        total = loss + t.w_warp * warp_loss(core, targets, everyone, betas, t.warp_vertices, generator)
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+    return float(loss.detach())
+
+
+def warm_up_occupancy(core, targets: BodyTargets, betas: torch.Tensor, config: Config, generator: torch.Generator) -> float:
+    """Fit the occupancy field and the generator (latent codes at zero) to the naked canonical bodies.
+
+    Ours, not the reference's (whose bone-occupancy loss is a weak form of it): the occupancy
+    then starts from a body and training only has to learn the clothes and hair. Returns the
+    final BCE.
+    """
+    t = config.train
+    if t.occupancy_warmup_steps <= 0 or targets.occupancy_points.shape[1] == 0:
+        return float("nan")
+    opt = torch.optim.Adam([*core.occupancy.parameters(), *core.generator.parameters()], lr=t.occupancy_warmup_lr)
+    z = core.z_shape.weight.detach()
+    if bool(z.any()):
+        raise ValueError("the occupancy warm-up expects the latent codes at their zero initialisation")
+    loss = torch.tensor(float("nan"))
+    count = config.sampling.near_per_step
+    for _ in range(t.occupancy_warmup_steps):
+        pick = torch.randint(targets.occupancy_points.shape[1], (count,), generator=generator)
+        volume = core.features(z[:1]).expand(len(z), -1, -1, -1, -1)  # the codes are all zero here
+        logits, _ = core.occupancy_logits(targets.occupancy_points[:, pick], betas, volume)
+        loss = F.binary_cross_entropy_with_logits(logits, targets.occupancy_labels[:, pick])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -167,6 +189,17 @@ def learning_rate(step: int, config: Config) -> float:
 # --------------------------------------------------------------------------------------
 # Checkpoints and the model file
 # --------------------------------------------------------------------------------------
+
+
+def weights_digest(module: torch.nn.Module) -> str:
+    """SHA-256 of every parameter and buffer, in state-dict order (ranks of a DDP run must agree)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, value in module.state_dict().items():
+        h.update(name.encode())
+        h.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
@@ -185,34 +218,6 @@ def load_checkpoint(path: Path) -> dict:
     if not isinstance(state, dict) or state.get("kind") != "gdna-checkpoint" or state.get("version") != CHECKPOINT_VERSION:
         raise GdnaError(f"{path}: not a gdna-cli checkpoint (or from another version)")
     return state
-
-
-def fit_latent_gaussian(codes: torch.Tensor) -> dict:
-    """Diagonal Gaussian over the learned codes (reference: sampling draws from it). codes: (S, Z)."""
-    return {"mean": codes.mean(0), "std": codes.std(0, unbiased=codes.shape[0] > 1)}
-
-
-def write_model_file(path: Path, core, config: Config, bone_names, train_betas: torch.Tensor, ids: list[str]) -> None:
-    from gdna_cli.body import RIG, anny_version
-
-    state = {
-        "kind": "gdna-model",
-        "format_version": MODEL_FORMAT_VERSION,
-        "config": config.to_dict(),
-        "state_dict": {k: v for k, v in core.state_dict().items()},
-        "latent_gaussian": {
-            "z_shape": fit_latent_gaussian(core.z_shape.weight.detach()),
-            "z_detail": fit_latent_gaussian(core.z_detail.weight.detach()),
-        },
-        "train_latents": {"z_shape": core.z_shape.weight.detach().clone(), "z_detail": core.z_detail.weight.detach().clone()},
-        "train_betas": train_betas.clone(),
-        "train_ids": list(ids),
-        "rig": RIG,
-        "bone_names": list(bone_names),
-        "body_model": f"anny {anny_version()}",
-    }
-    with atomic_output(path) as tmp:
-        torch.save(state, tmp)
 
 
 # --------------------------------------------------------------------------------------
@@ -297,6 +302,8 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     from gdna_cli.plots import write_loss_plot
 
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    # Softplus(beta=100) underflows into denormal floats, which run 10-100x slower on x86 CPUs.
+    torch.set_flush_denormal(True)
     dist = setup_distributed(dev)
     t = config.train
     steps_total = max_steps if max_steps is not None else t.max_steps
@@ -324,7 +331,7 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     batch = min(t.batch_size, dataset.num_scans)
     loader = make_loader(dataset, batch_size=max(batch // dist.world, 1), shuffle=True, seed=t.seed,
                          num_workers=t.workers, distributed=dist.world > 1, drop_last=True)
-    targets = body_targets(body, dataset.betas, t.bone_samples_per_bone)
+    targets = body_targets(body, dataset.betas, t.bone_samples_per_bone, t.skinning_prior, t.seed).to(dev)
 
     torch.manual_seed(t.seed)
     model = GDNAModel(config.model, body.num_bones, len(dataset.betas[0]), dataset.num_scans, body.bone_names).to(dev)
@@ -337,12 +344,14 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
         torch.set_rng_state(state["rng"]["torch"])
     if state is None:
         warm_up_skinning(model, targets, dataset.betas.to(dev), config, torch.Generator().manual_seed(t.seed + 2))
+        warm_up_occupancy(model, targets, dataset.betas.to(dev), config, torch.Generator().manual_seed(t.seed + 3))
     core = model
-    if dist.world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(model)
     noise = torch.Generator().manual_seed(t.seed + 1)
     if state is not None:
         noise.set_state(state["rng"]["warp"])
+    runner = StageOneLoss(core, targets, config, noise)
+    if dist.world > 1:  # z_detail is unused in stage one
+        runner = torch.nn.parallel.DistributedDataParallel(runner, find_unused_parameters=True)
 
     def checkpoint() -> None:
         if dist.main:
@@ -363,9 +372,8 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
             started = time.perf_counter()
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(step, config)
-            aux = step < t.aux_steps
             data = {k: v.to(dev) for k, v in data.items()}
-            losses = step_losses(model, data, targets, config, aux, noise)
+            losses = runner(data, step)
             if not torch.isfinite(losses["total"]):
                 values = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
                 raise GdnaError(f"training stopped at step {step + 1}: the loss became non-finite ({values}); "
@@ -392,12 +400,14 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
         if log is not None:
             log.close()
     checkpoint()
+    digest = weights_digest(core)
     if not dist.main:
-        return {}
+        return {"rank": dist.rank, "weights_sha256": digest}
     write_loss_plot(out_dir / LOG_NAME, out_dir / "loss.png")
     write_model_file(out_dir / "model.pt", core, config, body.bone_names, dataset.betas, dataset.ids)
     core.eval()
     metrics = {"steps": step, "seconds_per_step": seconds / max(step, 1), "scans": dataset.num_scans,
+               "world_size": dist.world, "weights_sha256": digest,
                "posed_iou_train": posed_iou(core, dataset, targets, config, t.seed),
                "skinning_l1_vs_gt": skinning_l1(core, dataset, Path(data_dir))}
     with atomic_output(out_dir / "metrics.json") as tmp:

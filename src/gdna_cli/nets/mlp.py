@@ -89,18 +89,20 @@ class ImplicitMLP(nn.Module):
 class SkinningField(nn.Module):
     """Skinning weights w(x, z_shape) = softmax(temperature * logits) over the bones.
 
-    forward(x (M, 3), z (M, Z)) -> (M, J).
+    forward(x (M, 3), z (M, Z)) -> (M, J). ``frequencies`` > 0 feeds a positional encoding of x
+    instead of raw xyz (SNARF feeds raw xyz, which is too smooth for a small CPU-sized net).
     """
 
     def __init__(self, num_bones: int, z_dim: int, width: int, depth: int, temperature: float,
-                 activation: str = "softplus", softplus_beta: float = 100.0):
+                 activation: str = "softplus", softplus_beta: float = 100.0, frequencies: int = 0):
         super().__init__()
         self.temperature = temperature
-        self.mlp = ImplicitMLP(3 + z_dim, num_bones, width, depth, skip_layer=None, activation=activation,
-                               softplus_beta=softplus_beta, weight_norm=False)
+        self.frequencies = frequencies
+        self.mlp = ImplicitMLP(encoded_size(frequencies) + z_dim, num_bones, width, depth, skip_layer=None,
+                               activation=activation, softplus_beta=softplus_beta, weight_norm=False)
 
     def forward(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        logits, _ = self.mlp(torch.cat([x, z], dim=-1))
+        logits, _ = self.mlp(torch.cat([positional_encoding(x, self.frequencies), z], dim=-1))
         return F.softmax(self.temperature * logits, dim=-1)
 
 

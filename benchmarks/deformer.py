@@ -1,0 +1,125 @@
+"""Benchmark the correspondence search: ours (Fast-SNARF voxel grid) against a SNARF-style search.
+
+Usage: python benchmarks/deformer.py [--model RUN/model.pt] [--points 100000] [--pose walk] [--threads 2]
+
+Both searches start from the rigid inverses of the same init bones (the model's, 9 by
+default) for the same posed points of the same model:
+- (a) ours: the skinning MLP evaluated once on the voxel grid, blended transforms looked up
+  trilinearly inside Broyden (the model's settings: Fast-SNARF's 10 iterations, tol 1e-4);
+- (b) SNARF-style: the skinning MLP (and the size warp) evaluated inside every Broyden
+  iteration, up to 50 iterations with SNARF's tol 1e-5.
+Then (a)'s converged roots get ``--polish`` Newton steps on the MLP (the training path's
+implicit correction does the same step), and the roots of points converged in both are
+compared. Points are sampled near the body surface posed by a library pose (1 cm noise).
+Targets (the core issue): (a) at most 2 s for 100k points, at least 15x faster than (b), more
+than 99% of roots within 1 mm, peak memory under 1.5 GB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+TARGET_SECONDS = 2.0
+TARGET_SPEEDUP = 15.0
+TARGET_AGREEMENT = 0.99
+AGREEMENT_TOL = 1e-3  # m
+TARGET_PEAK_GB = 1.5
+SNARF_ITERS, SNARF_TOL, SNARF_DIVERGE = 50, 1e-5, 1.0  # SNARF's public settings
+NEAR_SIGMA = 0.01  # m, as the training samples
+
+
+def peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", type=Path, help="a model file (default: a cpu-small network fitted to a body)")
+    ap.add_argument("--points", type=int, default=100_000)
+    ap.add_argument("--pose", default="walk")
+    ap.add_argument("--frame", type=int, default=8)
+    ap.add_argument("--polish", type=int, default=2, help="Newton steps on the MLP after the grid search")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    import torch
+
+    from _models import ensure_model
+    from gdna_cli import deformer
+    from gdna_cli.body import load_body_model
+    from gdna_cli.modelfile import load_model_file
+    from gdna_cli.poses import load_pose
+
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    body = load_body_model()
+    with tempfile.TemporaryDirectory() as tmp:
+        path, description = ensure_model(args.model, Path(tmp))
+        mf = load_model_file(path)
+    model = mf.model
+    betas = mf.train_betas[:1].float()
+    z = mf.train_latents["z_shape"][:1].float()
+    pose = load_pose(args.pose, rig=mf.rig)
+    frame = min(args.frame, pose.rotvec.shape[0] - 1)
+    rotvec = torch.from_numpy(pose.rotvec[frame : frame + 1]).float()
+    with torch.no_grad():
+        rest = body.rest(betas)
+        posed_bones = body.bone_transforms(rest.joints, rotvec)
+        transforms = posed_bones @ torch.linalg.inv(body.canonical_transforms(rest.joints))  # canonical -> posed
+        verts = body.posed_vertices(betas, rotvec)[0]
+    gen = torch.Generator().manual_seed(args.seed)
+    pick = torch.randint(len(verts), (args.points,), generator=gen)
+    x_posed = (verts[pick] + NEAR_SIGMA * torch.randn(args.points, 3, generator=gen))[None]
+    weights_fn = model.weights_fn(betas, z)
+    bones = model.init_bones
+
+    def ours():
+        grid = deformer.build_skinning_grid(weights_fn, transforms, model.box_min, model.box_max, model.config.skinning_grid)
+        return deformer.search_roots(x_posed, transforms, bones, deformer.grid_blended_fn(grid), model.broyden)
+
+    snarf_cfg = deformer.BroydenConfig(max_iter=SNARF_ITERS, tol=SNARF_TOL, diverge=SNARF_DIVERGE)
+
+    def snarf():
+        return deformer.search_roots(x_posed, transforms, bones, deformer.field_blended_fn(weights_fn, transforms), snarf_cfg)
+
+    with torch.no_grad():
+        ours()  # warm-up (allocator, MKL)
+        start = time.perf_counter()
+        fast = ours()
+        polished = deformer.polish_roots(fast, x_posed, weights_fn, transforms, args.polish)
+        t_ours = time.perf_counter() - start
+        mem_ours = peak_rss_gb()
+        start = time.perf_counter()
+        slow = snarf()
+        t_snarf = time.perf_counter() - start
+    both = polished.valid & slow.valid
+    gap = (polished.x - slow.x).norm(dim=-1)[both]
+    agree = float((gap < AGREEMENT_TOL).float().mean()) if both.any() else 0.0
+    gap_raw = (fast.x - slow.x).norm(dim=-1)[fast.valid & slow.valid]
+    k = bones.numel()
+    print(f"correspondence search, {args.points} posed points x {k} init bones, pose {args.pose}[{frame}], "
+          f"{args.threads} threads; model: {description}")
+    print(f"{'search':>34} {'seconds':>8} {'points/s':>10} {'speed-up':>9} {'converged':>10}")
+    rows = [("(a) ours: grid + %d MLP polish" % args.polish, t_ours, polished), ("(b) SNARF-style: MLP every iteration", t_snarf, slow)]
+    for name, sec, roots in rows:
+        print(f"{name:>34} {sec:>8.2f} {args.points / sec:>10.0f} {t_snarf / sec:>9.2f} {float(roots.valid.float().mean()):>10.3f}")
+    print(f"roots converged in both: {int(both.sum())}; within 1 mm after polish: {agree:.4f} "
+          f"(before polish: {float((gap_raw < AGREEMENT_TOL).float().mean()):.4f}); median gap {float(gap.median()):.2e} m")
+    print(f"peak RSS after (a): {mem_ours:.2f} GB; after (b): {peak_rss_gb():.2f} GB")
+    figures = {"benchmark": "deformer", "points": args.points, "init_bones": k, "threads": args.threads,
+               "seconds_ours": round(t_ours, 3), "seconds_snarf": round(t_snarf, 3), "speedup": round(t_snarf / t_ours, 2),
+               "points_per_second_ours": round(args.points / t_ours), "points_per_second_snarf": round(args.points / t_snarf),
+               "roots_within_1mm": round(agree, 4), "peak_rss_gb_ours": round(mem_ours, 3),
+               "meets_targets": bool(t_ours <= TARGET_SECONDS and t_snarf / t_ours >= TARGET_SPEEDUP and agree > TARGET_AGREEMENT
+                                     and mem_ours < TARGET_PEAK_GB)}
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,98 @@
+"""The model file ``model.pt``: what ``gdna train`` writes and every inference command reads.
+
+One ``torch.save`` dict of plain data, read with ``torch.load(..., weights_only=True)``:
+``kind`` "gdna-model", ``format_version``, ``config`` (Config as a dict), ``state_dict``,
+``latent_gaussian`` {z_shape, z_detail: {mean (Z,), std (Z,)}}, ``train_latents``
+{z_shape (S, Z), z_detail (S, Z)}, ``train_betas`` (S, 6), ``train_ids`` (S,), ``rig``,
+``bone_names`` (J,), ``body_model`` ("anny <version>").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+
+from gdna_cli.errors import GdnaError
+from gdna_cli.fileio import atomic_output
+
+MODEL_KIND = "gdna-model"
+MODEL_FORMAT_VERSION = 1
+
+
+@dataclasses.dataclass
+class ModelFile:
+    """A loaded model file: the network (eval mode) and its metadata."""
+
+    model: "torch.nn.Module"
+    config: "object"
+    latent_gaussian: dict
+    train_latents: dict
+    train_betas: torch.Tensor
+    train_ids: list[str]
+    rig: str
+    bone_names: list[str]
+    body_model: str
+    path: Path
+
+
+def fit_latent_gaussian(codes: torch.Tensor) -> dict:
+    """Diagonal Gaussian over the learned codes (reference: sampling draws from it). codes: (S, Z)."""
+    return {"mean": codes.mean(0), "std": codes.std(0, unbiased=codes.shape[0] > 1)}
+
+
+def write_model_file(path: Path, core, config, bone_names, train_betas: torch.Tensor, ids: list[str]) -> None:
+    from gdna_cli.body import RIG, anny_version
+
+    state = {
+        "kind": MODEL_KIND,
+        "format_version": MODEL_FORMAT_VERSION,
+        "config": config.to_dict(),
+        "state_dict": {k: v.detach().cpu() for k, v in core.state_dict().items()},
+        "latent_gaussian": {
+            "z_shape": fit_latent_gaussian(core.z_shape.weight.detach().cpu()),
+            "z_detail": fit_latent_gaussian(core.z_detail.weight.detach().cpu()),
+        },
+        "train_latents": {"z_shape": core.z_shape.weight.detach().cpu().clone(),
+                          "z_detail": core.z_detail.weight.detach().cpu().clone()},
+        "train_betas": train_betas.detach().cpu().clone(),
+        "train_ids": list(ids),
+        "rig": RIG,
+        "bone_names": list(bone_names),
+        "body_model": f"anny {anny_version()}",
+    }
+    with atomic_output(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_model_file(path: Path | str, device: str | torch.device = "cpu") -> ModelFile:
+    """Read and build a model file safely; one-line GdnaError when it is missing, corrupt, foreign or of another version."""
+    from gdna_cli.config import Config, ConfigError
+    from gdna_cli.model import GDNAModel
+
+    path = Path(path)
+    if not path.is_file():
+        raise GdnaError(f"{path}: no such model file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, pickled objects, not a torch file
+        raise GdnaError(f"{path}: not a readable gdna model file ({type(exc).__name__})") from None
+    if not isinstance(state, dict) or state.get("kind") != MODEL_KIND:
+        raise GdnaError(f"{path}: not a gdna-cli model file")
+    if state.get("format_version") != MODEL_FORMAT_VERSION:
+        raise GdnaError(f"{path}: model format version {state.get('format_version')!r}; this gdna-cli reads version "
+                        f"{MODEL_FORMAT_VERSION}")
+    try:
+        config = Config.from_dict(state["config"])
+        sd = state["state_dict"]
+        num_latents, _ = state["train_latents"]["z_shape"].shape
+        num_betas = state["train_betas"].shape[1]
+        bone_names = list(state["bone_names"])
+        model = GDNAModel(config.model, len(bone_names), num_betas, num_latents, tuple(bone_names))
+        model.load_state_dict(sd)
+    except (KeyError, ValueError, RuntimeError, TypeError, ConfigError) as exc:
+        raise GdnaError(f"{path}: a damaged gdna model file ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+    model.eval().to(device)
+    return ModelFile(model, config, state["latent_gaussian"], state["train_latents"], state["train_betas"],
+                     list(state["train_ids"]), state["rig"], bone_names, state["body_model"], path)
