@@ -40,10 +40,10 @@ def test_console_script_help():
     assert out.returncode == 0 and "repose" in out.stdout
 
 
-@pytest.mark.parametrize("cmd", ["fit"])
-def test_unbuilt_commands_say_so_and_exit_2(cmd):
-    code, out = run(cmd, "--some-flag", "x")
+def test_fit_without_body_only_says_not_built_and_exits_2(tmp_path):
+    code, out = run("fit", str(tmp_path / "scan.ply"), "--out", str(tmp_path / "o"))
     assert_one_line_error(code, out, "not built yet")
+    assert not (tmp_path / "o").exists()
 
 
 def test_poses_lists_the_library():

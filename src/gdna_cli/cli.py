@@ -174,10 +174,47 @@ def repose(
         typer.echo(f"wrote {len(written)} meshes to {out} ({written[0].name} ... {written[-1].name}, {seq.fps:g} fps)")
 
 
-@app.command(**_PENDING)
-def fit() -> None:
-    """Fit the body model (and the generative model) to a raw scan. [not built yet]"""
-    not_built("fit", "the body-registration issue")
+@app.command()
+@user_errors
+def fit(
+    scan: Path = typer.Argument(..., help="A scan (ply, obj, glb, off, stl, xyz; mesh or point cloud, any units and "
+                                "orientation), or a folder of scans (FOLDER/scans/* or FOLDER/*)."),
+    body_only: bool = typer.Option(False, "--body-only", help="Register the body model only (betas, pose, "
+                                   "orientation, units). Fitting the generative model is not built yet."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for body.ply, body.npz, metrics.json, "
+                                       "overlay.png (one scan). A folder of scans gets <id>.npz next to each scan."),
+    units: str = typer.Option("auto", "--units", help="auto|m|cm|mm|in|free: scan units (auto: from the extent, "
+                              "a person 0.5-2.5 m tall; free: a fitted scale)."),
+    up: str = typer.Option("auto", "--up", help="auto|x|y|z|-x|-y|-z: the scan's up axis."),
+    front: str = typer.Option("auto", "--front", help="auto|x|y|z|-x|-y|-z: the axis the person faces."),
+    no_overlay: bool = typer.Option(False, "--no-overlay", help="Write no overlay.png (no renderer needed)."),
+) -> None:
+    """Fit the body model to a raw scan (--body-only); fitting the generative model comes later."""
+    if not body_only:
+        not_built("fit (latent fitting; use --body-only for body registration)", "the latent-fitting issue")
+    import torch
+
+    # The registration is bound by KD-tree queries and small batched tensors: one thread is as
+    # fast and leaves the other cores to the user (measured with py-spy on the 2-core machine).
+    torch.set_num_threads(1)
+    from gdna_cli.fit.command import check_output_dir, register_folder, register_scan, write_registration
+
+    if scan.is_dir():
+        if out is not None:
+            fail("--out is for one scan; a folder gets its params next to each scan")
+        counts = register_folder(scan, units=units, up=up, front=front)
+        typer.echo(f"registered {counts['registered']} of {counts['total']} scans in {scan} "
+                   f"({counts['already']} already had params, {counts['skipped']} skipped); wrote <id>.npz next to each")
+        return
+    if out is None:
+        fail("--out DIR is required for one scan")
+    check_output_dir(out)
+    reg = register_scan(scan, units=units, up=up, front=front)
+    written = write_registration(reg, out, overlay=not no_overlay)
+    m = reg.metrics
+    typer.echo(f"wrote {', '.join(str(p) for p in written)}: units {m['units']}, up {m['up']}, front {m['front']}, "
+               f"scan-to-body {m['scan_to_body_mean_m'] * 1000:.1f} mm, body-to-scan {m['body_to_scan_mean_m'] * 1000:.1f} mm, "
+               f"{m['seconds']:.1f} s")
 
 
 @app.command()

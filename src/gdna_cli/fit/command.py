@@ -45,6 +45,23 @@ def check_choice(value: str, choices, flag: str) -> str:
     return value
 
 
+def check_output_dir(path: Path) -> None:
+    """Refuse an output folder that cannot be made or written, before any work (creates nothing)."""
+    import os
+
+    if path.exists():
+        if not path.is_dir():
+            raise GdnaError(f"{path}: not a folder")
+        if not os.access(path, os.W_OK):
+            raise GdnaError(f"{path}: output folder is not writable")
+        return
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise GdnaError(f"{path}: cannot create the output folder ({parent} is not a writable folder)")
+
+
 def register_scan(path: Path, *, units: str = "auto", up: str = "auto", front: str = "auto",
                   config: FitConfig = FitConfig(), device: str | None = None,
                   log: Callable[[str], None] = notice) -> Registration:

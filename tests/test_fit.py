@@ -1,0 +1,297 @@
+"""Body registration (`gdna fit --body-only`): units and axes inference, outliers, the fit
+itself on a naked body with known parameters, output frames, and the bad-input paths."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from gdna_cli.cli import app
+from gdna_cli.fit.config import DEFAULT_STAGES, FitConfig
+from gdna_cli.fit.scan import (RawScan, ScanError, infer_units, inlier_mask, load_scan, nearest_axis,
+                               principal_axes, robust_extent)
+
+runner = CliRunner()
+
+
+def one_line_error(result, fragment: str) -> None:
+    assert result.exit_code == 2, result.output
+    lines = [ln for ln in result.output.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[-1].startswith("gdna: error:"), result.output
+    assert fragment in lines[-1], result.output
+
+
+@pytest.fixture(scope="module")
+def body():
+    from gdna_cli.body import load_body_model
+
+    return load_body_model()
+
+
+@pytest.fixture(scope="module")
+def naked(body):
+    """A posed naked body (V, 3), its faces, betas, rotvec and transl (metres, Z up)."""
+    betas = torch.tensor([[0.3, 0.7, 0.5, 0.6, 0.6, 0.5]])
+    rotvec = torch.zeros(1, body.num_bones, 3)
+    rotvec[0, 0, 2] = 0.4  # turned 23 deg
+    rotvec[0, body.bone_index("LeftArm"), 1] = 0.5  # left arm lowered
+    rotvec[0, body.bone_index("RightUpLeg"), 0] = -0.4  # right thigh forward
+    rotvec[0, body.bone_index("RightLeg"), 0] = 0.5  # right knee bent
+    transl = torch.tensor([[0.1, -0.2, 0.0]])
+    verts = body.posed_vertices(betas, rotvec, transl)[0].numpy()
+    return verts, body.faces.numpy(), betas[0].numpy(), rotvec[0].numpy(), transl[0].numpy()
+
+
+def fast_config(**kw) -> FitConfig:
+    """Fewer steps and starts than the defaults (the benchmark measures those)."""
+    stages = tuple(dataclasses.replace(s, steps=s.steps // 2) for s in DEFAULT_STAGES)
+    return dataclasses.replace(FitConfig(), stages=stages, start_poses=("a-pose",), **kw)
+
+
+def with_debris(v: np.ndarray, f: np.ndarray, fraction: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Append `fraction` x F debris triangles of the mean edge size in the box grown by 20%."""
+    edge = np.linalg.norm(v[f[:, 1]] - v[f[:, 0]], axis=1).mean()
+    n = int(fraction * len(f))
+    lo, hi = v.min(0), v.max(0)
+    centres = rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), size=(n, 3))
+    tris = centres[:, None] + rng.normal(scale=edge, size=(n, 3, 3))
+    return np.concatenate([v, tris.reshape(-1, 3)]), np.concatenate([f, len(v) + np.arange(3 * n).reshape(-1, 3)])
+
+
+def write_ply(path, v, f=None):
+    import trimesh
+
+    if f is None:
+        trimesh.PointCloud(v).export(path)
+    else:
+        trimesh.Trimesh(v, f, process=False).export(path)
+    return path
+
+
+# --------------------------------------------------------------------------------------
+# Units and axes
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("height,unit", [(1.72, "m"), (0.9, "m"), (172.0, "cm"), (1720.0, "mm"), (67.7, "in"),
+                                         (2.3, "m"), (150.0, "cm"), (95.0, "in")])
+def test_units_from_extent(height, unit):
+    # 95 is 0.95 m in cm or 2.41 m in inches: both fit; the one nearer 1.7 m (log scale) wins.
+    assert infer_units(height, FitConfig())[0] == unit
+
+
+@pytest.mark.parametrize("height", [0.017, 17.0, 17000.0, 1.0e6])
+def test_no_unit_fits_gives_a_free_scale_to_a_typical_height(height):
+    name, scale = infer_units(height, FitConfig())
+    assert name == "free" and height * scale == pytest.approx(FitConfig().typical_height_m)
+
+
+@pytest.mark.parametrize("up", ["x", "-x", "y", "-y", "z", "-z"])
+def test_principal_axis_of_a_standing_body_is_its_up_axis(naked, up):
+    from gdna_cli.fit.command import normalising_rotation
+
+    v = naked[0]
+    # P maps (the axis `up`) -> +Z; its transpose puts the body's +Z onto `up`.
+    p = normalising_rotation(up, "y" if up[-1] != "y" else "x")
+    moved = v @ p  # rows: P^T x
+    axis = principal_axes(moved)[0]
+    assert nearest_axis(axis).lstrip("-") == up.lstrip("-")
+    assert robust_extent(moved, axis, 0.0) == pytest.approx(v[:, 2].max() - v[:, 2].min(), rel=0.02)  # the axis tilts with the posed leg
+
+
+def test_normalising_rotation_is_a_proper_signed_permutation():
+    from gdna_cli.fit.command import normalising_rotation
+
+    for up in ("x", "-y", "z"):
+        for front in ("x", "-x", "y", "-y", "z", "-z"):
+            if front.lstrip("-") == up.lstrip("-"):
+                continue
+            p = normalising_rotation(up, front)
+            assert np.linalg.det(p) == pytest.approx(1.0)
+            from gdna_cli.fit.scan import axis_vector
+
+            assert np.allclose(p @ axis_vector(up), [0, 0, 1]) and np.allclose(p @ axis_vector(front), [0, -1, 0])
+
+
+def test_stray_points_are_set_aside(naked):
+    rng = np.random.default_rng(1)
+    from gdna_cli.fit.scan import surface_samples
+
+    pts = surface_samples(RawScan(None, naked[0].astype(np.float64), naked[1]), 10000, rng)
+    lo, hi = pts.min(0), pts.max(0)
+    out = rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), size=(500, 3))  # 5%
+    keep = inlier_mask(np.concatenate([pts, out]), FitConfig().outlier_neighbours, FitConfig().outlier_factor)
+    assert keep[:10000].mean() > 0.99
+    assert keep[10000:].mean() < 0.2
+
+
+# --------------------------------------------------------------------------------------
+# The fit
+# --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def fitted(naked, tmp_path_factory):
+    """The naked body in centimetres, Y up, with 5% debris, registered with the fast config."""
+    from gdna_cli.fit.command import normalising_rotation, register_scan
+
+    v, f = naked[0].astype(np.float64), naked[1]
+    p = normalising_rotation("y", "z")  # scan frame: +Y up, the body (which faces -Y) faces... +Z? see below
+    scan_v = 100.0 * v @ p  # x_scan = 100 P^T x  (P^T maps +Z to +Y)
+    scan_v, scan_f = with_debris(scan_v, f, 0.05, np.random.default_rng(2))
+    path = write_ply(tmp_path_factory.mktemp("fit") / "person.ply", scan_v, scan_f)
+    reg = register_scan(path, config=fast_config(), log=lambda m: None)
+    return reg, p, naked
+
+
+def test_fit_finds_units_up_and_the_body_despite_5_percent_outliers(fitted):
+    reg, p, (v, *_rest) = fitted
+    assert reg.metrics["units"] == "cm" and reg.metrics["metres_per_unit"] == pytest.approx(0.01)
+    assert reg.metrics["up"] == "y"
+    back = (reg.body_scan / 100.0) @ p.T  # to the body's own frame, metres
+    v2v = np.linalg.norm(back - v, axis=1).mean()
+    assert v2v < 0.03, f"mean vertex error {v2v * 1000:.1f} mm"
+    assert reg.metrics["body_to_scan_mean_m"] < 0.02
+
+
+def test_params_reproduce_the_body_in_the_normalised_frame(fitted, body):
+    reg, *_ = fitted
+    verts = body.posed_vertices(torch.tensor(reg.betas)[None], torch.tensor(reg.rotvec)[None],
+                                torch.tensor(reg.transl)[None])[0].numpy()
+    assert np.abs(verts - reg.body_norm).max() < 1e-4
+    m = reg.scan_to_normalised
+    assert np.abs(reg.body_scan @ m[:3, :3].T + m[:3, 3] - reg.body_norm).max() < 1e-4
+
+
+def test_outputs_are_written_and_readable(fitted, tmp_path, body):
+    from gdna_cli.data.params import read_params
+    from gdna_cli.fit.command import write_registration
+
+    reg, *_ = fitted
+    written = write_registration(reg, tmp_path / "out", overlay=False)
+    assert sorted(p.name for p in written) == ["body.npz", "body.ply", "metrics.json"]
+    params = read_params(tmp_path / "out" / "body.npz", rig="cmu_mb", num_bones=body.num_bones)
+    assert np.allclose(params.betas, reg.betas)
+    with np.load(tmp_path / "out" / "body.npz") as data:
+        assert data["scan_to_normalised"].shape == (4, 4) and str(data["units"]) == "cm"
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    for key in ("scan_to_body_mean_m", "body_to_scan_mean_m", "seconds", "units", "up"):
+        assert key in metrics
+
+
+def test_scan_frame_params_describe_a_metre_scan_as_it_is(fitted, body):
+    from gdna_cli.fit.command import Registration, scan_frame_params
+
+    reg, *_ = fitted
+    # The same registration as if the scan were in metres: only the scale of the frame changes.
+    m = reg.scan_to_normalised.copy()
+    m[:3, :3] /= 0.01
+    as_metres = dataclasses.replace(reg, scan_to_normalised=m, body_scan=reg.body_scan * 0.01)
+    rotvec, transl = scan_frame_params(as_metres)
+    verts = body.posed_vertices(torch.tensor(reg.betas)[None], torch.tensor(rotvec)[None], torch.tensor(transl)[None])
+    assert np.abs(verts[0].numpy() - as_metres.body_scan).max() < 1e-4
+    assert isinstance(as_metres, Registration)
+
+
+# --------------------------------------------------------------------------------------
+# Bad input: one line, exit 2, nothing written
+# --------------------------------------------------------------------------------------
+
+
+def fit_cli(*args):
+    return runner.invoke(app, ["fit", "--body-only", *map(str, args)])
+
+
+def test_empty_file(tmp_path):
+    (tmp_path / "e.ply").write_bytes(b"")
+    one_line_error(fit_cli(tmp_path / "e.ply", "--out", tmp_path / "o"), "empty")
+    assert not (tmp_path / "o").exists()
+
+
+def test_not_a_mesh(tmp_path):
+    (tmp_path / "n.ply").write_text("hello, this is not a mesh\n" * 10)
+    one_line_error(fit_cli(tmp_path / "n.ply", "--out", tmp_path / "o"), "not a readable mesh")
+    assert not (tmp_path / "o").exists()
+
+
+def test_nan_mesh(tmp_path):
+    (tmp_path / "nan.obj").write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\n")
+    one_line_error(fit_cli(tmp_path / "nan.obj", "--out", tmp_path / "o"), "NaN")
+    assert not (tmp_path / "o").exists()
+
+
+def test_too_few_points(tmp_path):
+    np.savetxt(tmp_path / "few.xyz", np.random.default_rng(0).normal(size=(50, 3)))
+    one_line_error(fit_cli(tmp_path / "few.xyz", "--out", tmp_path / "o"), "at least 100")
+
+
+@pytest.mark.parametrize("shape,word", [("line", "line"), ("plane", "plane")])
+def test_degenerate_scans(tmp_path, shape, word):
+    t = np.random.default_rng(0).uniform(size=(500, 2))
+    pts = np.stack([t[:, 0], 2 * t[:, 0] + 1, -t[:, 0]], 1) if shape == "line" else np.stack(
+        [t[:, 0], t[:, 1], t[:, 0] + t[:, 1]], 1)
+    np.savetxt(tmp_path / "d.xyz", pts)
+    one_line_error(fit_cli(tmp_path / "d.xyz", "--out", tmp_path / "o"), word)
+
+
+def test_unwritable_output(tmp_path, naked):
+    path = write_ply(tmp_path / "s.ply", naked[0], naked[1])
+    (tmp_path / "file").write_text("x")
+    one_line_error(fit_cli(path, "--out", tmp_path / "file" / "o"), "writable")
+    one_line_error(fit_cli(path, "--out", tmp_path / "file"), "not a folder")
+
+
+def test_bad_flags(tmp_path, naked):
+    path = write_ply(tmp_path / "s.ply", naked[0], naked[1])
+    one_line_error(fit_cli(path, "--out", tmp_path / "o", "--units", "furlong"), "--units")
+    one_line_error(fit_cli(path, "--out", tmp_path / "o", "--up", "w"), "--up")
+    one_line_error(fit_cli(path, "--out", tmp_path / "o", "--up", "z", "--front", "-z"), "perpendicular")
+    assert not (tmp_path / "o").exists()
+
+
+def test_many_faces_are_subsampled_with_a_notice(tmp_path, naked):
+    path = write_ply(tmp_path / "s.ply", naked[0], naked[1])
+    scan = load_scan(path, dataclasses.replace(FitConfig(), max_faces=5000))
+    assert len(scan.faces) == 5000 and "using a random 5,000" in scan.notices[0]
+
+
+def test_point_cloud_reads(tmp_path, naked):
+    path = write_ply(tmp_path / "pc.ply", naked[0])
+    scan = load_scan(path)
+    assert scan.faces is None and len(scan.vertices) == len(naked[0])
+    with pytest.raises(ScanError, match="no such"):
+        load_scan(tmp_path / "missing.ply")
+
+
+# --------------------------------------------------------------------------------------
+# Slow: the command end to end, folders
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_cli_writes_all_outputs(tmp_path, naked):
+    path = write_ply(tmp_path / "s.ply", naked[0], naked[1])
+    result = fit_cli(path, "--out", tmp_path / "o")
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["body.npz", "body.ply", "metrics.json", "overlay.png"]
+
+
+@pytest.mark.slow
+def test_folder_writes_params_next_to_each_scan_and_caches_them(tmp_path, naked, body):
+    from gdna_cli.data.params import read_params
+
+    (tmp_path / "scans").mkdir()
+    write_ply(tmp_path / "scans" / "a.ply", naked[0], naked[1])
+    result = fit_cli(tmp_path)
+    assert result.exit_code == 0 and "registered 1 of 1" in result.output, result.output
+    params = read_params(tmp_path / "scans" / "a.npz", rig="cmu_mb", num_bones=body.num_bones)
+    verts = body.posed_vertices(torch.tensor(params.betas)[None], torch.tensor(params.rotvec)[None],
+                                torch.tensor(params.transl)[None])[0].numpy()
+    assert np.linalg.norm(verts - naked[0], axis=1).mean() < 0.03
+    again = fit_cli(tmp_path)
+    assert again.exit_code == 0 and "1 already had params" in again.output
