@@ -50,7 +50,7 @@ def naked(body):
 def fast_config(**kw) -> FitConfig:
     """Fewer steps and starts than the defaults (the benchmark measures those)."""
     stages = tuple(dataclasses.replace(s, steps=s.steps // 2) for s in DEFAULT_STAGES)
-    return dataclasses.replace(FitConfig(), stages=stages, start_poses=("a-pose",), **kw)
+    return dataclasses.replace(FitConfig(), stages=stages, start_poses=("a-pose",), library_starts=0, **kw)
 
 
 def with_debris(v: np.ndarray, f: np.ndarray, fraction: float, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -133,6 +133,53 @@ def test_stray_points_are_set_aside(naked):
 # --------------------------------------------------------------------------------------
 # The fit
 # --------------------------------------------------------------------------------------
+
+
+def test_library_poses_are_within_the_limits_and_hinges_but_a_backward_knee_is_not(body):
+    from gdna_cli.fit import register as reg
+    from gdna_cli.poses import load_pose
+
+    config = FitConfig()
+    priors = reg.make_priors(body, config)
+    frames = torch.cat([torch.as_tensor(np.asarray(load_pose(n, bone_names=body.bone_names).rotvec))
+                        for n in ("walk", "cmu-01-03", "arms-up")]).float()
+
+    def penalty(pose):  # limits and hinges only (pose and betas priors off)
+        b = pose.shape[0]
+        state = reg.State(torch.eye(3).expand(b, 3, 3), torch.zeros(b, 3), torch.zeros(b, 3), pose,
+                          torch.full((b, 6), 0.5), torch.zeros(b), [""] * b)
+        return reg.pose_prior(state, dataclasses.replace(config, weight_pose=0.0, weight_betas=0.0), priors)
+
+    assert penalty(frames).abs().max() < 1e-9  # true poses of this rig are not fought
+    knee = priors.hinge_index[0]
+    bad = torch.zeros(1, body.num_bones, 3)
+    bad[0, knee] = priors.hinge_flex[0] * (priors.flex_min[0] - 0.5)  # bent 0.5 rad the wrong way
+    assert penalty(bad)[0] >= 0.25 * (1 - 1e-4)  # the hinge's share; the axis range adds more
+    thumb = body.bone_index("RThumb")
+    over = torch.zeros(1, body.num_bones, 3)
+    over[0, thumb, 0] = priors.limits[thumb] + 0.3
+    assert penalty(over)[0] >= 0.09 * (1 - 1e-4)
+    # A twist about the spine within the bone's angle limit but beyond the library's twist range.
+    back = body.bone_index("LowerBack")
+    twist = torch.zeros(1, body.num_bones, 3)
+    twist[0, back, 2] = priors.limits[back] - 0.05
+    excess = float(twist[0, back, 2] - priors.axis_hi[back, 2])
+    assert excess > 0.3 and penalty(twist)[0] == pytest.approx(excess ** 2, rel=1e-4)
+
+
+def test_library_starts_are_distinct_library_frames_far_from_the_given_starts(body):
+    from gdna_cli.fit import register as reg
+
+    config = dataclasses.replace(FitConfig(), start_poses=("a-pose",), library_starts=3)
+    starts = reg.start_poses(body, config)
+    names = list(starts)
+    assert names[0] == "a-pose" and len(names) == 4 and all(n.startswith("library:") for n in names[1:])
+    poses = np.stack(list(starts.values()))
+    assert np.all(poses[:, 0] == 0.0)  # the root's rotation is the global rotation's job
+    flat = poses[:, 1:].reshape(len(poses), -1)
+    gaps = np.linalg.norm(flat[:, None] - flat[None], axis=-1)[np.triu_indices(len(poses), 1)]
+    assert gaps.min() > 0.5  # far apart, not near copies
+    assert list(reg.start_poses(body, config)) == names  # deterministic
 
 
 @pytest.fixture(scope="module")

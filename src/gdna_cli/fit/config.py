@@ -73,6 +73,12 @@ class FitConfig:
     # "arms-down": the rest A-pose with both upper arms lowered by this angle (radians) about
     # the forward axis, the relaxed standing pose (without it hanging arms were lost inside the torso).
     arms_down_rad: float = 0.6
+    # Further start poses picked from the pose library (``limit_poses``) by farthest-point
+    # sampling of the limbs' local rotations away from the starts above: a reach forward or a
+    # stride is not reached from an A-pose: on benchmark scan s0002_p01 (a forward reach) the
+    # arms ended crossed and the body turned ~30 deg off from the A-pose (v2v 191 mm); a library
+    # start won with 47 mm. Costs: 2x the hypotheses in the first stage.
+    library_starts: int = 4
 
     # -- inside/outside -----------------------------------------------------------------
     # Winding-number grid spacing and padding (metres): 2.5 cm keeps the grid ~150k points.
@@ -89,15 +95,27 @@ class FitConfig:
     # The scan-to-body term sees 2x the stage sigma: a limb hidden inside the torso still
     # feels the scan's limb pulling (measured on synthetic scans; 1x left arms inside).
     scan_sigma_factor: float = 2.0
-    # Hinges (knees, elbows) bend one way: squared flexion below -margin and squared sideways
-    # bend beyond its limit (rad^2). Without this a body facing backwards fits almost as well.
+    # Hinges (knees, elbows) bend one way: squared flexion below the hinge's lowest flexion and
+    # squared sideways bend beyond its largest, both taken from the pose library (see
+    # ``limit_poses``) and widened by ``limit_margin_rad`` (rad^2). Measured on the library: the
+    # knees are clean hinges (flexion >= -0.17, sideways <= 0.02 rad), the rig's elbows are not
+    # (flexion down to -0.75, sideways up to 0.74 rad), so fixed textbook hinges fought true poses.
     weight_hinge: float = 1.0
-    hinge_margin: float = 0.1
-    hinge_side_limit: float = 0.4
     # Pose prior: squared local rotation (rad^2) summed over bones; weak, mostly against twist.
     weight_pose: float = 0.002
-    # Soft joint limits: squared excess (rad^2) of |rotation| over the bone's limit.
+    # Soft joint limits: squared excess (rad^2) of |rotation| over the bone's limit, the largest
+    # angle of that bone over ``limit_poses`` plus ``limit_margin_rad``, and of each rotation-vector
+    # component beyond its range over ``limit_poses`` widened by the same margin (without the
+    # per-axis range nothing stops the spine bones twisting together). Limits from the rig's
+    # own mocap replace textbook ranges, which put e.g. the thumbs' 2.3-3.1 rad and the hip
+    # joints' 0.9 rad of this rig out of range: the GT pose of benchmark scan s0008_p01 scored
+    # 6.7 against 0.31 for a wrong fit; with these limits it scores 0.23 (0.18 refined).
     weight_limits: float = 1.0
+    limit_poses: tuple[str, ...] = ("cmu-01-01", "cmu-01-03", "walk", "run", "jump", "sit", "crouch",
+                                    "arms-up", "t-pose", "a-pose")
+    # 0.25 rad: about 3 sigma of a 0.08 rad per-axis jitter (a pose near the library's edge,
+    # slightly varied), and a person slightly beyond any mocap frame.
+    limit_margin_rad: float = 0.25
     # Betas prior: squared distance from the neutral 0.5 (phenotype units^2), per value.
     weight_betas: float = 0.01
 
@@ -107,21 +125,3 @@ class FitConfig:
     # body's shape is linearised around the current betas at each stage start).
     betas_fd_step: float = 0.05
     seed: int = 0
-
-
-# Per-bone limits on the local rotation angle (radians), by bone-name fragment (first match
-# wins). Human range of motion, rounded up (e.g. shoulder ~180 deg, knee ~150 deg, spine
-# segments ~30-45 deg each, neck/head ~60 deg, wrists/ankles ~80 deg); fingers barely move.
-JOINT_LIMITS: tuple[tuple[str, float], ...] = (
-    ("Finger", 0.5), ("Thumb", 0.8), ("Toe", 0.6), ("HipJoint", 0.9),
-    ("Shoulder", 0.6), ("ForeArm", 2.7), ("Arm", 3.0), ("UpLeg", 2.6), ("Leg", 2.7),
-    ("Foot", 1.3), ("Hand", 1.4), ("LowerBack", 0.8), ("Spine", 0.6), ("Neck", 0.9), ("Head", 0.9),
-    ("Hips", 3.2),
-)
-
-
-def joint_limit(bone: str) -> float:
-    for fragment, limit in JOINT_LIMITS:
-        if fragment in bone:
-            return limit
-    return 3.2

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from gdna_cli.body import BodyModel, linear_blend_skinning, forward_kinematics
-from gdna_cli.fit.config import FitConfig, StageConfig, joint_limit
+from gdna_cli.fit.config import FitConfig, StageConfig
 from gdna_cli.fit.scan import (RawScan, ScanError, axis_vector, infer_units, inlier_mask, nearest_axis,
                                principal_axes, robust_extent, surface_samples)
 from gdna_cli.rotations import matrix_to_rotvec, rotvec_to_matrix
@@ -283,13 +283,20 @@ def world_points(body: BodyModel, lin: LinearBody, state: State, index: torch.Te
 
 @dataclasses.dataclass
 class Priors:
-    """limits: (J,) max rotation angle per bone; hinge_index: (K,) knee and elbow bones;
-    hinge_flex, hinge_side: (K, 3) their flexion axes and sideways-bend axes (world-aligned)."""
+    """limits: (J,) max rotation angle per bone; axis_lo, axis_hi: (J, 3) the range of each
+    rotation-vector component per bone (a spine twist the library never makes stays out even
+    where the angle is allowed); hinge_index: (K,) knee and elbow bones;
+    hinge_flex, hinge_side: (K, 3) their flexion axes and sideways-bend axes (world-aligned);
+    flex_min, side_max: (K,) the lowest flexion and the largest sideways bend allowed (rad)."""
 
     limits: torch.Tensor
+    axis_lo: torch.Tensor
+    axis_hi: torch.Tensor
     hinge_index: torch.Tensor
     hinge_flex: torch.Tensor
     hinge_side: torch.Tensor
+    flex_min: torch.Tensor
+    side_max: torch.Tensor
 
 
 # Hinge bones, the bone they point to, and where flexion moves them: the shin backward (+Y),
@@ -297,9 +304,17 @@ class Priors:
 HINGES = (("LeftLeg", "LeftFoot", 1.0), ("RightLeg", "RightFoot", 1.0),
           ("LeftForeArm", "LeftHand", -1.0), ("RightForeArm", "RightHand", -1.0))
 
+_PRIORS: dict = {}
 
-def make_priors(body: BodyModel) -> Priors:
-    """Joint limits and hinge axes, from the neutral body's rest bone directions."""
+
+def make_priors(body: BodyModel, config: FitConfig = FitConfig()) -> Priors:
+    """Joint limits and hinge ranges from the pose library (config.limit_poses) widened by
+    config.limit_margin_rad; hinge axes from the neutral body's rest bone directions."""
+    key = (id(body), config.limit_poses, config.limit_margin_rad)
+    if key in _PRIORS:
+        return _PRIORS[key]
+    from gdna_cli.poses import load_pose
+
     joints = body.rest(body.neutral_betas()).joints[0]
     idx, flex, side = [], [], []
     for bone, child, toward in HINGES:
@@ -309,8 +324,19 @@ def make_priors(body: BodyModel) -> Priors:
         idx.append(j)
         flex.append(a)
         side.append(torch.linalg.cross(d, a))
-    limits = torch.tensor([joint_limit(n) for n in body.bone_names])
-    return Priors(limits, torch.tensor(idx), torch.stack(flex), torch.stack(side))
+    flex_t, side_t, index = torch.stack(flex), torch.stack(side), torch.tensor(idx)
+    library = torch.cat([torch.as_tensor(np.asarray(load_pose(n, bone_names=body.bone_names).rotvec), dtype=torch.float32)
+                         for n in config.limit_poses])  # (T, J, 3)
+    margin = config.limit_margin_rad
+    limits = library.norm(dim=-1).amax(0) + margin
+    limits[0] = math.inf  # the root's rotation is the global rotation
+    lo, hi = library.amin(0) - margin, library.amax(0) + margin  # (J, 3) per rotation-vector axis
+    lo[0], hi[0] = -math.inf, math.inf
+    hinge = library[:, index]
+    flex_min = (hinge * flex_t).sum(-1).amin(0) - margin
+    side_max = (hinge * side_t).sum(-1).abs().amax(0) + margin
+    _PRIORS[key] = Priors(limits, lo, hi, index, flex_t, side_t, flex_min, side_max)
+    return _PRIORS[key]
 
 
 def start_poses(body: BodyModel, config: FitConfig) -> dict[str, np.ndarray]:
@@ -326,6 +352,37 @@ def start_poses(body: BodyModel, config: FitConfig) -> dict[str, np.ndarray]:
         else:
             pose = np.asarray(load_pose(name).rotvec[0], np.float32)
         out[name] = pose
+    if config.library_starts > 0:
+        out.update(library_starts(body, config, list(out.values())))
+    return out
+
+
+# Bones whose rotations tell start poses apart (the limbs that move most of the surface).
+LIMB_BONES = ("LeftArm", "RightArm", "LeftForeArm", "RightForeArm", "LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg",
+              "LowerBack", "Spine")
+
+
+def library_starts(body: BodyModel, config: FitConfig, chosen: list[np.ndarray]) -> dict[str, np.ndarray]:
+    """config.library_starts library frames farthest (limb rotations, Euclidean) from the
+    chosen poses and each other; the root rotation zeroed. Names "library:<pose>[<frame>]"."""
+    from gdna_cli.poses import load_pose
+
+    limbs = [body.bone_index(b) for b in LIMB_BONES]
+    frames, names = [], []
+    for n in config.limit_poses:
+        rv = np.asarray(load_pose(n, bone_names=body.bone_names).rotvec, np.float32)
+        frames.append(rv)
+        names += [f"library:{n}[{t}]" for t in range(len(rv))]
+    lib = np.concatenate(frames)
+    feats = lib[:, limbs].reshape(len(lib), -1)
+    dist = np.min([np.linalg.norm(feats - c[limbs].reshape(-1), axis=1) for c in chosen], axis=0)
+    out = {}
+    for _ in range(config.library_starts):
+        i = int(np.argmax(dist))
+        pose = lib[i].copy()
+        pose[0] = 0.0
+        out[names[i]] = pose
+        dist = np.minimum(dist, np.linalg.norm(feats - feats[i], axis=1))
     return out
 
 
@@ -336,9 +393,11 @@ def pose_prior(state: State, config: FitConfig, priors: Priors) -> torch.Tensor:
     flex = (hinge * priors.hinge_flex).sum(-1)
     side = (hinge * priors.hinge_side).sum(-1)
     return (config.weight_pose * (state.pose[:, 1:] ** 2).sum((1, 2))
-            + config.weight_limits * (torch.relu(angle - priors.limits) ** 2).sum(1)
-            + config.weight_hinge * ((torch.relu(-flex - config.hinge_margin) ** 2).sum(1)
-                                     + (torch.relu(side.abs() - config.hinge_side_limit) ** 2).sum(1))
+            + config.weight_limits * ((torch.relu(angle - priors.limits) ** 2).sum(1)
+                                      + (torch.relu(priors.axis_lo - state.pose) ** 2).sum((1, 2))
+                                      + (torch.relu(state.pose - priors.axis_hi) ** 2).sum((1, 2)))
+            + config.weight_hinge * ((torch.relu(priors.flex_min - flex) ** 2).sum(1)
+                                     + (torch.relu(side.abs() - priors.side_max) ** 2).sum(1))
             + config.weight_betas * ((state.betas - 0.5) ** 2).sum(1))
 
 
@@ -376,7 +435,7 @@ def run_stage(body: BodyModel, problem: Problem, config: FitConfig, stage: Stage
     m = min(stage.scan_points, len(problem.points))
     scan_sub = problem.points[torch.from_numpy(rng.choice(len(problem.points), m, replace=False))]
     scan_tree = cKDTree(problem.points.numpy())
-    priors = make_priors(body)
+    priors = make_priors(body, config)
     movable = torch.ones(body.num_bones)
     movable[0] = 0.0
     groups = [(state.delta, stage.lr_rot), (state.transl, stage.lr_transl)]
