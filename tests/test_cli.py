@@ -106,6 +106,11 @@ def test_train_bad_input(tmp_path):
     empty = tmp_path / "empty"
     (empty / "scans").mkdir(parents=True)
     assert_one_line_error(*run("train", str(empty), "--out", str(tmp_path / "r2")), "no usable scans")
+    raw = tmp_path / "raw"
+    (raw / "scans").mkdir(parents=True)
+    (raw / "scans" / "me.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    code, out = run("train", str(raw), "--out", str(tmp_path / "r3"))
+    assert_one_line_error(code, out, "1 have no body params: register them with `gdna fit --body-only")
 
 
 def test_corrupt_pose_and_bvh_files(tmp_path):

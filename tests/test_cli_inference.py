@@ -75,12 +75,16 @@ def test_sample_with_betas_and_posed_frames(dev_model_file, tmp_path):
     assert len(list((tmp_path / "avatar_000_walk").glob("frame_*.obj"))) == 32
 
 
-def test_sample_bad_input(dev_model_file, tmp_path):
+def test_sample_bad_input(dev_model_file, tmp_path, monkeypatch):
     out = tmp_path / "out"
     base = ["sample", "--model", dev_model_file, "--out", out, "--resolution", 32, "--no-render"]
     assert_one_line_error(*run(*base, "--count", 0), "--count 0")
     assert_one_line_error(*run(*base, "--count", -2), "--count -2")
+    import gdna_cli.modelfile
+
+    monkeypatch.setattr(gdna_cli.modelfile, "default_model_path", lambda: None)  # an install without the shipped model
     assert_one_line_error(*run("sample", "--count", 1, "--out", out), "--model is required")
+    monkeypatch.undo()
     assert_one_line_error(*run("sample", "--model", tmp_path / "none.pt", "--count", 1, "--out", out), "no such model file")
     old = tmp_path / "old.pt"
     torch.save({"kind": "gdna-model", "format_version": 99}, old)

@@ -81,20 +81,6 @@ def test_smoke_run_occupancy_loss_falls(smoke_run):
     assert occ[-10:].mean() < 0.9 * occ[:10].mean()
 
 
-def test_resume_continues_the_same_run(data, tmp_path):
-    """The resumed run picks up where it stopped: same steps, epochs and nearly the same losses."""
-    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=12))
-    full, part = tmp_path / "full", tmp_path / "part"
-    train(data, full, cfg, progress=False)
-    train(data, part, cfg, max_steps=5, progress=False)
-    train(data, part, cfg, max_steps=12, resume=True, progress=False)
-    a, b = losses(full), losses(part)
-    assert [(r["step"], r["epoch"]) for r in a] == [(r["step"], r["epoch"]) for r in b]
-    assert [r["total"] for r in a[:5]] == [r["total"] for r in b[:5]]
-    np.testing.assert_allclose([r["total"] for r in a], [r["total"] for r in b], rtol=2e-2)
-
-
-@pytest.mark.xfail(strict=True, reason="known defect (core issue): after a resume the losses drift by ~1e-6 relative, growing")
 def test_resume_is_bit_exact(data, tmp_path):
     full = tmp_path / "full"
     train(data, full, dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=12)), progress=False)

@@ -120,8 +120,8 @@ def train(
 @user_errors
 def sample(
     model: Optional[Path] = typer.Option(
-        None, "--model", "-m", help="Model file written by gdna train (RUN/model.pt). Required for now: "
-        "no default model is shipped yet."),
+        None, "--model", "-m", help="Model file written by gdna train (RUN/model.pt). Default: the model "
+        "shipped with gdna-cli, when this install has one (see gdna_cli/assets/models/README.md)."),
     count: int = typer.Option(..., "--count", "-n", help="Number of avatars (at least 1)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for avatar_000.ply, renders and extras."),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same avatars."),

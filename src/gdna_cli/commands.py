@@ -217,7 +217,7 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     from gdna_cli.gltf import write_glb
     from gdna_cli.inference import (InferenceConfig, check_model_rig, mise_steps, model_id, parse_shard, sample_avatar,
                                     shard_indices)
-    from gdna_cli.modelfile import load_model_file
+    from gdna_cli.modelfile import default_model_path, load_model_file
     from gdna_cli.render import save_png, select_platform
 
     fmt = check_format(req.fmt)
@@ -229,9 +229,10 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     mise_steps(config)
     shard = parse_shard(req.shard)
     device = torch.device(req.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    if req.model is None:
-        raise GdnaError("--model is required: no default model is shipped yet (train one with gdna train)")
-    modelfile = load_model_file(req.model, device)
+    model_path = req.model if req.model is not None else default_model_path()
+    if model_path is None:
+        raise GdnaError("--model is required: this install ships no default model (train one with gdna train)")
+    modelfile = load_model_file(model_path, device)
     body = load_body_model()
     check_model_rig(modelfile, body)
     seq = None

@@ -37,6 +37,17 @@ class ModelFile:
     path: Path
 
 
+DEFAULT_MODEL_NAME = "default.pt"  # shipped in gdna_cli/assets/models/ (see its README.md)
+
+
+def default_model_path() -> Path | None:
+    """The model shipped with the package, or None when this install has none."""
+    from importlib.resources import files
+
+    path = Path(str(files("gdna_cli") / "assets" / "models" / DEFAULT_MODEL_NAME))
+    return path if path.is_file() else None
+
+
 def fit_latent_gaussian(codes: torch.Tensor) -> dict:
     """Diagonal Gaussian over the learned codes (reference: sampling draws from it). codes: (S, Z)."""
     return {"mean": codes.mean(0), "std": codes.std(0, unbiased=codes.shape[0] > 1)}

@@ -146,7 +146,9 @@ def survey_scans(
     data_dir = Path(data_dir)
     scans_dir = data_dir / SCANS_DIRNAME
     if not scans_dir.is_dir():
-        raise GdnaError(f"{data_dir}: no {SCANS_DIRNAME}/ folder (expected {SCANS_DIRNAME}/<id>.ply + <id>.npz)")
+        raise GdnaError(f"{data_dir}: no {SCANS_DIRNAME}/ folder (expected {SCANS_DIRNAME}/<id>.ply + <id>.npz; for raw "
+                        f"scans, put them in {data_dir / SCANS_DIRNAME}/ and register them with "
+                        f"`gdna fit --body-only {data_dir / SCANS_DIRNAME}`)")
     meshes, params_files = _discover_files(scans_dir)
     layout = _read_layout(data_dir, sorted(set(meshes) | set(params_files)))
     entries, skipped = [], []
@@ -175,7 +177,11 @@ def list_scans(
     entries = survey.entries if split is None else [e for e in survey.entries if e.split == split]
     if not entries:
         where = "" if split is None else f" in split {split!r}"
-        raise GdnaError(f"{survey.data_dir}: no usable scans{where} ({len(survey.skipped)} skipped)")
+        scans_dir = survey.data_dir / SCANS_DIRNAME
+        unregistered = [k.id for k in survey.skipped if not (scans_dir / f"{k.id}.{PARAMS_EXTENSION}").exists()]
+        hint = (f"; {len(unregistered)} have no body params: register them with `gdna fit --body-only {scans_dir}`"
+                if unregistered else "")
+        raise GdnaError(f"{survey.data_dir}: no usable scans{where} ({len(survey.skipped)} skipped{hint})")
     return entries
 
 
