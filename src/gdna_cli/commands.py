@@ -243,7 +243,7 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     ensure_output_dir(req.out)
     if req.render:
         select_platform()
-    identity = model_id(req.model)
+    identity = model_id(model_path)
     written: list[Path] = []
     renders: list[tuple[str, np.ndarray]] = []
     todo = shard_indices(req.count, shard)

@@ -115,5 +115,5 @@ class GDNAModel(nn.Module):
         """Occupancy logits of canonical points given by rows. x: (M, 3), subject: (M,) -> (M,)."""
         out = x.new_empty(len(x))
         for s, rows in deformer.per_subject(subject):
-            out = out.index_put((rows,), self.occupancy_logits(x[rows][None], betas[s : s + 1], volume[s : s + 1])[0][0])
+            out = out.index_put((rows,), self.occupancy_logits(x[rows][None], betas[s : s + 1], volume[s : s + 1])[0][0].to(out.dtype))
         return out
