@@ -168,3 +168,13 @@ def test_sample_from_a_model_without_a_surface_says_so(body, tmp_path):
     out = tmp_path / "out"
     assert_one_line_error(*run("sample", "--model", path, "--count", 2, "--out", out, "--resolution", 32), "no surface")
     assert not any(out.glob("*.ply"))
+
+
+def test_the_shipped_default_model_loads_and_is_the_sample_default():
+    from gdna_cli.modelfile import default_model_path, load_model_file
+
+    path = default_model_path()
+    assert path is not None and path.name == "default.pt"
+    mf = load_model_file(path)
+    assert mf.rig == "cmu_mb" and len(mf.bone_names) == 31 and mf.train_betas.shape == (16, 6)
+    assert float(mf.latent_gaussian["z_shape"]["std"].mean()) > 0  # codes were learned, not left at zero

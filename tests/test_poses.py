@@ -166,3 +166,6 @@ def test_library_files_ship_in_the_wheel(tmp_path):
     shipped = {Path(n).stem for n in names if n.startswith("gdna_cli/assets/poses/") and n.endswith(".npz")}
     assert shipped == set(library_names())
     assert "gdna_cli/assets/poses/README.md" in names
+    # the default model and its provenance ship too (gdna sample works without --model)
+    assert {"gdna_cli/assets/models/default.pt", "gdna_cli/assets/models/README.md",
+            "gdna_cli/assets/models/default.metrics.json"} <= set(names)
