@@ -246,3 +246,14 @@ def test_unavailable_message_is_one_line() -> None:
     msg = render._unavailable_message("egl: boom\nosmesa: bang")
     assert "\n" not in msg
     assert "libegl1 libgl1-mesa-dri" in msg and "libosmesa6" in msg
+
+
+def test_saved_pngs_are_world_readable(tmp_path):
+    import stat
+
+    import numpy as np
+
+    from gdna_cli.render import save_png
+
+    path = save_png(tmp_path / "x.png", np.zeros((4, 4, 3), np.uint8))
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644

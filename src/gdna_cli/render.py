@@ -766,6 +766,7 @@ def save_png(path: str | os.PathLike[str], image: np.ndarray) -> Path:
             Image.fromarray(np.ascontiguousarray(a)).save(fh, format="PNG")
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a PNG is for everyone to read
         os.replace(tmp, dest)
     except BaseException:
         try:
