@@ -107,12 +107,12 @@ class GDNAModel(nn.Module):
         logits = torch.full((b * n * k,), self.config.invalid_logit, device=x_posed.device, dtype=x_posed.dtype)
         with torch.autocast(x_posed.device.type, dtype=torch.bfloat16, enabled=bf16):
             row_logits = self._logits_rows(x, subject, betas, volume)
-        logits = logits.index_put((rows,), row_logits.to(logits.dtype))
+        logits = logits.index_put((rows,), row_logits)
         candidates = logits.reshape(b, n, k)
         return PosedQuery(candidates.max(dim=-1).values, roots, candidates)
 
     def _logits_rows(self, x: torch.Tensor, subject: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
-        """Occupancy logits of canonical points given by rows. x: (M, 3), subject: (M,) -> (M,)."""
+        """Occupancy logits of canonical points given by rows, in x's dtype (also under autocast). x: (M, 3), subject: (M,) -> (M,)."""
         out = x.new_empty(len(x))
         for s, rows in deformer.per_subject(subject):
             out = out.index_put((rows,), self.occupancy_logits(x[rows][None], betas[s : s + 1], volume[s : s + 1])[0][0].to(out.dtype))

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from gdna_cli.geometry import barycentric, inside, signed_distance
+from gdna_cli.render import vertex_normals
 
 
 @dataclasses.dataclass
@@ -54,16 +55,6 @@ class PriorSampling:
     occupancy_sigma: float = 0.03  # their Gaussian offset from the body surface (m)
 
 
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted unit vertex normals. vertices: (B, V, 3); faces: (F, 3) -> (B, V, 3)."""
-    tri = vertices[:, faces]  # (B, F, 3, 3)
-    fn = torch.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0], dim=-1)
-    out = torch.zeros_like(vertices)
-    for k in range(3):
-        out.index_add_(1, faces[:, k], fn)
-    return torch.nn.functional.normalize(out, dim=-1)
-
-
 def closest_point_weights(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, points: np.ndarray) -> np.ndarray:
     """The body's skinning weights at the closest body point of each point. (N, 3) -> (N, J)."""
     _, face, closest = signed_distance(vertices, faces, points)
@@ -80,14 +71,14 @@ def skinning_prior(
     vertices: (S, V, 3) canonical bodies; faces: (F, 3); weights: (V, J) -> (S, R, 3), (S, R, J).
     """
     rng = np.random.default_rng([seed, 4243])
-    normals = vertex_normals(vertices, faces).numpy()
     verts = vertices.numpy().astype(np.float64)
     f, w = faces.numpy(), weights.numpy().astype(np.float64)
     pts, wts = [], []
     for s in range(len(verts)):
+        normals = vertex_normals(verts[s], f)
         pick = rng.integers(0, verts.shape[1], sampling.count)
         offset = rng.uniform(-sampling.inside, sampling.outside, (sampling.count, 1))
-        x = verts[s, pick] + offset * normals[s, pick] + rng.normal(0.0, sampling.jitter, (sampling.count, 3))
+        x = verts[s, pick] + offset * normals[pick] + rng.normal(0.0, sampling.jitter, (sampling.count, 3))
         pts.append(x)
         wts.append(closest_point_weights(verts[s], f, w, x))
     return torch.from_numpy(np.stack(pts)).float(), torch.from_numpy(np.stack(wts)).float()
