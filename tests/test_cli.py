@@ -3,26 +3,11 @@ import sys
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from cli_helpers import assert_one_line_error, run
 
-from gdna_cli.cli import app
 from gdna_cli.poses import library_dir, library_names, read_pose_npz
 
-runner = CliRunner()
 COMMANDS = ("synth", "train", "sample", "repose", "fit", "render", "poses")
-
-
-def run(*args):
-    result = runner.invoke(app, list(args))
-    return result.exit_code, result.output
-
-
-def assert_one_line_error(code, out, needle):
-    assert code == 2, out
-    assert "Traceback" not in out
-    lines = [ln for ln in out.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, out
-    assert needle in lines[0], out
 
 
 def test_help_lists_every_command_without_heavy_imports():
@@ -42,7 +27,7 @@ def test_console_script_help():
 
 def test_fit_without_body_only_says_not_built_and_exits_2(tmp_path):
     code, out = run("fit", str(tmp_path / "scan.ply"), "--out", str(tmp_path / "o"))
-    assert_one_line_error(code, out, "not built yet")
+    assert_one_line_error(code, out, "not built yet", prefix="gdna fit (latent fitting;")
     assert not (tmp_path / "o").exists()
 
 
@@ -99,7 +84,8 @@ def test_synth_bad_output_folders(tmp_path):
 def test_train_bad_input(tmp_path):
     assert_one_line_error(*run("train", str(tmp_path / "nope"), "--out", str(tmp_path / "r")), "no such dataset folder")
     assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "fine"), "choose coarse, detail or all")
-    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "detail"), "not built yet")
+    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "detail"), "not built yet",
+                          prefix="gdna train --stage detail:")
     bad = tmp_path / "bad.toml"
     bad.write_text("[train]\nwhat = 1\n")
     assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--config", str(bad)), "unknown key 'what'")

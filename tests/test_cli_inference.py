@@ -5,26 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
+from cli_helpers import assert_one_line_error, run
 
 from gdna_cli.avatar import body_avatar, read_avatar, write_avatar, write_mesh
-from gdna_cli.cli import app
 from gdna_cli.gltf import read_glb
-
-runner = CliRunner()
-
-
-def run(*args):
-    result = runner.invoke(app, [str(a) for a in args])
-    return result.exit_code, result.output
-
-
-def assert_one_line_error(code, out, needle):
-    assert code == 2, out
-    assert "Traceback" not in out
-    lines = [ln for ln in out.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, out
-    assert lines[0].startswith("gdna: error:") and needle in lines[0], out
 
 
 @pytest.fixture(scope="module")

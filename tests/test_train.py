@@ -87,7 +87,17 @@ def test_smoke_run_occupancy_loss_falls(smoke_run):
     assert smoke_run[1]["posed_iou_train"] > 0.6
 
 
-def test_resume_is_bit_exact(data, tmp_path):
+@pytest.fixture
+def one_thread():
+    """Multi-threaded CPU reductions differ run to run by ~1e-6, so even two uninterrupted runs are
+    bit-exact only on one thread (the suite's order used to set this by accident, via gdna fit)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def test_resume_is_bit_exact(data, tmp_path, one_thread):
     full = tmp_path / "full"
     train(data, full, dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=12)), progress=False)
     part = tmp_path / "part"
