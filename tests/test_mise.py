@@ -16,7 +16,7 @@ def test_mise_equals_dense_and_saves_queries():
     assert dense.queries == dense.dense_queries == 129**3
     assert stats.queries < dense.queries / 10
     np.testing.assert_array_equal(f, fd)
-    np.testing.assert_allclose(v, vd, atol=1e-12)
+    np.testing.assert_allclose(v, vd, atol=1e-7)  # marching cubes interpolates in float32 (cropped vs whole grid)
     mesh = trimesh.Trimesh(v, f, process=False)
     assert mesh.is_watertight and mesh.volume > 0  # outward orientation
     assert abs(mesh.volume - 4 / 3 * np.pi * 0.3**3) < 0.01 * 4 / 3 * np.pi * 0.3**3
@@ -34,6 +34,18 @@ def test_distance_band_finds_a_shell_thinner_than_the_coarse_grid():
     assert abs(banded.area - 2 * 4 * np.pi * 0.3**2) < 0.05 * 2 * 4 * np.pi * 0.3**2  # inner and outer faces
     signs_only = trimesh.Trimesh(v0, f0, process=False)
     assert signs_only.area < 0.95 * banded.area  # sign changes alone miss parts of it
+
+
+def test_band_on_the_coarse_levels_only_finds_the_same_shell_with_fewer_queries():
+    def shell(p):  # 12 mm thick: two final steps of 6.25 mm, so the last split needs no band
+        return 0.006 - np.abs(np.linalg.norm(p, axis=1) - 0.3)
+
+    lo, hi = [-0.45] * 3, [0.45] * 3
+    va, fa, _, every = extract_isosurface(shell, lo, hi, base_spacing=0.1, steps=4, distance_band=0.6)
+    vc, fc, _, coarse = extract_isosurface(shell, lo, hi, base_spacing=0.1, steps=4, distance_band=0.6, band_levels=3)
+    assert coarse.queries < 0.8 * every.queries
+    a, c = trimesh.Trimesh(va, fa, process=False), trimesh.Trimesh(vc, fc, process=False)
+    assert c.is_watertight and abs(c.area - a.area) < 1e-6 * a.area
 
 
 def test_largest_component():

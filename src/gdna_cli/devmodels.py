@@ -34,8 +34,9 @@ class BodyFit:
 
 # A tiny architecture for fast tests: every part of cpu-small, a few times narrower.
 TINY = Config(name="dev-tiny", model=dataclasses.replace(
-    CPU_SMALL.model, generator_channels=(16, 8, 8, 8), occupancy_width=48, occupancy_depth=3, skinning_width=32,
-    skinning_depth=2, warp_width=16, warp_depth=2, skinning_grid=(16, 4, 16)), train=CPU_SMALL.train)
+    CPU_SMALL.model, generator_channels=(16, 8, 8, 8), generator_base=(8, 2, 8), encoding_frequencies=4, occupancy_width=48,
+    occupancy_depth=3, skinning_width=32, skinning_depth=2, warp_width=16, warp_depth=2, skinning_grid=(16, 4, 16)),
+    train=CPU_SMALL.train)  # volume and encoding pinned: the tests tuned on them must not follow cpu-small
 
 
 def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:

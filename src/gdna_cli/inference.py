@@ -30,6 +30,10 @@ class InferenceConfig:
     resolution: int = 256  # finest cells along the canonical box's longest side (the issue: 256^3)
     base_resolution: int = 32  # MISE starts at 32^3 (reference)
     level: float = 0.0  # occupancy logit of the surface: probability 0.5 (reference)
+    # Ours: MISE also refines a cell while a corner's |logit| is below logit_band x the cell diagonal (in m),
+    # on every level but the last. Sign changes alone miss parts thinner than a coarse cell (6 cm at 32^3:
+    # hands, fingers); on the shipped model 20 is the lowest band that recovers them (benchmarks/mise.py).
+    logit_band: float = 30.0
     chunk: int = 32768  # points per network call (fits caches; larger is not faster on CPU)
     bf16: bool = False  # bf16 autocast for occupancy queries (CPU or CUDA); normals and weights stay float32
     keep_largest: bool = True  # keep the largest connected component (the issue)
@@ -185,8 +189,10 @@ def extract_canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, co
     lo, hi = bounds if bounds is not None else (model.box_min.cpu().numpy(), model.box_max.cpu().numpy())
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     base = float((hi - lo).max()) / config.base_resolution
+    steps = mise_steps(config)
     verts, faces, _, stats = extract_isosurface(occupancy_field(model, betas, volume, config), lo, hi,
-                                                base_spacing=base, steps=mise_steps(config), level=config.level)
+                                                base_spacing=base, steps=steps, level=config.level,
+                                                distance_band=config.logit_band or None, band_levels=steps - 1)
     if config.keep_largest:
         verts, faces = largest_component(verts, faces)
     return verts, faces, stats

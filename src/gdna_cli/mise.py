@@ -41,15 +41,15 @@ def extract_isosurface(
     steps: int,
     level: float = 0.0,
     distance_band: float | None = None,
-    band_last_level: bool = True,
+    band_levels: int | None = None,
     batch_size: int = 262144,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, IsosurfaceStats]:
     """Extract the level set {field > level is inside} of a field over a box.
 
     field: points (N, 3) float64 -> values (N,) (larger inside); bounds: (3,) box corners;
     base_spacing: the coarse grid step; steps: subdivisions (final step = base / 2^steps).
-    band_last_level: apply the distance band when splitting into the finest cells too (off when
-    no part is thinner than twice the finest step: sign changes then find every crossing).
+    band_levels: apply the distance band only when splitting the first ``band_levels`` levels (None:
+    every level). Once cells are finer than half the thinnest part, sign changes find every crossing.
     Returns vertices (V, 3), faces (F, 3) oriented outward, the finest value grid, and stats.
     """
     bounds_min = np.asarray(bounds_min, np.float64)
@@ -77,7 +77,7 @@ def extract_isosurface(
         corner_vals = values[tuple((active[:, None, :] + _CORNERS[None]).transpose(2, 0, 1))]  # (M, 8)
         inside = corner_vals > level
         split = inside.any(1) != inside.all(1)
-        if distance_band is not None and (lvl < steps - 1 or band_last_level):
+        if distance_band is not None and (band_levels is None or lvl < band_levels):
             split |= (np.abs(corner_vals - level) < distance_band * step * np.sqrt(3.0)).any(1)
         active = active[split]
         # Upsample to the next level; evaluated values overwrite the interpolation below.
@@ -95,10 +95,36 @@ def extract_isosurface(
         known.reshape(-1)[flat] = True
         active = (2 * active[:, None, :] + _CORNERS[None]).reshape(-1, 3)
 
-    verts, faces = _marching_cubes(values, level)
+    origin = _surface_crop(values, active, level)
+    if origin is None:  # no cell can hold the surface
+        verts, faces = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    else:
+        start, stop = origin
+        verts, faces = _marching_cubes(values[tuple(slice(a, b) for a, b in zip(start, stop))], level)
+        verts = verts + start
     verts = bounds_min + verts * fine_step
     dense = int(np.prod([n * 2**steps + 1 for n in base_cells]))
     return verts, faces, values, IsosurfaceStats(counter[0], dense, values.shape)
+
+
+def _surface_crop(values: np.ndarray, cells: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The index box (start, stop) of the finest cells that may hold the surface, one point wider on every side.
+
+    Only those cells can change sign, so marching cubes on the box gives the same triangles as on
+    the whole grid, provided the box's inner faces are all outside; otherwise the whole grid.
+    cells: (M, 3) lower-corner indices of the finest active cells. None when there are none.
+    """
+    if len(cells) == 0:
+        return None
+    shape = np.array(values.shape)
+    start = np.maximum(cells.min(0) - 1, 0)
+    stop = np.minimum(cells.max(0) + 3, shape)
+    for axis in range(3):
+        for end, at_border in ((start[axis], start[axis] == 0), (stop[axis] - 1, stop[axis] == shape[axis])):
+            face = np.take(values, end, axis=axis)
+            if not at_border and (face > level).any():
+                return np.zeros(3, np.int64), shape
+    return start, stop
 
 
 def _upsample(values: np.ndarray) -> np.ndarray:

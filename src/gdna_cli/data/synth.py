@@ -208,7 +208,7 @@ def build_canonical(subject: int, seed: int, body, config: SynthConfig) -> Canon
     verts, faces, _, stats = extract_isosurface(
         clothed_field(frame, outfit), canon.min(0) - config.box_margin, canon.max(0) + config.box_margin,
         base_spacing=base, steps=config.mise_steps, level=0.0, distance_band=config.distance_band,
-        band_last_level=False,  # the thinnest part (the skirt shell, >= 10 mm) spans two final steps
+        band_levels=config.mise_steps - 1,  # the thinnest part (the skirt shell, >= 10 mm) spans two final steps
     )
     verts, faces = largest_component(verts, faces)
     w, labels = vertex_attributes(frame, outfit, weights, verts)
