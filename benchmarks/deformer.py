@@ -92,7 +92,7 @@ def main() -> None:
         ours()  # warm-up (allocator, MKL)
         start = time.perf_counter()
         fast = ours()
-        polished = deformer.polish_roots(fast, x_posed, weights_fn, transforms, args.polish)
+        polished = deformer.polish_roots(fast, x_posed, weights_fn, transforms, args.polish, model.config.duplicate_root_tol)
         t_ours = time.perf_counter() - start
         mem_ours = peak_rss_gb()
         start = time.perf_counter()

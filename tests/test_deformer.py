@@ -223,3 +223,37 @@ def test_unique_roots_keeps_one_of_each_distinct_root():
     keep = unique_roots(x, valid, tol=1e-3)
     # candidate 0 is invalid so it cannot shadow candidate 3; candidate 3 repeats candidate 1
     assert keep.tolist() == [[[False, True, True, False]]]
+
+
+def test_stacked_lookup_equals_each_subjects_own_volume():
+    """One grid_sample over subjects stacked along depth == per-subject lookups, border clamping included."""
+    from gdna_cli.grids import sample_stacked, sample_volume, stack_subjects
+
+    gen = torch.Generator().manual_seed(0)
+    volume = torch.randn(3, 5, 6, 4, 7, generator=gen)
+    lo, hi = torch.tensor([-1.0, -0.5, -2.0]), torch.tensor([1.0, 0.5, 2.0])
+    x = (torch.rand(600, 3, generator=gen) * 2.6 - 1.3) * hi  # a third outside the box
+    subject = torch.randint(3, (600,), generator=gen)
+    got = sample_stacked(stack_subjects(volume), 6, x, subject, lo, hi)
+    for s in range(3):
+        rows = subject == s
+        want = sample_volume(volume[s : s + 1], x[rows][None], lo, hi)[0]
+        torch.testing.assert_close(got[rows], want, atol=1e-5, rtol=1e-5)
+
+
+def test_polish_with_duplicates_gives_each_repeat_its_representatives_root():
+    from gdna_cli.deformer import Roots, polish_roots, root_representatives
+
+    x = torch.tensor([[[[0.0, 0, 0], [0.0002, 0, 0], [0.5, 0, 0]]]])  # candidates 0 and 1 repeat one root
+    valid = torch.tensor([[[True, True, True]]])
+    rep = root_representatives(x, valid, 1e-3)
+    assert rep.tolist() == [[[0, 0, 2]]]
+    transforms = torch.eye(4)[None, None].repeat(1, 2, 1, 1)
+    transforms[0, 1, 0, 3] = 0.1  # bone 1 moves +x
+    weights_fn = lambda p, s: torch.stack([1 - p[:, 0].clamp(0, 1), p[:, 0].clamp(0, 1)], -1)  # noqa: E731
+    posed = torch.tensor([[[0.25, 0.0, 0.0]]])
+    roots = Roots(x, valid, torch.eye(3).expand(1, 1, 3, 3, 3).clone(), 0)
+    out = polish_roots(roots, posed, weights_fn, transforms, 3, duplicate_tol=1e-3)
+    assert torch.equal(out.x[0, 0, 0], out.x[0, 0, 1])
+    full = polish_roots(roots, posed, weights_fn, transforms, 3)
+    torch.testing.assert_close(out.x[0, 0, [0, 2]], full.x[0, 0, [0, 2]])

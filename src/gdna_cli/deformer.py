@@ -20,7 +20,7 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
-from gdna_cli.grids import grid_points, sample_volume
+from gdna_cli.grids import grid_points, sample_stacked, sample_volume, stack_subjects
 
 # A skinning field: canonical points (M, 3) and the subject of each row (M,) -> weights (M, J).
 WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -49,9 +49,14 @@ def blend_transforms(weights: torch.Tensor, transforms: torch.Tensor) -> torch.T
     return torch.einsum("bmj,bjrc->bmrc", weights, transforms[:, :, :3, :])
 
 
+def matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """m: (..., 3, 3); v: (..., 3) -> (..., 3). Elementwise: batched 3x3 matmuls are slow on the CPU."""
+    return (m * v[..., None, :]).sum(-1)
+
+
 def apply_affine(blended: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """blended: (..., 3, 4); x: (..., 3) -> (..., 3)."""
-    return (blended[..., :3] @ x[..., None])[..., 0] + blended[..., 3]
+    return matvec(blended[..., :3], x) + blended[..., 3]
 
 
 def skin_points(x: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
@@ -80,13 +85,19 @@ class SkinningGrid:
     """Blended transforms on a voxel grid over a box, evaluated once per subject and step.
 
     blended: (B, 12, D, H, W) the 3x4 blended transform per voxel; weights: (B, J, D, H, W);
-    box_min, box_max: (3,) the grid's extent (x along W, y along H, z along D).
+    box_min, box_max: (3,) the grid's extent (x along W, y along H, z along D);
+    stacked: (1, 12, B*D, H, W) ``blended`` with the subjects stacked along depth (one lookup for all rows).
     """
 
     blended: torch.Tensor
     weights: torch.Tensor
     box_min: torch.Tensor
     box_max: torch.Tensor
+    stacked: torch.Tensor | None = None
+
+    def __post_init__(self):
+        if self.stacked is None:
+            self.stacked = stack_subjects(self.blended)
 
     def sample(self, field: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Trilinear lookup. field: (B, C, D, H, W); x: (B, M, 3) -> (B, M, C) (border-clamped)."""
@@ -111,11 +122,10 @@ def blend_rows(weights: torch.Tensor, transforms: torch.Tensor, subject: torch.T
 def grid_blended_fn(grid: SkinningGrid) -> BlendedFn:
     """Blended transforms looked up in the voxel grid (Fast-SNARF)."""
 
+    depth = grid.blended.shape[2]
+
     def fn(x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
-        out = x.new_empty(len(x), 3, 4)
-        for s, rows in per_subject(subject):
-            out[rows] = grid.sample(grid.blended[s : s + 1], x[rows][None])[0].reshape(-1, 3, 4)
-        return out
+        return sample_stacked(grid.stacked, depth, x, subject, grid.box_min, grid.box_max).reshape(-1, 3, 4)
 
     return fn
 
@@ -218,57 +228,83 @@ def broyden(
     """
     x = x0.clone()
     jac_inv = jac_inv0.clone()
-
-    def residual(rows: torch.Tensor, xr: torch.Tensor) -> torch.Tensor:
-        return apply_affine(blended_fn(xr, subject[rows]), xr) - target[rows]
-
-    all_rows = torch.arange(len(x), device=x.device)
-    g = residual(all_rows, x)
+    g = apply_affine(blended_fn(x, subject), x) - target
     norm = g.norm(dim=-1)
-    active = (norm >= config.tol) & (norm <= config.diverge) & torch.isfinite(norm)
+    running = lambda nrm: (nrm >= config.tol) & (nrm <= config.diverge) & torch.isfinite(nrm)  # noqa: E731
+    # The working set holds only the rows still running; finished rows are written back once.
+    idx = running(norm).nonzero(as_tuple=True)[0]
+    xa, ja, ga, sa, ta = x[idx], jac_inv[idx], g[idx], subject[idx], target[idx]
     iters = 0
     for step in range(1, config.max_iter + 1):
-        idx = active.nonzero(as_tuple=True)[0]
         if idx.numel() == 0:
             break
         iters = step
-        xa, ja, ga = x[idx], jac_inv[idx], g[idx]
-        dx = -(ja @ ga[..., None])[..., 0]
+        dx = -matvec(ja, ga)
         xn = xa + dx
-        gn = residual(idx, xn)
-        dg = gn - ga
-        j_dg = (ja @ dg[..., None])[..., 0]
+        gn = apply_affine(blended_fn(xn, sa), xn) - ta
+        j_dg = matvec(ja, gn - ga)
         denom = (dx * j_dg).sum(-1, keepdim=True)
         ok = denom.abs() > config.eps
         u = torch.where(ok, (dx - j_dg) / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(dx))
-        dx_j = (dx[..., None, :] @ ja)[..., 0, :]
-        jac_inv[idx] = ja + u[..., :, None] * dx_j[..., None, :]
-        x[idx], g[idx] = xn, gn
+        dx_j = (dx[:, :, None] * ja).sum(1)  # dx^T J^-1: (M, 3)
+        ja = ja + u[:, :, None] * dx_j[:, None, :]
         nrm = gn.norm(dim=-1)
-        norm[idx] = nrm
-        active[idx] = (nrm >= config.tol) & (nrm <= config.diverge) & torch.isfinite(nrm)
+        go = running(nrm)
+        if not bool(go.all()):
+            done = ~go
+            rows = idx[done]
+            x[rows], jac_inv[rows], norm[rows] = xn[done], ja[done], nrm[done]
+            idx, xn, ja, gn, sa, ta, nrm = idx[go], xn[go], ja[go], gn[go], sa[go], ta[go], nrm[go]
+        xa, ga = xn, gn
+    if idx.numel():  # rows still running after max_iter
+        x[idx], jac_inv[idx], norm[idx] = xa, ja, ga.norm(dim=-1)
     return x, norm < config.tol, jac_inv, iters
 
 
-def polish_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, transforms: torch.Tensor, steps: int) -> Roots:
+def polish_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, transforms: torch.Tensor, steps: int,
+                 duplicate_tol: float | None = None) -> Roots:
     """Quasi-Newton steps on the skinning field itself for the converged roots of a grid search.
 
-    x <- x - J^-1 (d(x) - x') with Broyden's final J^-1 and d from the field, not the grid: one
-    field evaluation per step takes the roots from the grid's approximation to the field's.
-    x_posed: (B, N, 3); returns new Roots (same validity).
+    x <- x - J^-1 (d(x) - x') with Broyden's final J^-1 and d from the field, not the grid, kept
+    only where it lowers |d(x) - x'|: ``steps`` + 1 field evaluations take the roots from the
+    grid's approximation to the field's.
+    With ``duplicate_tol``, a root that repeats an earlier candidate's (within the tolerance) is
+    not polished again but takes that candidate's result. x_posed: (B, N, 3); returns new Roots
+    (same validity).
     """
     b, n, k, _ = roots.x.shape
-    rows = roots.valid.reshape(-1).nonzero(as_tuple=True)[0]
+    polish = roots.valid if duplicate_tol is None else unique_roots(roots.x, roots.valid, duplicate_tol)
+    rows = polish.reshape(-1).nonzero(as_tuple=True)[0]
     subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)[rows]
     target = x_posed[:, :, None, :].expand(b, n, k, 3).reshape(-1, 3)[rows]
     jac_inv = roots.jac_inv.reshape(-1, 3, 3)[rows]
     x = roots.x.reshape(-1, 3)[rows]
     blended = field_blended_fn(weights_fn, transforms)
-    for _ in range(steps):
-        x = x - (jac_inv @ (apply_affine(blended(x, subject), x) - target)[..., None])[..., 0]
+    residual = apply_affine(blended(x, subject), x) - target
+    for _ in range(steps):  # safeguarded: a step is kept only where it lowers the residual
+        x_new = x - matvec(jac_inv, residual)
+        res_new = apply_affine(blended(x_new, subject), x_new) - target
+        better = (res_new.norm(dim=-1) < residual.norm(dim=-1))[:, None]
+        x, residual = torch.where(better, x_new, x), torch.where(better, res_new, residual)
     out = roots.x.reshape(-1, 3).clone()
     out[rows] = x
-    return Roots(out.reshape(b, n, k, 3), roots.valid, roots.jac_inv, roots.iterations)
+    out = out.reshape(b, n, k, 3)
+    if duplicate_tol is not None:
+        rep = root_representatives(roots.x, roots.valid, duplicate_tol)
+        out = torch.where(roots.valid[..., None], torch.gather(out, 2, rep[..., None].expand(b, n, k, 3)), out)
+    return Roots(out, roots.valid, roots.jac_inv, roots.iterations)
+
+
+def root_representatives(x: torch.Tensor, valid: torch.Tensor, tol: float) -> torch.Tensor:
+    """For each candidate, the first valid candidate of the same point whose root lies within ``tol`` (itself if none).
+
+    x: (B, N, K, 3); valid: (B, N, K) -> (B, N, K) long candidate indices.
+    """
+    k = x.shape[2]
+    close = (torch.cdist(x, x) < tol) & valid[..., None, :]  # (B, N, K, K): [j, i] root i valid and near root j
+    earlier = torch.ones(k, k, dtype=torch.bool, device=x.device).tril(-1)  # [j, i]: i < j
+    first = torch.where(close & earlier, torch.arange(k, device=x.device), k).min(-1).values
+    return torch.where(valid & (first < k), first, torch.arange(k, device=x.device))
 
 
 def unique_roots(x: torch.Tensor, valid: torch.Tensor, tol: float) -> torch.Tensor:
@@ -277,11 +313,7 @@ def unique_roots(x: torch.Tensor, valid: torch.Tensor, tol: float) -> torch.Tens
     Several init bones often converge to the same root; the max over candidates is unchanged
     when each distinct root is evaluated once. x: (B, N, K, 3); valid: (B, N, K) -> (B, N, K).
     """
-    k = x.shape[2]
-    close = torch.cdist(x, x) < tol  # (B, N, K, K)
-    earlier = torch.ones(k, k, dtype=torch.bool, device=x.device).tril(-1)  # [j, i]: i < j
-    repeat = (close & earlier & valid[..., None, :]).any(-1)
-    return valid & ~repeat
+    return valid & (root_representatives(x, valid, tol) == torch.arange(x.shape[2], device=x.device))
 
 
 def implicit_correction(

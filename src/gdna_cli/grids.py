@@ -25,3 +25,28 @@ def sample_volume(volume: torch.Tensor, x: torch.Tensor, box_min: torch.Tensor, 
     u = 2.0 * (x - box_min) / (box_max - box_min) - 1.0
     out = F.grid_sample(volume, u[:, :, None, None, :].to(volume.dtype), mode="bilinear", padding_mode="border", align_corners=True)
     return out[:, :, :, 0, 0].transpose(1, 2)
+
+
+def stack_subjects(volume: torch.Tensor) -> torch.Tensor:
+    """(B, C, D, H, W) -> (1, C, B*D, H, W): the subjects' volumes one above the other along depth."""
+    b, c, d, h, w = volume.shape
+    return volume.transpose(0, 1).reshape(1, c, b * d, h, w).contiguous()
+
+
+def sample_stacked(stacked: torch.Tensor, depth: int, x: torch.Tensor, subject: torch.Tensor,
+                   box_min: torch.Tensor, box_max: torch.Tensor) -> torch.Tensor:
+    """Trilinear values at rows of several subjects in one lookup, clamped at each subject's border.
+
+    stacked: (1, C, B*D, H, W) from :func:`stack_subjects` with D = ``depth``; x: (M, 3);
+    subject: (M,) long -> (M, C). Equal to :func:`sample_volume` on each subject's own volume:
+    after clamping, a row's depth index lies in [s*D, s*D + D - 1], so no weight falls on a
+    neighbouring subject's slab.
+    """
+    u = (2.0 * (x - box_min) / (box_max - box_min) - 1.0).clamp(-1.0, 1.0)
+    total = stacked.shape[2]
+    if total > depth:  # several subjects: move each row's depth coordinate into its subject's slab
+        index = (u[:, 2] + 1.0) * (0.5 * (depth - 1)) + subject.to(u.dtype) * depth
+        u = torch.cat([u[:, :2], (index * (2.0 / (total - 1)) - 1.0)[:, None]], dim=1)
+    out = F.grid_sample(stacked, u[None, :, None, None, :].to(stacked.dtype), mode="bilinear", padding_mode="border",
+                        align_corners=True)
+    return out[0, :, :, 0, 0].transpose(0, 1)
