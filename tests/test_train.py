@@ -187,6 +187,51 @@ def test_two_process_ddp_run_ends_with_identical_weights(data, tmp_path):
     assert (run / "model.pt").exists() and (run / "checkpoint.pt").exists()
 
 
+def test_kill_9_loses_at_most_one_checkpoint_interval(data, tmp_path):
+    """SIGKILL a running `gdna train`: the checkpoint is whole, within one interval of the last step, and --resume finishes."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg_path = tmp_path / "kill.toml"
+    cfg_path.write_text(
+        'preset = "cpu-small"\n[train]\nbatch_size = 2\nmax_steps = 10000\nskinning_warmup_steps = 2\n'
+        "occupancy_warmup_steps = 2\neval_points = 500\nlog_every = 1\ncheckpoint_seconds = 0.0\n"
+        "[train.skinning_prior]\ncount = 500\noccupancy_count = 500\n"
+        "[model]\ngenerator_channels = [16, 8]\noccupancy_width = 32\nskinning_width = 32\nskinning_grid = [16, 4, 16]\n"
+        "[sampling]\nnear_count = 4000\nuniform_count = 2000\nsurface_count = 500\nviews = 0\nnear_per_step = 300\n"
+        "uniform_per_step = 50\n"
+    )
+    run = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-c", "from gdna_cli.cli import main; main()", "train", str(data), "--out", str(run),
+           "--config", str(cfg_path), "--stage", "coarse"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (run / "log.jsonl").exists() and len(losses(run)) >= 6:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        os.kill(proc.pid, signal.SIGKILL)  # mid-step, possibly mid-checkpoint
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    logged = max(r["step"] for r in losses(run))
+    state = load_checkpoint(run / "checkpoint.pt")  # whole: written atomically
+    assert logged - 1 <= state["step"] <= logged  # checkpoint_seconds = 0: at most one step (the interval) is lost
+    done = subprocess.run(cmd + ["--resume", "--max-steps", str(state["step"] + 3)], capture_output=True, text=True,
+                          timeout=600, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    steps = [r["step"] for r in losses(run)]
+    assert steps == list(range(1, state["step"] + 4))  # the killed run's extra lines are dropped, then redone once
+    assert (run / "model.pt").exists() and not list(run.glob(".*.tmp"))
+
+
 def test_config_files(tmp_path):
     assert load_config(None).name == "cpu-small" and load_config("paper").model.occupancy_width == 256
     good = tmp_path / "c.toml"

@@ -207,6 +207,25 @@ def save_checkpoint(path: Path, state: dict) -> None:
         torch.save(state, tmp)
 
 
+def truncate_log(path: Path, step: int) -> None:
+    """Drop the log lines of steps after ``step`` (the resumed checkpoint's): a killed run logged them, a resumed one redoes them.
+
+    A last line cut short by the kill is dropped too.
+    """
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(record, dict) and record.get("step", 0) <= step:
+            kept.append(line)
+    with atomic_output(path) as tmp:
+        tmp.write_text("".join(line + "\n" for line in kept))
+
+
 def load_checkpoint(path: Path) -> dict:
     """Read a checkpoint safely; one-line GdnaError if it is missing, corrupt or foreign."""
     if not path.exists():
@@ -362,6 +381,10 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
                 "rng": {"torch": torch.get_rng_state(), "warp": noise.get_state()},
             })
 
+    if state is not None and dist.main:
+        truncate_log(out_dir / LOG_NAME, step)
+        for stale in out_dir.glob(".*.tmp"):  # temp files of writes a kill interrupted
+            stale.unlink(missing_ok=True)
     log = (out_dir / LOG_NAME).open("a") if dist.main else None
     bar = _progress(progress and dist.main, steps_total, step)
     last_ckpt = time.perf_counter()
