@@ -117,7 +117,9 @@ CPU_SMALL = Config(
     name="cpu-small",
     model=dataclasses.replace(
         ModelConfig(),
-        generator_channels=(64, 32, 16),  # two upsamplings: a (32, 8, 32) volume; the third cost 3/4 of a CPU step
+        generator_channels=(64, 32, 16),  # two upsamplings; the third cost 3/4 of a CPU step
+        generator_base=(8, 4, 8),  # a (32, 16, 32) volume: 5.6 cm along depth instead of 11 cm
+        encoding_frequencies=6,  # finest period 6 cm instead of 25 cm: the coarse volume alone is too smooth
         occupancy_width=128,
         occupancy_activation="relu",  # Softplus(100) costs ~3x ReLU on this CPU (reference.md)
         skinning_width=64,
