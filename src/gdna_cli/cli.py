@@ -150,8 +150,9 @@ def sample(
                                        fmt=fmt, truncation=truncation, render=not no_render, shard=shard, betas=parsed,
                                        device=device, bf16=bf16))
     avatars = [p for p in written if p.suffix == ".ply" and p.parent == out]
-    typer.echo(f"wrote {len(written)} files to {out}: {len(avatars)} avatars"
-               + (f" ({avatars[0].name} ... {avatars[-1].name})" if avatars else "")
+    names = "" if not avatars else f" ({avatars[0].name})" if len(avatars) == 1 else f" ({avatars[0].name} ... {avatars[-1].name})"
+    typer.echo(f"wrote {len(written)} file{'s' * (len(written) != 1)} to {out}: {len(avatars)} "
+               f"avatar{'s' * (len(avatars) != 1)}{names}"
                + (", renders and contact_sheet.png" if any(p.name == "contact_sheet.png" for p in written) else ""))
 
 
