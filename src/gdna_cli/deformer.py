@@ -134,9 +134,21 @@ def field_blended_fn(weights_fn: WeightsFn, transforms: torch.Tensor) -> Blended
     """Blended transforms from the skinning field itself at every call (the SNARF-style search)."""
 
     def fn(x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
-        return blend_rows(weights_fn(x, subject), transforms, subject)
+        return blend_rows(chunked_rows(weights_fn, x, subject), transforms, subject)
 
     return fn
+
+
+# Rows per skinning-field call when filling a grid or polishing: the activations of a 64-wide MLP
+# then stay in the CPU's caches (measured: 2.3x faster than one call over 8 subjects' grids).
+FIELD_CHUNK = 32768
+
+
+def chunked_rows(fn: WeightsFn, x: torch.Tensor, subject: torch.Tensor, chunk: int = FIELD_CHUNK) -> torch.Tensor:
+    """fn(x, subject) evaluated ``chunk`` rows at a time. x: (M, 3); subject: (M,) -> (M, ...)."""
+    if len(x) <= chunk:
+        return fn(x, subject)
+    return torch.cat([fn(x[i : i + chunk], subject[i : i + chunk]) for i in range(0, len(x), chunk)])
 
 
 def build_skinning_grid(
@@ -150,7 +162,7 @@ def build_skinning_grid(
     pts = grid_points(box_min, box_max, shape)  # (G, 3)
     g = len(pts)
     subject = torch.arange(b, device=pts.device).repeat_interleave(g)
-    w = weights_fn(pts.repeat(b, 1), subject)  # (B*G, J)
+    w = chunked_rows(weights_fn, pts.repeat(b, 1), subject)  # (B*G, J)
     blended = blend_rows(w, transforms, subject).reshape(b, g, 12)
     w = w.reshape(b, g, -1)
     to_grid = lambda t: t.transpose(1, 2).reshape(b, t.shape[-1], *shape).contiguous()  # noqa: E731
