@@ -56,6 +56,7 @@ def main() -> None:
     dense_config = dataclasses.replace(config, base_resolution=args.resolution)
     rows = {}
     meshes = {}
+    extract_canonical_mesh(m, betas, z, config, bounds=cube)  # warm-up (imports, allocator), not timed
     for name, cfg in (("MISE", config), ("dense", dense_config)):
         start = time.perf_counter()
         v, f, stats = extract_canonical_mesh(m, betas, z, cfg, bounds=cube)

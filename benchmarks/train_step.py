@@ -1,12 +1,13 @@
 """Benchmark one stage-one training step of cpu-small: float32 against bfloat16 autocast.
 
-Usage: python benchmarks/train_step.py [DATA] [--steps 10] [--threads 2]
+Usage: python benchmarks/train_step.py [DATA] [--steps 10] [--threads 2] [--checkpoint RUN/checkpoint.pt]
 
 Batch 8 scans x 2250 posed points (2000 near + 250 uniform), the full step: skinning grid,
 root search, implicit correction, occupancy, auxiliaries, warp loss, backward, clipping and
 Adam. Both precisions start from the same warmed-up weights and see the same batches; their
 losses are printed side by side. Without DATA, 8 synthetic subjects are made in a temporary
-folder first. Target (the core issue): at most 1.5 s per step on the 2-core machine.
+folder first. With --checkpoint (a cpu-small run on DATA), the steps start from its trained
+weights instead of the warm-ups (minutes faster, and the state a long run spends its time in). Target (the core issue): at most 1.5 s per step on the 2-core machine.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--checkpoint", type=Path, default=None, help="start from this cpu-small run's weights (same DATA)")
     args = ap.parse_args()
 
     import torch
@@ -63,7 +65,8 @@ def main() -> None:
     from gdna_cli.data.synth import synthesize
     from gdna_cli.model import GDNAModel
     from gdna_cli.targets import body_targets
-    from gdna_cli.train import warm_up_occupancy, warm_up_skinning
+    from gdna_cli.config import Config
+    from gdna_cli.train import load_checkpoint, warm_up_occupancy, warm_up_skinning
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
@@ -90,19 +93,28 @@ def main() -> None:
         targets = body_targets(body, dataset.betas, t.bone_samples_per_bone, t.skinning_prior, t.seed)
         torch.manual_seed(t.seed)
         base = GDNAModel(config.model, body.num_bones, 6, dataset.num_scans, body.bone_names)
-        warm_up_skinning(base, targets, dataset.betas, config, torch.Generator().manual_seed(2))
-        warm_up_occupancy(base, targets, dataset.betas, config, torch.Generator().manual_seed(3))
+        if args.checkpoint is not None:
+            state = load_checkpoint(args.checkpoint)
+            if Config.from_dict(state["config"]).model != config.model or len(state["ids"]) != dataset.num_scans:
+                raise SystemExit(f"{args.checkpoint}: not a run of the current cpu-small model on {data}")
+            base.load_state_dict(state["model"])
+            start = "the trained weights of " + str(args.checkpoint)
+        else:
+            warm_up_skinning(base, targets, dataset.betas, config, torch.Generator().manual_seed(2))
+            warm_up_occupancy(base, targets, dataset.betas, config, torch.Generator().manual_seed(3))
+            start = "warmed-up weights"
         rows = {}
         for name, bf16 in (("float32", False), ("bf16 autocast", True)):
             cfg = dataclasses.replace(config, train=dataclasses.replace(t, bf16_autocast=bf16))
             rows[name] = run_steps(copy.deepcopy(base), targets, cfg, batches, args.steps, args.warmup)
     fp, bf = rows["float32"], rows["bf16 autocast"]
     print(f"stage-one training step, cpu-small, batch {batch} x {config.sampling.near_per_step + config.sampling.uniform_per_step} "
-          f"points, {args.threads} threads, {args.steps} timed steps after {args.warmup}")
+          f"points, {args.threads} threads, {args.steps} timed steps after {args.warmup}, from {start}")
     print(f"{'precision':>14} {'s/step':>8} {'speed-up':>9} {'target/actual':>14} {'occ loss first':>15} {'occ loss last':>14}")
     for name, (sec, occ) in rows.items():
         print(f"{name:>14} {sec:>8.3f} {fp[0] / sec:>9.2f} {TARGET_SECONDS / sec:>14.2f} {occ[0]:>15.5f} {occ[-1]:>14.5f}")
     print(json.dumps({"benchmark": "train_step", "batch": batch, "threads": args.threads, "steps": args.steps,
+                      "from_checkpoint": args.checkpoint is not None,
                       "seconds_per_step_fp32": round(fp[0], 3), "seconds_per_step_bf16": round(bf[0], 3),
                       "bf16_speedup": round(fp[0] / bf[0], 3), "occupancy_loss_first_fp32": round(fp[1][0], 5),
                       "occupancy_loss_first_bf16": round(bf[1][0], 5), "occupancy_loss_last_fp32": round(fp[1][-1], 5),

@@ -32,8 +32,9 @@ class InferenceConfig:
     level: float = 0.0  # occupancy logit of the surface: probability 0.5 (reference)
     # Ours: MISE also refines a cell while a corner's |logit| is below logit_band x the cell diagonal (in m),
     # on every level but the last. Sign changes alone miss parts thinner than a coarse cell (6 cm at 32^3:
-    # hands, fingers); on the shipped model 20 is the lowest band that recovers them (benchmarks/mise.py).
-    logit_band: float = 30.0
+    # hands, fingers). On the shipped models (v0 and v1) 20 is the lowest band that gives the dense mesh
+    # within 0.01 mm Chamfer (benchmarks/mise.py); each +10 costs about 5% more queries.
+    logit_band: float = 20.0
     chunk: int = 32768  # points per network call (fits caches; larger is not faster on CPU)
     bf16: bool = False  # bf16 autocast for occupancy queries (CPU or CUDA); normals and weights stay float32
     keep_largest: bool = True  # keep the largest connected component (the issue)

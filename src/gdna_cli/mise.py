@@ -100,7 +100,8 @@ def extract_isosurface(
         verts, faces = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     else:
         start, stop = origin
-        verts, faces = _marching_cubes(values[tuple(slice(a, b) for a, b in zip(start, stop))], level)
+        inner = bool((start > 0).all() and (stop < np.array(values.shape)).all())  # its border is all outside
+        verts, faces = _marching_cubes(values[tuple(slice(a, b) for a, b in zip(start, stop))], level, pad=not inner)
         verts = verts + start
     verts = bounds_min + verts * fine_step
     dense = int(np.prod([n * 2**steps + 1 for n in base_cells]))
@@ -140,16 +141,17 @@ def _upsample_known(known: np.ndarray) -> np.ndarray:
     return out
 
 
-def _marching_cubes(values: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
+def _marching_cubes(values: np.ndarray, level: float, pad: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """pad: close surfaces that touch the array's border (not needed when every border value is outside)."""
     from skimage import measure
 
     if not (values.min() < level < values.max()):
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    # Pad with "outside" so surfaces touching the box are closed.
-    pad = np.pad(values, 1, mode="constant", constant_values=min(float(values.min()), level - 1.0))
-    verts, faces, _, _ = measure.marching_cubes(pad, level)
+    if pad:  # pad with "outside" so surfaces touching the box are closed
+        values = np.pad(values, 1, mode="constant", constant_values=min(float(values.min()), level - 1.0))
+    verts, faces, _, _ = measure.marching_cubes(values, level)
     # scikit-image winds faces for values decreasing inward; ours increase inward, so flip.
-    return verts - 1.0, np.ascontiguousarray(faces[:, ::-1]).astype(np.int64)
+    return verts - float(pad), np.ascontiguousarray(faces[:, ::-1]).astype(np.int64)
 
 
 def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
