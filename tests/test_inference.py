@@ -122,3 +122,14 @@ def test_shards_partition_the_run():
     for bad in ("5/5", "1", "a/b", "0/0", "-1/2"):
         with pytest.raises(GdnaError):
             parse_shard(bad)
+
+
+def test_native_bf16_follows_the_cpu_flags(tmp_path):
+    from gdna_cli.inference import native_bf16
+
+    amx, plain = tmp_path / "amx", tmp_path / "plain"
+    amx.write_text("flags\t\t: fpu avx512f amx_bf16 amx_tile\n")
+    plain.write_text("flags\t\t: fpu sse2 avx2\n")
+    cpu = torch.device("cpu")
+    assert native_bf16(cpu, amx) and not native_bf16(cpu, plain)
+    assert not native_bf16(cpu, tmp_path / "missing")  # not Linux: float32

@@ -139,8 +139,10 @@ def sample(
         None, "--betas", help="Body shape of every avatar, 6 comma-separated values in [0, 1] (gender, age, muscle, "
         "weight, height, proportions). Default: drawn from the training subjects' distribution."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
-    bf16: bool = typer.Option(False, "--bf16/--no-bf16", help="bf16 autocast for the occupancy queries (faster on "
-                              "CPUs with AMX/AVX512-BF16; benchmarks/sample.py measures the mesh change)."),
+    bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast for the occupancy queries. "
+                                        "Default: on where the hardware has native bf16 (CPUs with AMX or AVX512-BF16, "
+                                        "CUDA GPUs that support it): 1.2x faster here, meshes within 0.3 mm "
+                                        "(benchmarks/sample.py). --no-bf16 for float32 everywhere."),
 ) -> None:
     """Sample new avatars from a trained model: rigged canonical avatar files, renders, posed meshes."""
     from gdna_cli.commands import SampleRequest, run_sample

@@ -197,7 +197,7 @@ class SampleRequest:
     shard: str | None = None
     betas: object | None = None  # (6,) or None: drawn from the training betas
     device: str | None = None
-    bf16: bool = False
+    bf16: bool | None = None  # None: where the hardware has native bf16 (inference.native_bf16)
     size: int = 512
 
 
@@ -215,8 +215,8 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     from gdna_cli.body import load_body_model
     from gdna_cli.fileio import ensure_output_dir
     from gdna_cli.gltf import write_glb
-    from gdna_cli.inference import (InferenceConfig, check_model_rig, mise_steps, model_id, parse_shard, sample_avatar,
-                                    shard_indices)
+    from gdna_cli.inference import (InferenceConfig, check_model_rig, mise_steps, model_id, native_bf16, parse_shard,
+                                    sample_avatar, shard_indices)
     from gdna_cli.modelfile import default_model_path, load_model_file
     from gdna_cli.render import save_png, select_platform
 
@@ -225,10 +225,10 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
         raise GdnaError(f"--count {req.count}: must be at least 1")
     if req.truncation is not None and not req.truncation > 0:
         raise GdnaError(f"--truncation {req.truncation:g}: must be positive (a bound on |eps| of the latent draw)")
-    config = InferenceConfig(resolution=req.resolution, bf16=req.bf16)
-    mise_steps(config)
+    mise_steps(InferenceConfig(resolution=req.resolution))
     shard = parse_shard(req.shard)
     device = torch.device(req.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    config = InferenceConfig(resolution=req.resolution, bf16=native_bf16(device) if req.bf16 is None else req.bf16)
     model_path = req.model if req.model is not None else default_model_path()
     if model_path is None:
         raise GdnaError("--model is required: this install ships no default model (train one with gdna train)")

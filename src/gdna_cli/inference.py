@@ -42,6 +42,19 @@ class InferenceConfig:
     betas_range: tuple[float, float] = (0.0, 1.0)
 
 
+def native_bf16(device: torch.device, cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
+    """Whether bf16 autocast is fast on this device: a CUDA GPU with bf16, or a CPU with AMX-BF16 or AVX512-BF16."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    try:
+        flags = cpuinfo.read_text()
+    except OSError:  # not Linux: stay with float32
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
 def mise_steps(config: InferenceConfig) -> int:
     """Subdivision steps from the base to the final resolution; one-line GdnaError unless a power-of-two multiple."""
     ratio = config.resolution / config.base_resolution
