@@ -1,6 +1,7 @@
 """Benchmark body registration (`gdna fit --body-only`) on synthetic scans with GT bodies.
 
-Usage: python benchmarks/register.py DATA [--count 20] [--seed 0]
+Usage: python benchmarks/register.py DATA [--count 20] [--seed 0] [--threads 1] [--library-starts N]
+[--keep DIR]
 DATA is a `gdna synth` folder (e.g. `gdna synth --subjects 10 --poses-per-subject 2 --seed 7
 --out /tmp/reg20`). Each scan gets a random rotation (one of the 24 axis-aligned frames times a
 random turn about the body's up), a unit change (m, cm, mm in turn) and 1% outliers (debris
@@ -74,13 +75,24 @@ def main() -> None:
     ap.add_argument("data", type=Path)
     ap.add_argument("--count", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--library-starts", type=int, default=None,
+                    help="start poses from the pose library (FitConfig.library_starts; default: the config's)")
+    ap.add_argument("--keep", type=Path, default=None, help="write each scan's outputs (overlay.png, ...) to KEEP/<id>")
     args = ap.parse_args()
+    import dataclasses
+
     import torch
     import trimesh
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
+    from gdna_cli.fit.config import FitConfig
+
+    config = FitConfig()
+    if args.library_starts is not None:
+        config = dataclasses.replace(config, library_starts=args.library_starts)
     from gdna_cli.body import load_body_model
-    from gdna_cli.fit.command import register_scan
+    from gdna_cli.fit.command import register_scan, write_registration
 
     load_body_model()  # built once per process, not part of the per-scan time
     ids = sorted(p.stem for p in (args.data / "gt").glob("*.npz"))[: args.count]
@@ -95,8 +107,10 @@ def main() -> None:
             path = Path(tmp) / f"{sid}.ply"
             trimesh.Trimesh(v, f, process=False).export(path)
             start = time.perf_counter()
-            reg = register_scan(path, log=lambda m: None)
+            reg = register_scan(path, config=config, log=lambda m: None)
             seconds = time.perf_counter() - start
+            if args.keep is not None:
+                write_registration(reg, args.keep / sid)
             body = (reg.body_scan.astype(np.float64) / factor) @ rot  # back to the GT frame, metres
             gt = np.load(args.data / "gt" / f"{sid}.npz")["posed_body_vertices"]
             v2v = float(np.linalg.norm(body - gt, axis=1).mean() * 1000)
@@ -108,7 +122,8 @@ def main() -> None:
             print(f"{sid:>10} {unit:>4} {r['unit_found']:>5} {up:>3} {r['up_found']:>3} {v2v:>8.1f} "
                   f"{r['s2b_mm']:>7.1f} {r['b2s_mm']:>7.1f} {seconds:>6.1f}  {r['start']}", file=sys.stderr, flush=True)
     print(f"body registration, {len(rows)} synthetic scans of {args.data}, seed {args.seed} "
-          f"(random axis frame + turn, m/cm/mm, {OUTLIER_FRACTION:.0%} outliers)")
+          f"(random axis frame + turn, m/cm/mm, {OUTLIER_FRACTION:.0%} outliers); {args.threads} thread(s), "
+          f"{config.library_starts} library start poses")
     print(f"{'scan':>10} {'unit':>4} {'found':>5} {'up':>3} {'fnd':>3} {'v2v mm':>8} {'s2b mm':>7} {'b2s mm':>7} "
           f"{'s':>6}  best start")
     for r in rows:
@@ -125,7 +140,8 @@ def main() -> None:
                       "median_v2v_mm": round(float(np.median(v2v)), 2), "units_correct": units_ok,
                       "up_correct": up_ok, "mean_seconds": round(float(secs.mean()), 2),
                       "max_seconds": round(float(secs.max()), 2), "target_v2v_mm": TARGET_V2V_MM,
-                      "target_seconds": TARGET_SECONDS,
+                      "target_seconds": TARGET_SECONDS, "threads": args.threads,
+                      "library_starts": config.library_starts,
                       "meets_target": bool(v2v.mean() <= TARGET_V2V_MM and units_ok == up_ok == len(rows)
                                            and secs.mean() <= TARGET_SECONDS)}))
 

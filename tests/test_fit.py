@@ -182,6 +182,35 @@ def test_library_starts_are_distinct_library_frames_far_from_the_given_starts(bo
     assert list(reg.start_poses(body, config)) == names  # deterministic
 
 
+def test_bent_start_poses_bend_the_way_their_names_say_and_stay_plausible(body):
+    from gdna_cli.fit import register as reg
+
+    config = FitConfig()
+    names = [n for n, _ in config.start_bends]
+    starts = reg.start_poses(body, dataclasses.replace(config, start_poses=tuple(names)))
+    assert list(starts) == names
+    rest = body.rest(body.neutral_betas())
+    poses = torch.tensor(np.stack([np.zeros_like(starts[names[0]])] + [starts[n] for n in names]))
+    joints = body.posed_joints(rest.joints, body.bone_transforms(rest.joints, poses))  # (1 + S, J, 3)
+    at = dict(zip(["rest"] + names, joints))
+    j = body.bone_index
+    # The body faces -Y with +Z up: "forward" is a smaller y.
+    for hand in ("LeftHand", "RightHand"):
+        assert at["arms-forward"][j(hand), 1] < at["rest"][j(hand), 1] - 0.1
+    for knee in ("LeftLeg", "RightLeg"):
+        assert at["crouch"][j(knee), 1] < at["rest"][j(knee), 1] - 0.2
+    feet = lambda name: (at[name][j("LeftFoot"), 1], at[name][j("RightFoot"), 1])  # noqa: E731
+    left, right = feet("stride-left")
+    assert left < right - 0.2
+    left, right = feet("stride-right")
+    assert right < left - 0.2
+    priors = reg.make_priors(body, config)
+    b = len(names)
+    state = reg.State(torch.eye(3).expand(b, 3, 3), torch.zeros(b, 3), torch.zeros(b, 3), poses[1:],
+                      torch.full((b, 6), 0.5), torch.zeros(b), [""] * b)
+    assert torch.all(reg.pose_prior(state, config, priors) < 0.05)  # within the joint limits and hinges
+
+
 @pytest.fixture(scope="module")
 def fitted(naked, tmp_path_factory):
     """The naked body in centimetres, Y up, with 5% debris, registered with the fast config."""

@@ -66,19 +66,41 @@ class FitConfig:
     max_height_m: float = 2.5
     typical_height_m: float = 1.7
     # Yaw hypotheses about the up axis (degrees): the principal axes fix up to a sign and the
-    # facing to one of four directions (the depth axis is not always the thinnest when posed).
-    yaws_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
-    # Start poses: library names (a-pose is the rig's rest pose).
-    start_poses: tuple[str, ...] = ("a-pose", "t-pose", "arms-down")
+    # facing to one of four directions (the depth axis is not always the thinnest when posed),
+    # but a posed body's principal axes can be ~45 deg off its facing: with four yaws benchmark
+    # scan s0008_p01 ended at v2v 264 mm, with these eight (45 deg apart) at 27 mm.
+    yaws_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
+    # Start poses: library names (a-pose is the rig's rest pose), "arms-down" or start_bends
+    # names. The four bends took the benchmark's mean from 50.5 to 45.3 mm (s0001_p00 78 -> 17,
+    # s0002_p01 121 -> 54 mm; s0006_p00 121 -> 159, s0008_p00 41 -> 61 mm) at 1.5x the time.
+    start_poses: tuple[str, ...] = ("a-pose", "t-pose", "arms-down", "arms-forward", "crouch", "stride-left",
+                                    "stride-right")
     # "arms-down": the rest A-pose with both upper arms lowered by this angle (radians) about
     # the forward axis, the relaxed standing pose (without it hanging arms were lost inside the torso).
     arms_down_rad: float = 0.6
+    # Generic start poses made by bending the rest pose: name -> (bone, rotation-vector axis,
+    # radians) per bent bone (world-aligned axes: -X swings a thigh forward, +X bends a knee,
+    # -Z / +Z swing the left / right upper arm forward). Not taken from the pose library: a
+    # reach (hands in front), a crouch and a stride each way, the failure modes seen on the
+    # benchmark (arms left in the torso, legs straight under a crouch or a step). The angles are
+    # round values picked by rendering the poses (a clear reach, crouch or step, within the joint
+    # limits: tests/test_fit.py), not tuned on the benchmark.
+    start_bends: tuple[tuple[str, tuple[tuple[str, int, float], ...]], ...] = (
+        ("arms-forward", (("LeftArm", 2, -1.4), ("RightArm", 2, 1.4))),
+        ("crouch", (("LeftUpLeg", 0, -1.0), ("RightUpLeg", 0, -1.0), ("LeftLeg", 0, 1.4), ("RightLeg", 0, 1.4))),
+        ("stride-left", (("LeftUpLeg", 0, -0.5), ("RightUpLeg", 0, 0.3), ("RightLeg", 0, 0.4))),
+        ("stride-right", (("RightUpLeg", 0, -0.5), ("LeftUpLeg", 0, 0.3), ("LeftLeg", 0, 0.4))),
+    )
     # Further start poses picked from the pose library (``limit_poses``) by farthest-point
     # sampling of the limbs' local rotations away from the starts above: a reach forward or a
     # stride is not reached from an A-pose: on benchmark scan s0002_p01 (a forward reach) the
     # arms ended crossed and the body turned ~30 deg off from the A-pose (v2v 191 mm); a library
-    # start won with 47 mm. Costs: 2x the hypotheses in the first stage.
-    library_starts: int = 4
+    # start won with 47 mm. Costs: 2x the hypotheses in the first stage. Off by default: the
+    # library also made the synthetic poses, so these starts flatter the benchmark. With four
+    # yaws and no bent starts they won s0002_p01 / s0001_p00 (48 / 17 mm against 121 / 79 mm);
+    # with the eight yaws and the bent starts above, 4 of them changed no scan's result (mean
+    # 45.3 mm either way) at 1.5x the time (benchmarks/register.py --library-starts 4).
+    library_starts: int = 0
 
     # -- inside/outside -----------------------------------------------------------------
     # Winding-number grid spacing and padding (metres): 2.5 cm keeps the grid ~150k points.
@@ -89,7 +111,10 @@ class FitConfig:
     # Body points outside the scan cost this much more than inside: loose clothes must not
     # inflate the body (the issue). Outside also uses a 2x wider sigma so it keeps pulling.
     weight_outside: float = 1.0
-    weight_inside: float = 0.15
+    # Inside is not free: with 0.15 an arm hanging at the side drifted into the torso in the
+    # later stages (benchmark s0002_p00: 22 mm after the first stage, 39 mm at the end; mean of
+    # 20 scans 63 mm); 0.5 kept it out (21 mm; mean 57 mm). 1.0 was worse on 2 of 4 scans tried.
+    weight_inside: float = 0.5
     outside_sigma_factor: float = 2.0
     weight_scan_to_body: float = 1.0
     # The scan-to-body term sees 2x the stage sigma: a limb hidden inside the torso still
