@@ -24,8 +24,12 @@ TARGET_SECONDS = 1.5
 BATCH = 8
 
 
-def run_steps(core, targets, config, batches, steps: int, warmup: int) -> tuple[float, list[float]]:
-    """Seconds per step (after ``warmup`` steps) and the occupancy loss of every step."""
+def run_steps(core, targets, config, batches, steps: int, warmup: int, optimizer_state=None,
+              first_step: int = 0) -> tuple[float, list[float]]:
+    """Seconds per step (after ``warmup`` steps) and the occupancy loss of every step.
+
+    optimizer_state / first_step: continue a run's Adam state and learning-rate schedule.
+    """
     import torch
 
     from gdna_cli.train import StageOneLoss, learning_rate
@@ -33,8 +37,10 @@ def run_steps(core, targets, config, batches, steps: int, warmup: int) -> tuple[
     noise = torch.Generator().manual_seed(1)
     runner = StageOneLoss(core, targets, config, noise)
     opt = torch.optim.Adam(core.parameters(), lr=config.train.lr)
+    if optimizer_state is not None:
+        opt.load_state_dict(copy.deepcopy(optimizer_state))
     occ, times = [], []
-    for step, batch in enumerate(batches[: warmup + steps]):
+    for step, batch in enumerate(batches[: warmup + steps], start=first_step):
         start = time.perf_counter()
         for group in opt.param_groups:
             group["lr"] = learning_rate(step, config)
@@ -98,15 +104,18 @@ def main() -> None:
             if Config.from_dict(state["config"]).model != config.model or len(state["ids"]) != dataset.num_scans:
                 raise SystemExit(f"{args.checkpoint}: not a run of the current cpu-small model on {data}")
             base.load_state_dict(state["model"])
-            start = "the trained weights of " + str(args.checkpoint)
+            optimizer_state, first_step = state["optimizer"], state["step"]
+            start = "the trained weights and optimiser of " + str(args.checkpoint)
         else:
             warm_up_skinning(base, targets, dataset.betas, config, torch.Generator().manual_seed(2))
             warm_up_occupancy(base, targets, dataset.betas, config, torch.Generator().manual_seed(3))
             start = "warmed-up weights"
+            optimizer_state, first_step = None, 0
         rows = {}
         for name, bf16 in (("float32", False), ("bf16 autocast", True)):
             cfg = dataclasses.replace(config, train=dataclasses.replace(t, bf16_autocast=bf16))
-            rows[name] = run_steps(copy.deepcopy(base), targets, cfg, batches, args.steps, args.warmup)
+            rows[name] = run_steps(copy.deepcopy(base), targets, cfg, batches, args.steps, args.warmup, optimizer_state,
+                                   first_step)
     fp, bf = rows["float32"], rows["bf16 autocast"]
     print(f"stage-one training step, cpu-small, batch {batch} x {config.sampling.near_per_step + config.sampling.uniform_per_step} "
           f"points, {args.threads} threads, {args.steps} timed steps after {args.warmup}, from {start}")
