@@ -225,10 +225,10 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
         raise GdnaError(f"--count {req.count}: must be at least 1")
     if req.truncation is not None and not req.truncation > 0:
         raise GdnaError(f"--truncation {req.truncation:g}: must be positive (a bound on |eps| of the latent draw)")
-    mise_steps(InferenceConfig(resolution=req.resolution))
-    shard = parse_shard(req.shard)
     device = torch.device(req.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     config = InferenceConfig(resolution=req.resolution, bf16=native_bf16(device) if req.bf16 is None else req.bf16)
+    mise_steps(config)
+    shard = parse_shard(req.shard)
     model_path = req.model if req.model is not None else default_model_path()
     if model_path is None:
         raise GdnaError("--model is required: this install ships no default model (train one with gdna train)")

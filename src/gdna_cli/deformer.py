@@ -20,7 +20,7 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
-from gdna_cli.grids import grid_points, sample_stacked, sample_volume, stack_subjects
+from gdna_cli.grids import grid_points, sample_stacked, stack_subjects
 
 # A skinning field: canonical points (M, 3) and the subject of each row (M,) -> weights (M, J).
 WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -98,10 +98,6 @@ class SkinningGrid:
     def __post_init__(self):
         if self.stacked is None:
             self.stacked = stack_subjects(self.blended)
-
-    def sample(self, field: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """Trilinear lookup. field: (B, C, D, H, W); x: (B, M, 3) -> (B, M, C) (border-clamped)."""
-        return sample_volume(field, x, self.box_min, self.box_max)
 
 
 def per_subject(subject: torch.Tensor):
@@ -285,7 +281,8 @@ def polish_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, tra
     (same validity).
     """
     b, n, k, _ = roots.x.shape
-    polish = roots.valid if duplicate_tol is None else unique_roots(roots.x, roots.valid, duplicate_tol)
+    rep = None if duplicate_tol is None else root_representatives(roots.x, roots.valid, duplicate_tol)
+    polish = roots.valid if rep is None else roots.valid & (rep == torch.arange(k, device=rep.device))
     rows = polish.reshape(-1).nonzero(as_tuple=True)[0]
     subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)[rows]
     target = x_posed[:, :, None, :].expand(b, n, k, 3).reshape(-1, 3)[rows]
@@ -301,8 +298,7 @@ def polish_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, tra
     out = roots.x.reshape(-1, 3).clone()
     out[rows] = x
     out = out.reshape(b, n, k, 3)
-    if duplicate_tol is not None:
-        rep = root_representatives(roots.x, roots.valid, duplicate_tol)
+    if rep is not None:
         out = torch.where(roots.valid[..., None], torch.gather(out, 2, rep[..., None].expand(b, n, k, 3)), out)
     return Roots(out, roots.valid, roots.jac_inv, roots.iterations)
 
