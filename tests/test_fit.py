@@ -197,6 +197,7 @@ def test_bent_start_poses_bend_the_way_their_names_say_and_stay_plausible(body):
     # The body faces -Y with +Z up: "forward" is a smaller y.
     for hand in ("LeftHand", "RightHand"):
         assert at["arms-forward"][j(hand), 1] < at["rest"][j(hand), 1] - 0.1
+        assert at["arms-down"][j(hand), 2] < at["rest"][j(hand), 2] - 0.1
     for knee in ("LeftLeg", "RightLeg"):
         assert at["crouch"][j(knee), 1] < at["rest"][j(knee), 1] - 0.2
     feet = lambda name: (at[name][j("LeftFoot"), 1], at[name][j("RightFoot"), 1])  # noqa: E731

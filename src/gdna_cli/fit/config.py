@@ -70,14 +70,10 @@ class FitConfig:
     # but a posed body's principal axes can be ~45 deg off its facing: with four yaws benchmark
     # scan s0008_p01 ended at v2v 264 mm, with these eight (45 deg apart) at 27 mm.
     yaws_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
-    # Start poses: library names (a-pose is the rig's rest pose), "arms-down" or start_bends
-    # names. The four bends took the benchmark's mean from 50.5 to 45.3 mm (s0001_p00 78 -> 17,
+    # Start poses: library names (a-pose is the rig's rest pose) or start_bends names. The four bends took the benchmark's mean from 50.5 to 45.3 mm (s0001_p00 78 -> 17,
     # s0002_p01 121 -> 54 mm; s0006_p00 121 -> 159, s0008_p00 41 -> 61 mm) at 1.5x the time.
     start_poses: tuple[str, ...] = ("a-pose", "t-pose", "arms-down", "arms-forward", "crouch", "stride-left",
                                     "stride-right")
-    # "arms-down": the rest A-pose with both upper arms lowered by this angle (radians) about
-    # the forward axis, the relaxed standing pose (without it hanging arms were lost inside the torso).
-    arms_down_rad: float = 0.6
     # Generic start poses made by bending the rest pose: name -> (bone, rotation-vector axis,
     # radians) per bent bone (world-aligned axes: -X swings a thigh forward, +X bends a knee,
     # -Z / +Z swing the left / right upper arm forward). Not taken from the pose library: a
@@ -85,7 +81,10 @@ class FitConfig:
     # benchmark (arms left in the torso, legs straight under a crouch or a step). The angles are
     # round values picked by rendering the poses (a clear reach, crouch or step, within the joint
     # limits: tests/test_fit.py), not tuned on the benchmark.
+    # "arms-down" lowers both upper arms by 0.6 rad about the forward axis (+Y lowers the left
+    # arm): the relaxed standing pose (without it hanging arms were lost inside the torso).
     start_bends: tuple[tuple[str, tuple[tuple[str, int, float], ...]], ...] = (
+        ("arms-down", (("LeftArm", 1, 0.6), ("RightArm", 1, -0.6))),
         ("arms-forward", (("LeftArm", 2, -1.4), ("RightArm", 2, 1.4))),
         ("crouch", (("LeftUpLeg", 0, -1.0), ("RightUpLeg", 0, -1.0), ("LeftLeg", 0, 1.4), ("RightLeg", 0, 1.4))),
         ("stride-left", (("LeftUpLeg", 0, -0.5), ("RightUpLeg", 0, 0.3), ("RightLeg", 0, 0.4))),

@@ -340,8 +340,7 @@ def make_priors(body: BodyModel, config: FitConfig = FitConfig()) -> Priors:
 
 
 def start_poses(body: BodyModel, config: FitConfig) -> dict[str, np.ndarray]:
-    """The start poses of config.start_poses: library names, "arms-down" or a name of
-    config.start_bends. Each (J, 3)."""
+    """The start poses of config.start_poses: library names or names of config.start_bends. Each (J, 3)."""
     from gdna_cli.poses import load_pose
 
     bends = dict(config.start_bends)
@@ -351,10 +350,6 @@ def start_poses(body: BodyModel, config: FitConfig) -> dict[str, np.ndarray]:
             pose = np.zeros((body.num_bones, 3), np.float32)
             for bone, axis, angle in bends[name]:
                 pose[body.bone_index(bone), axis] = angle
-        elif name == "arms-down":
-            pose = np.zeros((body.num_bones, 3), np.float32)
-            pose[body.bone_index("LeftArm"), 1] = config.arms_down_rad  # +Y lowers the left arm
-            pose[body.bone_index("RightArm"), 1] = -config.arms_down_rad
         else:
             pose = np.asarray(load_pose(name).rotvec[0], np.float32)
         out[name] = pose
