@@ -32,18 +32,17 @@ def run_steps(core, targets, config, batches, steps: int, warmup: int, optimizer
     """
     import torch
 
-    from gdna_cli.train import StageOneLoss, learning_rate
+    from gdna_cli.train import StageOneLoss, make_optimizer, set_learning_rates
 
     noise = torch.Generator().manual_seed(1)
     runner = StageOneLoss(core, targets, config, noise)
-    opt = torch.optim.Adam(core.parameters(), lr=config.train.lr)
+    opt = make_optimizer(core, config)
     if optimizer_state is not None:
         opt.load_state_dict(copy.deepcopy(optimizer_state))
     occ, times = [], []
     for step, batch in enumerate(batches[: warmup + steps], start=first_step):
         start = time.perf_counter()
-        for group in opt.param_groups:
-            group["lr"] = learning_rate(step, config)
+        set_learning_rates(opt, step, config)
         losses = runner(batch, step)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()

@@ -275,3 +275,35 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path
     assert state["step"] == 3
     assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
     assert not (run / "model.pt").exists()
+
+
+def test_latent_codes_and_style_layers_learn_from_the_zero_start():
+    """Zero-initialised codes must still get gradients (a zero style weight would be a saddle point)."""
+    from gdna_cli.model import GDNAModel
+    from gdna_cli.train import learning_rate, make_optimizer
+
+    torch.manual_seed(0)
+    cfg = CPU_SMALL
+    names = _bone_names()
+    core = GDNAModel(cfg.model, len(names), 6, 4, names)
+    z = core.z_shape(torch.arange(4))
+    assert bool((z == 0).all())
+    volume = core.features(z)
+    assert torch.allclose(volume[0], volume[3])  # equal codes, equal volumes at the start
+    target = torch.randn_like(volume)
+    opt = make_optimizer(core, cfg)
+    ((volume - target) ** 2).mean().backward()
+    assert float(core.z_shape.weight.grad.abs().sum()) > 0  # the codes move first ...
+    opt.step()
+    opt.zero_grad()
+    ((core.features(core.z_shape(torch.arange(4))) - target) ** 2).mean().backward()
+    assert float(core.generator.norm0.style.weight.grad.abs().sum()) > 0  # ... then the style layers
+    rates = sorted(g["lr"] for g in opt.param_groups)
+    assert rates == sorted([cfg.train.lr, cfg.train.lr_latent])
+    assert learning_rate(cfg.train.lr_decay_steps, cfg, cfg.train.lr_latent) == pytest.approx(cfg.train.lr_latent * cfg.train.lr_min_ratio)
+
+
+def _bone_names():
+    from gdna_cli.body import load_body_model
+
+    return load_body_model().bone_names

@@ -68,6 +68,7 @@ class ModelConfig:
 class TrainConfig:
     batch_size: int = 16  # reference: 16 per GPU
     lr: float = 1e-3  # reference: Adam 1e-3
+    lr_latent: float = 1e-2  # ours: the auto-decoder codes (reference: lr); each code sees a gradient only when its scan is in the batch
     lr_decay_steps: int = 100_000  # ours: cosine decay to lr_min over this many steps
     lr_min_ratio: float = 0.1
     grad_clip: float = 0.1  # reference

@@ -32,7 +32,7 @@ from gdna_cli.fileio import atomic_output, ensure_output_dir
 from gdna_cli.modelfile import write_model_file
 from gdna_cli.targets import BodyTargets, body_targets
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: two optimizer groups (networks, latent codes)
 CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "log.jsonl"
 EVAL_CHUNK = 4096  # posed points per evaluation call
@@ -180,10 +180,29 @@ def warm_up_occupancy(core, targets: BodyTargets, betas: torch.Tensor, config: C
     return float(loss.detach())
 
 
-def learning_rate(step: int, config: Config) -> float:
+def learning_rate(step: int, config: Config, base: float | None = None) -> float:
+    """The cosine schedule at a step (0-based) for a group whose initial rate is ``base`` (default: ``train.lr``)."""
     t = config.train
     progress = min(step / max(t.lr_decay_steps, 1), 1.0)
-    return t.lr * (t.lr_min_ratio + (1 - t.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+    return (t.lr if base is None else base) * (t.lr_min_ratio + (1 - t.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def make_optimizer(core, config: Config) -> torch.optim.Adam:
+    """Adam over two groups: the networks at ``train.lr`` and the latent codes at ``train.lr_latent``.
+
+    Each group keeps its initial rate as ``base_lr`` for :func:`set_learning_rates`.
+    """
+    t = config.train
+    latents = [core.z_shape.weight, core.z_detail.weight]
+    ids = {id(p) for p in latents}
+    networks = [p for p in core.parameters() if id(p) not in ids]
+    return torch.optim.Adam([{"params": networks, "lr": t.lr, "base_lr": t.lr},
+                             {"params": latents, "lr": t.lr_latent, "base_lr": t.lr_latent}])
+
+
+def set_learning_rates(optimizer: torch.optim.Optimizer, step: int, config: Config) -> None:
+    for group in optimizer.param_groups:
+        group["lr"] = learning_rate(step, config, group["base_lr"])
 
 
 # --------------------------------------------------------------------------------------
@@ -354,7 +373,7 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
 
     torch.manual_seed(t.seed)
     model = GDNAModel(config.model, body.num_bones, len(dataset.betas[0]), dataset.num_scans, body.bone_names).to(dev)
-    optimizer = torch.optim.Adam(model.parameters(), lr=t.lr)
+    optimizer = make_optimizer(model, config)
     step, epoch, position, seconds = 0, 0, 0, 0.0
     if state is not None:
         model.load_state_dict(state["model"])
@@ -393,8 +412,7 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
         while step < steps_total:
             epoch, position, data = next(batches)
             started = time.perf_counter()
-            for group in optimizer.param_groups:
-                group["lr"] = learning_rate(step, config)
+            set_learning_rates(optimizer, step, config)
             data = {k: v.to(dev) for k, v in data.items()}
             losses = runner(data, step)
             if not torch.isfinite(losses["total"]):

@@ -19,7 +19,9 @@ class AdaIN(nn.Module):
         super().__init__()
         self.norm = nn.InstanceNorm3d(channels, affine=False)
         self.style = nn.Linear(z_dim, 2 * channels)
-        nn.init.zeros_(self.style.weight)
+        # The weight keeps nn.Linear's random init (StyleGAN's affine style layer): with the codes
+        # starting at zero, a zero weight would be a saddle point where neither the codes nor the
+        # weight get a gradient. The bias starts the modulation at the identity.
         with torch.no_grad():
             self.style.bias[:channels] = 1.0
             self.style.bias[channels:] = 0.0
