@@ -8,9 +8,9 @@ default) for the same posed points of the same model:
   trilinearly inside Broyden (the model's settings: Fast-SNARF's 10 iterations, tol 1e-4);
 - (b) SNARF-style: the skinning MLP (and the size warp) evaluated inside every Broyden
   iteration, up to 50 iterations with SNARF's tol 1e-5.
-Then (a)'s converged roots get ``--polish`` Newton steps on the MLP (the training path's
-implicit correction does the same step), and the roots of points converged in both are
-compared. Points are sampled near the body surface posed by a library pose (1 cm noise).
+Then (a)'s converged roots are refined by Broyden on the MLP itself, from the grid's roots and
+final inverse Jacobians (distinct roots only; rows already within tol cost one evaluation), and
+the roots of candidates converged in both are compared. Points are sampled near the body surface posed by a library pose (1 cm noise).
 Targets (the core issue): (a) at most 2 s for 100k points, at least 15x faster than (b), more
 than 99% of roots within 1 mm, peak memory under 1.5 GB.
 """
@@ -18,6 +18,7 @@ than 99% of roots within 1 mm, peak memory under 1.5 GB.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import resource
 import tempfile
@@ -43,7 +44,8 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--pose", default="walk")
     ap.add_argument("--frame", type=int, default=8)
-    ap.add_argument("--polish", type=int, default=2, help="Newton steps on the MLP after the grid search")
+    ap.add_argument("--refine-iters", type=int, default=None,
+                    help="Broyden iterations on the MLP after the grid search (default: the model's broyden_iters)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -92,7 +94,8 @@ def main() -> None:
         ours()  # warm-up (allocator, MKL)
         start = time.perf_counter()
         fast = ours()
-        polished = deformer.polish_roots(fast, x_posed, weights_fn, transforms, args.polish, model.config.duplicate_root_tol)
+        refine_cfg = dataclasses.replace(model.broyden, max_iter=args.refine_iters or model.broyden.max_iter)
+        polished = deformer.refine_roots(fast, x_posed, weights_fn, transforms, refine_cfg, model.config.duplicate_root_tol)
         t_ours = time.perf_counter() - start
         mem_ours = peak_rss_gb()
         start = time.perf_counter()
@@ -106,11 +109,11 @@ def main() -> None:
     print(f"correspondence search, {args.points} posed points x {k} init bones, pose {args.pose}[{frame}], "
           f"{args.threads} threads; model: {description}")
     print(f"{'search':>34} {'seconds':>8} {'points/s':>10} {'speed-up':>9} {'converged':>10}")
-    rows = [("(a) ours: grid + %d MLP polish" % args.polish, t_ours, polished), ("(b) SNARF-style: MLP every iteration", t_snarf, slow)]
+    rows = [("(a) ours: grid, then MLP refinement", t_ours, polished), ("(b) SNARF-style: MLP every iteration", t_snarf, slow)]
     for name, sec, roots in rows:
         print(f"{name:>34} {sec:>8.2f} {args.points / sec:>10.0f} {t_snarf / sec:>9.2f} {float(roots.valid.float().mean()):>10.3f}")
-    print(f"roots converged in both: {int(both.sum())}; within 1 mm after polish: {agree:.4f} "
-          f"(before polish: {float((gap_raw < AGREEMENT_TOL).float().mean()):.4f}); median gap {float(gap.median()):.2e} m")
+    print(f"roots converged in both: {int(both.sum())}; within 1 mm after refinement: {agree:.4f} "
+          f"(grid roots before refinement: {float((gap_raw < AGREEMENT_TOL).float().mean()):.4f}); median gap {float(gap.median()):.2e} m")
     print(f"peak RSS after (a): {mem_ours:.2f} GB; after (b): {peak_rss_gb():.2f} GB")
     figures = {"benchmark": "deformer", "points": args.points, "init_bones": k, "threads": args.threads,
                "seconds_ours": round(t_ours, 3), "seconds_snarf": round(t_snarf, 3), "speedup": round(t_snarf / t_ours, 2),

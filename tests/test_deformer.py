@@ -193,9 +193,9 @@ def test_posed_normals_match_finite_differences_of_a_posed_surface():
     assert torch.rad2deg(torch.acos((exact * fd).sum(-1).clamp(-1, 1))).max() < 0.01  # ... the Jacobian does not
 
 
-def test_polished_grid_roots_match_the_field_roots():
-    """A coarse grid's roots are off the field's; a few polish steps on the field bring them back."""
-    from gdna_cli.deformer import polish_roots
+def test_refined_grid_roots_match_the_field_roots():
+    """A coarse grid's roots are off the field's; Broyden continued on the field brings them back."""
+    from gdna_cli.deformer import refine_roots
 
     weights_fn = two_bone_weights(torch.tensor(8.0))
     transforms = two_bone_transforms(torch.tensor(math.radians(70)))
@@ -210,9 +210,11 @@ def test_polished_grid_roots_match_the_field_roots():
         return (forward(x, weights_fn, transforms) - posed[0][rows]).norm(dim=-1)
 
     before = field_error(roots)
-    after = field_error(polish_roots(roots, posed, weights_fn, transforms, steps=3))
+    refined = refine_roots(roots, posed, weights_fn, transforms, BroydenConfig())
+    after = field_error(refined)
     assert before.median() > 1e-3  # the coarse grid really is off
-    assert (after < 1e-4).float().mean() > 0.99  # the search tolerance
+    assert bool((after < 1e-4).all())  # every root still valid is one of the field's, to the search tolerance
+    assert refined.valid.sum() > 0.99 * roots.valid.sum()  # and almost all converged on the field
 
 
 def test_unique_roots_keeps_one_of_each_distinct_root():
@@ -241,8 +243,8 @@ def test_stacked_lookup_equals_each_subjects_own_volume():
         torch.testing.assert_close(got[rows], want, atol=1e-5, rtol=1e-5)
 
 
-def test_polish_with_duplicates_gives_each_repeat_its_representatives_root():
-    from gdna_cli.deformer import Roots, polish_roots, root_representatives
+def test_refinement_with_duplicates_gives_each_repeat_its_representatives_root():
+    from gdna_cli.deformer import Roots, refine_roots, root_representatives
 
     x = torch.tensor([[[[0.0, 0, 0], [0.0002, 0, 0], [0.5, 0, 0]]]])  # candidates 0 and 1 repeat one root
     valid = torch.tensor([[[True, True, True]]])
@@ -253,7 +255,10 @@ def test_polish_with_duplicates_gives_each_repeat_its_representatives_root():
     weights_fn = lambda p, s: torch.stack([1 - p[:, 0].clamp(0, 1), p[:, 0].clamp(0, 1)], -1)  # noqa: E731
     posed = torch.tensor([[[0.25, 0.0, 0.0]]])
     roots = Roots(x, valid, torch.eye(3).expand(1, 1, 3, 3, 3).clone(), 0)
-    out = polish_roots(roots, posed, weights_fn, transforms, 3, duplicate_tol=1e-3)
-    assert torch.equal(out.x[0, 0, 0], out.x[0, 0, 1])
-    full = polish_roots(roots, posed, weights_fn, transforms, 3)
+    out = refine_roots(roots, posed, weights_fn, transforms, BroydenConfig(), duplicate_tol=1e-3)
+    assert torch.equal(out.x[0, 0, 0], out.x[0, 0, 1]) and bool(out.valid[0, 0, 0] == out.valid[0, 0, 1])
+    full = refine_roots(roots, posed, weights_fn, transforms, BroydenConfig())
     torch.testing.assert_close(out.x[0, 0, [0, 2]], full.x[0, 0, [0, 2]])
+    assert bool(out.valid.all())
+    # the root of 0.25 = x + 0.1 x (w_1 = x): x = 0.25 / 1.1
+    torch.testing.assert_close(out.x[0, 0, :, 0], torch.full((3,), 0.25 / 1.1), atol=1e-4, rtol=0)

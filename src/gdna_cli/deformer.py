@@ -269,38 +269,34 @@ def broyden(
     return x, norm < config.tol, jac_inv, iters
 
 
-def polish_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, transforms: torch.Tensor, steps: int,
-                 duplicate_tol: float | None = None) -> Roots:
-    """Quasi-Newton steps on the skinning field itself for the converged roots of a grid search.
+def refine_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, transforms: torch.Tensor,
+                 config: BroydenConfig, duplicate_tol: float | None = None) -> Roots:
+    """Broyden continued on the skinning field itself from the converged roots of a grid search.
 
-    x <- x - J^-1 (d(x) - x') with Broyden's final J^-1 and d from the field, not the grid, kept
-    only where it lowers |d(x) - x'|: ``steps`` + 1 field evaluations take the roots from the
-    grid's approximation to the field's.
-    With ``duplicate_tol``, a root that repeats an earlier candidate's (within the tolerance) is
-    not polished again but takes that candidate's result. x_posed: (B, N, 3); returns new Roots
-    (same validity).
+    The grid's roots are a few mm off the field's where the weights change faster than a voxel;
+    from there, with Broyden's final J^-1 as the start, a few field iterations converge, and only
+    the rows still above ``config.tol`` are evaluated again. A root is valid when it converged on
+    the field. With ``duplicate_tol``, a root that repeats an earlier candidate's (within the
+    tolerance) is not refined again but takes that candidate's result. x_posed: (B, N, 3);
+    returns new Roots.
     """
     b, n, k, _ = roots.x.shape
     rep = None if duplicate_tol is None else root_representatives(roots.x, roots.valid, duplicate_tol)
-    polish = roots.valid if rep is None else roots.valid & (rep == torch.arange(k, device=rep.device))
-    rows = polish.reshape(-1).nonzero(as_tuple=True)[0]
+    refine = roots.valid if rep is None else roots.valid & (rep == torch.arange(k, device=rep.device))
+    rows = refine.reshape(-1).nonzero(as_tuple=True)[0]
     subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)[rows]
     target = x_posed[:, :, None, :].expand(b, n, k, 3).reshape(-1, 3)[rows]
-    jac_inv = roots.jac_inv.reshape(-1, 3, 3)[rows]
-    x = roots.x.reshape(-1, 3)[rows]
-    blended = field_blended_fn(weights_fn, transforms)
-    residual = apply_affine(blended(x, subject), x) - target
-    for _ in range(steps):  # safeguarded: a step is kept only where it lowers the residual
-        x_new = x - matvec(jac_inv, residual)
-        res_new = apply_affine(blended(x_new, subject), x_new) - target
-        better = (res_new.norm(dim=-1) < residual.norm(dim=-1))[:, None]
-        x, residual = torch.where(better, x_new, x), torch.where(better, res_new, residual)
-    out = roots.x.reshape(-1, 3).clone()
-    out[rows] = x
-    out = out.reshape(b, n, k, 3)
-    if rep is not None:
-        out = torch.where(roots.valid[..., None], torch.gather(out, 2, rep[..., None].expand(b, n, k, 3)), out)
-    return Roots(out, roots.valid, roots.jac_inv, roots.iterations)
+    x, converged, jac_inv, iters = broyden(roots.x.reshape(-1, 3)[rows], roots.jac_inv.reshape(-1, 3, 3)[rows], target,
+                                           subject, field_blended_fn(weights_fn, transforms), config)
+    out_x, out_j = roots.x.reshape(-1, 3).clone(), roots.jac_inv.reshape(-1, 3, 3).clone()
+    valid = torch.zeros(b * n * k, dtype=torch.bool, device=x.device)
+    out_x[rows], out_j[rows], valid[rows] = x, jac_inv, converged
+    out_x, out_j, valid = out_x.reshape(b, n, k, 3), out_j.reshape(b, n, k, 3, 3), valid.reshape(b, n, k)
+    if rep is not None:  # repeats take their representative's result
+        out_x = torch.where(roots.valid[..., None], torch.gather(out_x, 2, rep[..., None].expand(b, n, k, 3)), out_x)
+        out_j = torch.where(roots.valid[..., None, None], torch.gather(out_j, 2, rep[..., None, None].expand(b, n, k, 3, 3)), out_j)
+        valid = roots.valid & torch.gather(valid, 2, rep)
+    return Roots(out_x, valid, out_j, iters)
 
 
 def root_representatives(x: torch.Tensor, valid: torch.Tensor, tol: float) -> torch.Tensor:
