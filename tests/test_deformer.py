@@ -243,6 +243,25 @@ def test_stacked_lookup_equals_each_subjects_own_volume():
         torch.testing.assert_close(got[rows], want, atol=1e-5, rtol=1e-5)
 
 
+def test_lookups_split_over_threads_equal_one_lookup(monkeypatch):
+    from gdna_cli import grids
+
+    gen = torch.Generator().manual_seed(1)
+    volume = torch.randn(1, 12, 8, 5, 9, generator=gen)
+    u = torch.rand(1001, 3, generator=gen) * 2.2 - 1.1
+    monkeypatch.setattr(grids, "ROWS_PER_THREAD", 100)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = grids._lookup_rows(volume, u)
+        torch.set_num_threads(3)  # 3 parts of 334 rows, the last one padded
+        split = grids._lookup_rows(volume, u)
+    finally:
+        torch.set_num_threads(threads)
+    assert split.shape == (1001, 12)
+    torch.testing.assert_close(split, one, atol=0, rtol=0)
+
+
 def test_refinement_with_duplicates_gives_each_repeat_its_representatives_root():
     from gdna_cli.deformer import Roots, refine_roots, root_representatives
 

@@ -22,8 +22,10 @@ def grid_points(box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, 
 
 def sample_volume(volume: torch.Tensor, x: torch.Tensor, box_min: torch.Tensor, box_max: torch.Tensor) -> torch.Tensor:
     """Trilinear values at points, clamped at the border. volume: (B, C, D, H, W); x: (B, N, 3) -> (B, N, C)."""
-    u = 2.0 * (x - box_min) / (box_max - box_min) - 1.0
-    out = F.grid_sample(volume, u[:, :, None, None, :].to(volume.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+    u = (2.0 * (x - box_min) / (box_max - box_min) - 1.0).to(volume.dtype)
+    if volume.shape[0] == 1:  # one subject: split its rows over the threads
+        return _lookup_rows(volume, u[0])[None]
+    out = F.grid_sample(volume, u[:, :, None, None, :], mode="bilinear", padding_mode="border", align_corners=True)
     return out[:, :, :, 0, 0].transpose(1, 2)
 
 
@@ -47,6 +49,24 @@ def sample_stacked(stacked: torch.Tensor, depth: int, x: torch.Tensor, subject: 
     if total > depth:  # several subjects: move each row's depth coordinate into its subject's slab
         index = (u[:, 2] + 1.0) * (0.5 * (depth - 1)) + subject.to(u.dtype) * depth
         u = torch.cat([u[:, :2], (index * (2.0 / (total - 1)) - 1.0)[:, None]], dim=1)
-    out = F.grid_sample(stacked, u[None, :, None, None, :].to(stacked.dtype), mode="bilinear", padding_mode="border",
-                        align_corners=True)
-    return out[0, :, :, 0, 0].transpose(0, 1)
+    return _lookup_rows(stacked, u.to(stacked.dtype))
+
+
+# PyTorch's CPU 3D grid_sample runs its batch entries in parallel and each entry serially: rows
+# are split into one batch entry per thread (of the same volume, expanded without a copy) when
+# each gets at least this many.
+ROWS_PER_THREAD = 16384
+
+
+def _lookup_rows(volume: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Trilinear lookups of rows in one volume. volume: (1, C, D, H, W); u: (M, 3) in [-1, 1] -> (M, C)."""
+    m = len(u)
+    parts = min(torch.get_num_threads(), m // ROWS_PER_THREAD) if volume.device.type == "cpu" else 1
+    if parts <= 1:
+        out = F.grid_sample(volume, u[None, :, None, None, :], mode="bilinear", padding_mode="border", align_corners=True)
+        return out[0, :, :, 0, 0].transpose(0, 1)
+    rows = -(-m // parts)
+    u = torch.cat([u, u.new_zeros(parts * rows - m, 3)])
+    out = F.grid_sample(volume.expand(parts, -1, -1, -1, -1), u.reshape(parts, rows, 1, 1, 3), mode="bilinear",
+                        padding_mode="border", align_corners=True)
+    return out[:, :, :, 0, 0].transpose(1, 2).reshape(parts * rows, -1)[:m]
