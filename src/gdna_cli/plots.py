@@ -10,8 +10,11 @@ import numpy as np
 
 PLOT_SIZE = (900, 500)
 MARGIN = 60
-COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
-CURVES = ("total", "occupancy", "warp", "joint_skinning", "bone_occupancy")
+LEGEND_WIDTH = 170  # a column right of the axes, so that names never cover curves
+COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75), (127, 127, 127)]
+# Every logged loss; "latent" is the unweighted mean squared norm of the codes.
+CURVES = ("total", "occupancy", "body_skinning", "warp", "joint_skinning", "bone_occupancy", "latent")
+LABELS = {"latent": "latent |z|^2"}
 
 
 def write_loss_plot(log_path: Path, out_path: Path) -> Path | None:
@@ -32,7 +35,7 @@ def write_loss_plot(log_path: Path, out_path: Path) -> Path | None:
     lo, hi = math.log10(values.min()), math.log10(values.max())
     hi = hi if hi > lo else lo + 1
     w, h = PLOT_SIZE
-    x0, x1, y0, y1 = MARGIN, w - MARGIN // 2, h - MARGIN, MARGIN // 2
+    x0, x1, y0, y1 = MARGIN, w - LEGEND_WIDTH, h - MARGIN, MARGIN // 2
     s0, s1 = steps.min(), max(steps.max(), steps.min() + 1)
 
     def xy(step, value):
@@ -46,11 +49,13 @@ def write_loss_plot(log_path: Path, out_path: Path) -> Path | None:
             draw.text((5, y - 6), f"1e{decade}", fill=(0, 0, 0))
     draw.text((x0, y0 + 10), f"step {int(s0)}", fill=(0, 0, 0))
     draw.text((x1 - 80, y0 + 10), f"step {int(s1)}", fill=(0, 0, 0))
+    draw.text((x1 + 12, y0 + 10), "losses, log scale", fill=(0, 0, 0))
     for i, (name, v) in enumerate(series.items()):
         ok = np.isfinite(v) & (v > 0)
         pts = [xy(s, val) for s, val in zip(steps[ok], v[ok])]
         colour = COLOURS[i % len(COLOURS)]
         if len(pts) > 1:
             draw.line(pts, fill=colour, width=2)
-        draw.text((x1 - 150, y1 + 10 + 14 * i), name, fill=colour)
+        draw.line([x1 + 12, y1 + 17 + 16 * i, x1 + 32, y1 + 17 + 16 * i], fill=colour, width=2)
+        draw.text((x1 + 38, y1 + 10 + 16 * i), LABELS.get(name, name), fill=colour)
     return save_png(out_path, np.asarray(img))
