@@ -149,3 +149,42 @@ class FitConfig:
     # body's shape is linearised around the current betas at each stage start).
     betas_fd_step: float = 0.05
     seed: int = 0
+
+    # -- limb search ----------------------------------------------------------------------
+    # After the stage named ``limb_search_after``, each limb of the best hypothesis is re-seeded
+    # in turn: its upper bone (upper arm, thigh) is pointed along each direction below, the
+    # bones below it straightened and the hinge (elbow, knee) bent by the given flexion; all
+    # candidates (one limb changed each, plus the unchanged best) are optimised together for
+    # ``limb_stage``, and each limb takes the direction whose candidate ends with the lowest
+    # loss, if it beats the unchanged one by ``limb_min_gain``. Gradient steps alone leave a limb
+    # inside the torso or the clothes of another limb (a local minimum); the loss ranks the true
+    # pose first (benchmark scans s0005_p01 / s0009_p00: 0.186 / 0.169 from the GT pose against
+    # 0.282 / 0.232 for the fits that lost an arm). Directions are in the body frame (+X the
+    # body's left, -Y front, +Z up) for the left limb, the right one mirrors X; (x, y, z, hinge
+    # flexion rad). Round directions covering where a limb can point, not tuned on the benchmark:
+    # arm hanging, out (T), up, forward, forward-down, back-down, across the front, forward-up.
+    limb_search_after: str = "pose"
+    limb_arm_directions: tuple[tuple[float, float, float, float], ...] = (
+        (0.2, 0.0, -1.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.4, 0.0, 1.0, 0.0), (0.3, -1.0, 0.0, 0.0),
+        (0.3, -0.7, -0.7, 0.0), (0.3, 0.6, -0.8, 0.0), (-0.3, -0.8, -0.5, 1.0), (0.3, -0.7, 0.7, 0.0))
+    # Legs: straight down, forward 45 deg, forward 90 deg with the knee bent 90 deg (sitting,
+    # a raised knee), back 30 deg with the knee bent 90 deg (the back leg of a run), out 35 deg.
+    limb_leg_directions: tuple[tuple[float, float, float, float], ...] = (
+        (0.08, 0.0, -1.0, 0.0), (0.1, -0.7, -0.7, 0.0), (0.1, -1.0, 0.0, 1.57), (0.1, 0.5, -0.87, 1.57),
+        (0.57, 0.0, -0.82, 0.0))
+    # The refine stage's sigma: at the pose stage's 0.05 the loss barely told the arms apart
+    # (s0009_p00, the GT pose on the fit's body: 0.1257 against 0.1288 after 120 steps; at 0.02:
+    # 0.4235 against 0.4441); on 6 failing benchmark scans 0.05 changed no limb.
+    limb_stage: StageConfig = StageConfig("limbs", steps=40, body_points=1000, scan_points=2000, sigma=0.02,
+                                          lr_rot=0.01, lr_transl=0.005, lr_pose=0.03, lr_betas=0.0, keep=1)
+    # A limb's candidate must beat the unchanged pose by this loss (about the spread between
+    # candidates that end in the same pose) to be taken.
+    limb_min_gain: float = 0.002
+    # Steps of the run that scores the merged pose (limbs from several candidates, never
+    # optimised together) against the unchanged and the best single candidate: merging all
+    # four winners of benchmark scan s0005_p01 took it from 99 to 146 mm.
+    limb_check_steps: int = 15
+    # Rounds of the limb search (each starts from the last one's result). A second round
+    # changed little on 6 failing benchmark scans (mean 78.6 -> 80.1 mm, with fewer start
+    # poses) at +4.5 s per scan.
+    limb_rounds: int = 1
