@@ -163,8 +163,6 @@ class FitConfig:
     # body's left, -Y front, +Z up) for the left limb, the right one mirrors X; (x, y, z, hinge
     # flexion rad). Round directions covering where a limb can point, not tuned on the benchmark:
     # arm hanging, out (T), up, forward, forward-down, back-down, across the front, forward-up.
-    # The flexion is added to the rest pose's (elbows bent ~43 deg, knees ~10 deg); measuring it
-    # from the straight limb instead (straight arms) gave the benchmark 46.5 mm against 44.4.
     limb_search_after: str = "pose"
     limb_arm_directions: tuple[tuple[float, float, float, float], ...] = (
         (0.2, 0.0, -1.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.4, 0.0, 1.0, 0.0), (0.3, -1.0, 0.0, 0.0),
