@@ -212,55 +212,6 @@ def test_bent_start_poses_bend_the_way_their_names_say_and_stay_plausible(body):
     assert torch.all(reg.pose_prior(state, config, priors) < 0.05)  # within the joint limits and hinges
 
 
-def test_limb_candidates_point_each_limb_where_asked_and_keep_the_rest(body):
-    from gdna_cli.fit import register as reg
-
-    config = FitConfig()
-    pose = torch.zeros(body.num_bones, 3)
-    pose[body.bone_index("Spine1"), 2] = 0.5  # a twisted chest: arm targets go through it
-    pose[body.bone_index("Head"), 0] = 0.3
-    poses, owner = reg.limb_candidates(body, config, pose)
-    arms, legs = len(config.limb_arm_directions), len(config.limb_leg_directions)
-    assert poses.shape == (1 + 2 * arms + 2 * legs, body.num_bones, 3)
-    assert torch.equal(poses[0], pose) and owner[0] == -1
-    assert [int((owner == k).sum()) for k in range(4)] == [arms, arms, legs, legs]
-    rest = body.rest(body.neutral_betas())
-    rj = rest.joints.expand(len(poses), -1, -1)
-    joints = body.posed_joints(rj, body.bone_transforms(rj, poses))
-    priors = reg.make_priors(body, config)
-    for k, (upper, lower, straight, kind, mirror) in enumerate(reg.LIMBS):
-        dirs = np.array(config.limb_arm_directions if kind == "arm" else config.limb_leg_directions)
-        u, c = body.bone_index(upper), body.bone_index(lower)
-        bones = set(reg.descendants(body.parents, u))
-        for i, d in zip(torch.nonzero(owner == k)[:, 0].tolist(), dirs):
-            got = joints[i, c] - joints[i, u]
-            want = torch.tensor(d[:3] * [mirror, 1, 1], dtype=torch.float32)
-            assert torch.nn.functional.cosine_similarity(got, want, dim=0) > 0.999  # body frame, through the twist
-            flex = (poses[i, c] * priors.hinge_flex[priors.hinge_index.tolist().index(c)]).sum()
-            assert float(flex) == pytest.approx(d[3], abs=1e-5)
-            other = [j for j in range(body.num_bones) if j not in bones]
-            assert torch.equal(poses[i, other], pose[other])  # only this limb changes
-
-
-def test_merge_limbs_takes_a_limb_only_where_it_lowers_the_loss_enough(body):
-    from gdna_cli.fit import register as reg
-
-    j = body.num_bones
-    poses = torch.zeros(5, j, 3)
-    poses[1:] = torch.arange(1, 5, dtype=torch.float32)[:, None, None]  # candidates tell apart by value
-    owner = torch.tensor([-1, 0, 0, 1, 2])
-    losses = torch.tensor([0.30, 0.29, 0.25, 0.299, 0.40])  # limb 0: #1 wins; limb 1 gains too little; limb 2 worse
-    merged, taken = reg.merge_limbs(body, poses, losses, owner, min_gain=0.002)
-    left_arm = reg.descendants(body.parents, body.bone_index("LeftArm"))
-    assert body.bone_index("LeftHandFinger1") in left_arm and body.bone_index("RightArm") not in left_arm
-    assert torch.all(merged[left_arm] == 2.0)
-    rest = [b for b in range(j) if b not in left_arm]
-    assert torch.all(merged[rest] == 0.0)
-    assert taken == ["LeftArm #1"]
-    assert [reg.describe_candidate(owner, i) for i in range(5)] == ["none", "LeftArm #0", "LeftArm #1", "RightArm #0",
-                                                                     "LeftUpLeg #0"]
-
-
 @pytest.fixture(scope="module")
 def fitted(naked, tmp_path_factory):
     """The naked body in centimetres, Y up, with 5% debris, registered with the fast config."""

@@ -34,7 +34,7 @@ from gdna_cli.body import BodyModel, linear_blend_skinning, forward_kinematics
 from gdna_cli.fit.config import FitConfig, StageConfig
 from gdna_cli.fit.scan import (RawScan, ScanError, axis_vector, infer_units, inlier_mask, nearest_axis,
                                principal_axes, robust_extent, surface_samples)
-from gdna_cli.rotations import matrix_to_rotvec, rotation_between, rotvec_to_matrix
+from gdna_cli.rotations import matrix_to_rotvec, rotvec_to_matrix
 
 
 @dataclasses.dataclass
@@ -465,108 +465,6 @@ def run_stage(body: BodyModel, problem: Problem, config: FitConfig, stage: Stage
     return state, final.detach()
 
 
-# Limbs the limb search re-seeds: the upper bone, the bone it points to (its hinge: elbow,
-# knee), the bones straightened with it, which direction list applies and the X mirror.
-LIMBS = (("LeftArm", "LeftForeArm", ("LeftForeArm", "LeftHand"), "arm", 1.0),
-         ("RightArm", "RightForeArm", ("RightForeArm", "RightHand"), "arm", -1.0),
-         ("LeftUpLeg", "LeftLeg", ("LeftLeg", "LeftFoot"), "leg", 1.0),
-         ("RightUpLeg", "RightLeg", ("RightLeg", "RightFoot"), "leg", -1.0))
-
-
-def descendants(parents: tuple[int, ...], bone: int) -> list[int]:
-    """bone and every bone below it (parents before children)."""
-    out = [bone]
-    for j in range(bone + 1, len(parents)):
-        if parents[j] in out:
-            out.append(j)
-    return out
-
-
-def limb_candidates(body: BodyModel, config: FitConfig, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Start poses for the limb search around pose (J, 3) (its root rotation is ignored).
-
-    Returns poses (C, J, 3), the first being pose itself, and owner (C,): the LIMBS index a
-    candidate re-seeds (-1 for the first). A candidate points its limb's upper bone along a
-    config direction (body frame, through the parents' current rotations), straightens the
-    bones below and bends the hinge by the direction's flexion about the hinge's flexion axis.
-    """
-    joints = body.rest(body.neutral_betas()).joints[0]  # (J, 3)
-    base = pose.clone()
-    base[0] = 0.0
-    transforms = forward_kinematics(base[None], torch.zeros(1, 3), joints[None], body.parents)[0]  # (J, 4, 4)
-    priors = make_priors(body, config)
-    hinges = priors.hinge_index.tolist()
-    poses, owner = [pose[None]], [-1]
-    for limb, (upper, lower, straight, kind, mirror) in enumerate(LIMBS):
-        u, c = body.bone_index(upper), body.bone_index(lower)
-        dirs = torch.tensor(config.limb_arm_directions if kind == "arm" else config.limb_leg_directions,
-                            dtype=torch.float32)  # (D, 4)
-        target = dirs[:, :3] * torch.tensor([mirror, 1.0, 1.0])
-        local = target @ transforms[body.parents[u], :3, :3]  # R_parent^T t, row-wise
-        rest_dir = (joints[c] - joints[u]).expand_as(local)
-        cand = pose.expand(len(dirs), -1, -1).clone()
-        cand[:, u] = matrix_to_rotvec(rotation_between(rest_dir, local))
-        for bone in straight:
-            cand[:, body.bone_index(bone)] = 0.0
-        cand[:, c] = dirs[:, 3:] * priors.hinge_flex[hinges.index(c)]
-        poses.append(cand)
-        owner += [limb] * len(dirs)
-    return torch.cat(poses), torch.tensor(owner)
-
-
-def merge_limbs(body: BodyModel, poses: torch.Tensor, losses: torch.Tensor, owner: torch.Tensor,
-                min_gain: float) -> tuple[torch.Tensor, list[str]]:
-    """The first pose (J, 3) of poses (C, J, 3) with each limb taken from that limb's candidate
-    of lowest loss (C,) where it beats the first by min_gain. Returns the pose and the limbs taken."""
-    merged = poses[0].clone()
-    taken = []
-    for limb, (upper, *_rest) in enumerate(LIMBS):
-        idx = torch.nonzero(owner == limb)[:, 0]
-        if len(idx) == 0:
-            continue
-        best = int(idx[torch.argmin(losses[idx])])
-        if float(losses[best]) < float(losses[0]) - min_gain:
-            bones = descendants(body.parents, body.bone_index(upper))
-            merged[bones] = poses[best, bones]
-            taken.append(f"{upper} #{best - int(idx[0])}")
-    return merged, taken
-
-
-def limb_search(body: BodyModel, problem: Problem, config: FitConfig, state: State, free_scale: bool,
-                rng: np.random.Generator) -> State:
-    """Re-seed each limb of the best hypothesis of state (see FitConfig.limb_stage); one hypothesis out."""
-    best = state.select([0])
-    poses, owner = limb_candidates(body, config, best.pose[0])
-    c = len(poses)
-    rep = lambda x: x.expand(c, *x.shape[1:]).clone()  # noqa: E731
-    cand = State(rep(best.rot0), rep(best.delta), rep(best.transl), poses, rep(best.betas), rep(best.log_k),
-                 best.labels * c)
-    cand, losses = run_stage(body, problem, config, config.limb_stage, cand, free_scale, rng)
-    merged, taken = merge_limbs(body, cand.pose.detach(), losses, owner, config.limb_min_gain)
-    if not taken:
-        return cand.select([0])
-    # The merged pose was never scored: it competes with the unchanged and the best single
-    # candidate in a short run, the lowest loss goes on.
-    single = int(torch.argmin(losses))
-    check = cand.select([0, 0, single])
-    check.pose[1] = merged
-    check.labels = [check.labels[0], f"{check.labels[0]}, limbs {' '.join(taken)}",
-                    f"{check.labels[0]}, limb {describe_candidate(owner, single)}"]
-    check, check_losses = run_stage(body, problem, config,
-                                    dataclasses.replace(config.limb_stage, steps=config.limb_check_steps),
-                                    check, free_scale, rng)
-    return check.select([int(torch.argmin(check_losses))])
-
-
-def describe_candidate(owner: torch.Tensor, index: int) -> str:
-    """'<upper bone> #<direction>' of candidate index of a limb search (owner (C,))."""
-    limb = int(owner[index])
-    if limb < 0:
-        return "none"
-    first = int(torch.nonzero(owner == limb)[0, 0])
-    return f"{LIMBS[limb][0]} #{index - first}"
-
-
 def linearise_unique(body: BodyModel, betas: torch.Tensor, step: float) -> LinearBody:
     """Linearise once per distinct betas row (the first stage's hypotheses all share one)."""
     betas = betas.detach()
@@ -598,13 +496,6 @@ def register(body: BodyModel, problem: Problem, config: FitConfig, progress=None
         seconds[stage.name] = round(time.perf_counter() - start, 2)
         if progress is not None:
             progress(stage.name, best_loss, state.labels[0])
-        if stage.name == config.limb_search_after and config.limb_stage.steps > 0:
-            start = time.perf_counter()
-            for _ in range(config.limb_rounds):
-                state = limb_search(body, problem, config, state, free_scale, rng)
-            seconds[config.limb_stage.name] = round(time.perf_counter() - start, 2)
-            if progress is not None:
-                progress(config.limb_stage.name, float("nan"), state.labels[0])
     rot = state.rot0[0] @ rotvec_to_matrix(state.delta[0])
     k = float(state.log_k[0].exp())
     joints0 = body.rest(state.betas[:1]).joints[0, 0]
