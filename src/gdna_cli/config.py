@@ -121,7 +121,9 @@ CPU_SMALL = Config(
         generator_channels=(64, 32, 16),  # two upsamplings; the third cost 3/4 of a CPU step
         generator_base=(8, 4, 8),  # a (32, 16, 32) volume: 5.6 cm along depth instead of 11 cm
         encoding_frequencies=6,  # finest period 6 cm instead of 25 cm: the coarse volume alone is too smooth
-        occupancy_width=128,
+        # occupancy_width: the reference's 256. Fitting one scan's canonical occupancy for 500 steps
+        # from scratch reached IoU 0.82 at 256 against 0.78 at 128 (lr 3e-3, 8 encoding frequencies
+        # and no weight norm did not help); the step costs little more, the root search dominates.
         occupancy_activation="relu",  # Softplus(100) costs ~3x ReLU on this CPU (reference.md)
         skinning_width=64,
         skinning_depth=3,
