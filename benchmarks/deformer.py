@@ -10,7 +10,8 @@ default) for the same posed points of the same model:
   iteration, up to 50 iterations with SNARF's tol 1e-5.
 Then (a)'s converged roots are refined by Broyden on the MLP itself, from the grid's roots and
 final inverse Jacobians (distinct roots only; rows already within tol cost one evaluation), and
-the roots of candidates converged in both are compared. Points are sampled near the body surface posed by a library pose (1 cm noise).
+the roots of candidates converged in both are compared. Points are sampled near the body
+surface posed by a library pose (1 cm noise).
 Targets (the core issue): (a) at most 2 s for 100k points, at least 15x faster than (b), more
 than 99% of roots within 1 mm, peak memory under 1.5 GB.
 """
@@ -95,21 +96,21 @@ def main() -> None:
         start = time.perf_counter()
         fast = ours()
         refine_cfg = dataclasses.replace(model.broyden, max_iter=args.refine_iters or model.broyden.max_iter)
-        polished = deformer.refine_roots(fast, x_posed, weights_fn, transforms, refine_cfg, model.config.duplicate_root_tol)
+        refined = deformer.refine_roots(fast, x_posed, weights_fn, transforms, refine_cfg, model.config.duplicate_root_tol)
         t_ours = time.perf_counter() - start
         mem_ours = peak_rss_gb()
         start = time.perf_counter()
         slow = snarf()
         t_snarf = time.perf_counter() - start
-    both = polished.valid & slow.valid
-    gap = (polished.x - slow.x).norm(dim=-1)[both]
+    both = refined.valid & slow.valid
+    gap = (refined.x - slow.x).norm(dim=-1)[both]
     agree = float((gap < AGREEMENT_TOL).float().mean()) if both.any() else 0.0
     gap_raw = (fast.x - slow.x).norm(dim=-1)[fast.valid & slow.valid]
     k = bones.numel()
     print(f"correspondence search, {args.points} posed points x {k} init bones, pose {args.pose}[{frame}], "
           f"{args.threads} threads; model: {description}")
     print(f"{'search':>34} {'seconds':>8} {'points/s':>10} {'speed-up':>9} {'converged':>10}")
-    rows = [("(a) ours: grid, then MLP refinement", t_ours, polished), ("(b) SNARF-style: MLP every iteration", t_snarf, slow)]
+    rows = [("(a) ours: grid, then MLP refinement", t_ours, refined), ("(b) SNARF-style: MLP every iteration", t_snarf, slow)]
     for name, sec, roots in rows:
         print(f"{name:>34} {sec:>8.2f} {args.points / sec:>10.0f} {t_snarf / sec:>9.2f} {float(roots.valid.float().mean()):>10.3f}")
     print(f"roots converged in both: {int(both.sum())}; within 1 mm after refinement: {agree:.4f} "

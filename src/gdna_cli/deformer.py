@@ -56,7 +56,7 @@ def matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 def apply_affine(blended: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """blended: (..., 3, 4); x: (..., 3) -> (..., 3)."""
-    return (blended[..., :3] @ x[..., None])[..., 0] + blended[..., 3]
+    return matvec(blended[..., :3], x) + blended[..., 3]
 
 
 def skin_points(x: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
