@@ -299,8 +299,39 @@ def test_latent_codes_and_style_layers_learn_from_the_zero_start():
     ((core.features(core.z_shape(torch.arange(4))) - target) ** 2).mean().backward()
     assert float(core.generator.norm0.style.weight.grad.abs().sum()) > 0  # ... then the style layers
     rates = sorted(g["lr"] for g in opt.param_groups)
-    assert rates == sorted([cfg.train.lr, cfg.train.lr_latent])
+    assert rates == sorted([cfg.train.lr, cfg.train.lr_latent, cfg.train.lr_grid])
     assert learning_rate(cfg.train.lr_decay_steps, cfg, cfg.train.lr_latent) == pytest.approx(cfg.train.lr_latent * cfg.train.lr_min_ratio)
+
+
+def test_shared_grid_is_one_learned_field_for_all_subjects():
+    """The shared feature grid starts at zero, learns from a zero start, and a batch of subjects
+    sees the same grid values as each subject alone."""
+    from gdna_cli.model import GDNAModel
+    from gdna_cli.train import make_optimizer
+
+    torch.manual_seed(0)
+    cfg = CPU_SMALL
+    assert cfg.model.shared_grid_channels > 0
+    names = _bone_names()
+    core = GDNAModel(cfg.model, len(names), 6, 3, names)
+    assert core.shared_grid.shape == (1, cfg.model.shared_grid_channels, *cfg.model.shared_grid_shape)
+    assert bool((core.shared_grid == 0).all())
+    with torch.no_grad():
+        core.shared_grid.normal_()
+    x = torch.rand(3, 50, 3) - 0.5
+    betas = torch.rand(3, 6)
+    volume = core.features(torch.randn(3, cfg.model.z_shape_dim))
+    batched, _ = core.occupancy_logits(x, betas, volume)
+    alone = torch.cat([core.occupancy_logits(x[i : i + 1], betas[i : i + 1], volume[i : i + 1])[0] for i in range(3)])
+    assert torch.allclose(batched, alone, atol=1e-5)
+    with torch.no_grad():
+        core.shared_grid.zero_()
+    opt = make_optimizer(core, cfg)
+    logits, _ = core.occupancy_logits(x, betas, volume.detach())
+    logits.sum().backward()
+    assert float(core.shared_grid.grad.abs().sum()) > 0
+    grid_group = [g for g in opt.param_groups if any(p is core.shared_grid for p in g["params"])]
+    assert len(grid_group) == 1 and grid_group[0]["lr"] == cfg.train.lr_grid
 
 
 def _bone_names():

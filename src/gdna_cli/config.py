@@ -45,6 +45,11 @@ class ModelConfig:
     occupancy_skip: int | None = None  # reference "skip at layer 4" of a 4-layer net: no inner skip
     occupancy_activation: str = "softplus"  # reference: Softplus(beta=100)
     encoding_frequencies: int = 4  # reference: 4 frequencies, 27-d
+    # Ours: a learned feature grid shared by all subjects (size-neutral space), sampled next to
+    # the generated volume: the fine detail every body has (faces, hands, hems) without a
+    # costly finer generator level. 0 channels = the reference (none); the shape is (z, y, x).
+    shared_grid_channels: int = 0
+    shared_grid_shape: tuple[int, int, int] = (64, 32, 64)
     skinning_width: int = 128  # reference
     skinning_depth: int = 4  # reference
     skinning_temperature: float = 20.0  # reference: softmax(20 * logits)
@@ -68,6 +73,7 @@ class ModelConfig:
 class TrainConfig:
     batch_size: int = 16  # reference: 16 per GPU
     lr: float = 1e-3  # reference: Adam 1e-3
+    lr_grid: float = 1e-2  # ours: the shared feature grid (a grid cell sees few points per step: feature grids take ~10x the MLP rate)
     lr_latent: float = 1e-2  # ours: the auto-decoder codes (reference: lr); each code sees a gradient only when its scan is in the batch
     lr_decay_steps: int = 100_000  # ours: cosine decay to lr_min over this many steps
     lr_min_ratio: float = 0.1
@@ -124,6 +130,11 @@ CPU_SMALL = Config(
         # occupancy_width: the reference's 256. Fitting one scan's canonical occupancy for 500 steps
         # from scratch reached IoU 0.82 at 256 against 0.78 at 128 (lr 3e-3, 8 encoding frequencies
         # and no weight norm did not help); the step costs little more, the root search dominates.
+        # A shared 64x32x64 grid of 8 features (3 cm cells): fitting 8 scans' canonical occupancy
+        # from scratch for 500 steps reached IoU 0.76 against 0.67 without it; a 128x64x128 grid
+        # fitted the training points better (BCE 0.17 against 0.30 at step 400) but not fresh ones.
+        shared_grid_channels=8,
+        shared_grid_shape=(64, 32, 64),
         occupancy_activation="relu",  # Softplus(100) costs ~3x ReLU on this CPU (reference.md)
         skinning_width=64,
         skinning_depth=3,

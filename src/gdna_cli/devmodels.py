@@ -35,8 +35,9 @@ class BodyFit:
 # A tiny architecture for fast tests: every part of cpu-small, a few times narrower.
 TINY = Config(name="dev-tiny", model=dataclasses.replace(
     CPU_SMALL.model, generator_channels=(16, 8, 8, 8), generator_base=(8, 2, 8), encoding_frequencies=4, occupancy_width=48,
-    occupancy_depth=3, skinning_width=32, skinning_depth=2, warp_width=16, warp_depth=2, skinning_grid=(16, 4, 16)),
-    train=CPU_SMALL.train)  # volume and encoding pinned: the tests tuned on them must not follow cpu-small
+    occupancy_depth=3, skinning_width=32, skinning_depth=2, warp_width=16, warp_depth=2, skinning_grid=(16, 4, 16),
+    shared_grid_channels=0),
+    train=CPU_SMALL.train)  # volume, encoding and shared grid (none) pinned: the tests tuned on them must not follow cpu-small
 
 
 def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -88,6 +89,8 @@ def fit_body_model(body, betas: torch.Tensor, config: Config = TINY, fit: BodyFi
     wts = torch.from_numpy(np.stack([p[2] for p in pools]))
     gen = torch.Generator().manual_seed(fit.seed)
     occ_params = [*model.generator.parameters(), *model.occupancy.parameters(), model.z_shape.weight]
+    if model.shared_grid is not None:
+        occ_params.append(model.shared_grid)
     opt = torch.optim.Adam(occ_params, lr=fit.lr)
     subjects = torch.arange(s)
     for _ in range(fit.steps):

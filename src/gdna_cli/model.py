@@ -38,7 +38,8 @@ class GDNAModel(nn.Module):
         self.config = config
         c = config
         self.generator = StyleGenerator3D(c.z_shape_dim, c.generator_channels, c.generator_base)
-        feat = c.generator_channels[-1]
+        feat = c.generator_channels[-1] + c.shared_grid_channels
+        self.shared_grid = nn.Parameter(torch.zeros(1, c.shared_grid_channels, *c.shared_grid_shape)) if c.shared_grid_channels else None
         self.occupancy = ImplicitMLP(
             encoded_size(c.encoding_frequencies) + feat, 1, c.occupancy_width, c.occupancy_depth, c.occupancy_skip,
             activation=c.occupancy_activation, softplus_beta=c.softplus_beta, weight_norm=c.weight_norm,
@@ -66,6 +67,9 @@ class GDNAModel(nn.Module):
         """Canonical occupancy logits and features. x: (B, N, 3); betas: (B, 6) -> (B, N), (B, N, width)."""
         xn = self.warp(x, betas[:, None].expand(-1, x.shape[1], -1))
         feat = sample_volume(volume, xn, self.box_min, self.box_max)
+        if self.shared_grid is not None:  # one lookup for all subjects' rows
+            shared = sample_volume(self.shared_grid, xn.reshape(1, -1, 3), self.box_min, self.box_max)
+            feat = torch.cat([feat, shared.reshape(*xn.shape[:-1], -1).to(feat.dtype)], -1)
         logit, hidden = self.occupancy(torch.cat([positional_encoding(xn, self.config.encoding_frequencies), feat], -1))
         return logit[..., 0], hidden
 

@@ -32,7 +32,7 @@ from gdna_cli.fileio import atomic_output, ensure_output_dir
 from gdna_cli.modelfile import write_model_file
 from gdna_cli.targets import BodyTargets, body_targets
 
-CHECKPOINT_VERSION = 2  # 2: two optimizer groups (networks, latent codes)
+CHECKPOINT_VERSION = 3  # 2: two optimizer groups (networks, latent codes); 3: the shared feature grid
 CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "log.jsonl"
 EVAL_CHUNK = 4096  # posed points per evaluation call
@@ -154,7 +154,7 @@ def warm_up_skinning(core, targets: BodyTargets, betas: torch.Tensor, config: Co
 
 
 def warm_up_occupancy(core, targets: BodyTargets, betas: torch.Tensor, config: Config, generator: torch.Generator) -> float:
-    """Fit the occupancy field and the generator (latent codes at zero) to the naked canonical bodies.
+    """Fit the occupancy field, the generator (latent codes at zero) and the shared grid to the naked canonical bodies.
 
     Ours, not the reference's (whose bone-occupancy loss is a weak form of it): the occupancy
     then starts from a body and training only has to learn the clothes and hair. Returns the
@@ -163,7 +163,10 @@ def warm_up_occupancy(core, targets: BodyTargets, betas: torch.Tensor, config: C
     t = config.train
     if t.occupancy_warmup_steps <= 0 or targets.occupancy_points.shape[1] == 0:
         return float("nan")
-    opt = torch.optim.Adam([*core.occupancy.parameters(), *core.generator.parameters()], lr=t.occupancy_warmup_lr)
+    groups = [{"params": [*core.occupancy.parameters(), *core.generator.parameters()], "lr": t.occupancy_warmup_lr}]
+    if core.shared_grid is not None:
+        groups.append({"params": [core.shared_grid], "lr": t.occupancy_warmup_lr * t.lr_grid / t.lr})
+    opt = torch.optim.Adam(groups)
     z = core.z_shape.weight.detach()
     if bool(z.any()):
         raise ValueError("the occupancy warm-up expects the latent codes at their zero initialisation")
@@ -188,16 +191,21 @@ def learning_rate(step: int, config: Config, base: float | None = None) -> float
 
 
 def make_optimizer(core, config: Config) -> torch.optim.Adam:
-    """Adam over two groups: the networks at ``train.lr`` and the latent codes at ``train.lr_latent``.
+    """Adam over the networks at ``train.lr``, the latent codes at ``train.lr_latent`` and the
+    shared feature grid (when the model has one) at ``train.lr_grid``.
 
     Each group keeps its initial rate as ``base_lr`` for :func:`set_learning_rates`.
     """
     t = config.train
     latents = [core.z_shape.weight, core.z_detail.weight]
-    ids = {id(p) for p in latents}
+    grids = [core.shared_grid] if core.shared_grid is not None else []
+    ids = {id(p) for p in latents + grids}
     networks = [p for p in core.parameters() if id(p) not in ids]
-    return torch.optim.Adam([{"params": networks, "lr": t.lr, "base_lr": t.lr},
-                             {"params": latents, "lr": t.lr_latent, "base_lr": t.lr_latent}])
+    groups = [{"params": networks, "lr": t.lr, "base_lr": t.lr},
+              {"params": latents, "lr": t.lr_latent, "base_lr": t.lr_latent}]
+    if grids:
+        groups.append({"params": grids, "lr": t.lr_grid, "base_lr": t.lr_grid})
+    return torch.optim.Adam(groups)
 
 
 def set_learning_rates(optimizer: torch.optim.Optimizer, step: int, config: Config) -> None:
