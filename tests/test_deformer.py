@@ -281,3 +281,14 @@ def test_refinement_with_duplicates_gives_each_repeat_its_representatives_root()
     assert bool(out.valid.all())
     # the root of 0.25 = x + 0.1 x (w_1 = x): x = 0.25 / 1.1
     torch.testing.assert_close(out.x[0, 0, :, 0], torch.full((3,), 0.25 / 1.1), atol=1e-4, rtol=0)
+
+
+def test_closed_form_inverse_matches_linalg_inv():
+    from gdna_cli.deformer import inverse3x3
+
+    torch.manual_seed(0)
+    q, _ = torch.linalg.qr(torch.randn(1000, 3, 3))
+    m = q * torch.rand(1000, 1, 3).add(0.5) + 0.05 * torch.randn(1000, 3, 3)  # blended-rotation-like
+    assert torch.allclose(inverse3x3(m), torch.linalg.inv(m), atol=1e-4, rtol=1e-4)
+    assert torch.allclose(inverse3x3(m) @ m, torch.eye(3).expand(1000, 3, 3), atol=1e-4)
+    assert not torch.isfinite(inverse3x3(torch.zeros(1, 3, 3))).any()  # singular: no error, no finite result
