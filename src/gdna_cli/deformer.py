@@ -296,7 +296,7 @@ def refine_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, tra
     """
     b, n, k, _ = roots.x.shape
     rep = None if duplicate_tol is None else root_representatives(roots.x, roots.valid, duplicate_tol)
-    refine = roots.valid if rep is None else roots.valid & (rep == torch.arange(k, device=rep.device))
+    refine = roots.valid if rep is None else roots.valid & is_representative(rep)
     rows = refine.reshape(-1).nonzero(as_tuple=True)[0]
     subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)[rows]
     target = x_posed[:, :, None, :].expand(b, n, k, 3).reshape(-1, 3)[rows]
@@ -325,13 +325,18 @@ def root_representatives(x: torch.Tensor, valid: torch.Tensor, tol: float) -> to
     return torch.where(valid & (first < k), first, torch.arange(k, device=x.device))
 
 
+def is_representative(rep: torch.Tensor) -> torch.Tensor:
+    """rep: (B, N, K) from :func:`root_representatives` -> (B, N, K): the candidate is its own representative."""
+    return rep == torch.arange(rep.shape[-1], device=rep.device)
+
+
 def unique_roots(x: torch.Tensor, valid: torch.Tensor, tol: float) -> torch.Tensor:
     """Drop candidates whose root repeats an earlier valid candidate of the same point.
 
     Several init bones often converge to the same root; the max over candidates is unchanged
     when each distinct root is evaluated once. x: (B, N, K, 3); valid: (B, N, K) -> (B, N, K).
     """
-    return valid & (root_representatives(x, valid, tol) == torch.arange(x.shape[2], device=x.device))
+    return valid & is_representative(root_representatives(x, valid, tol))
 
 
 def implicit_correction(
