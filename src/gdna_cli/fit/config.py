@@ -27,6 +27,16 @@ class StageConfig:
 
 # Chosen by measuring on synthetic scans (benchmarks/register.py): few points and large sigma
 # while the hypotheses are many and far off, all vertices and a tight sigma for the last stage.
+# Tried and not kept (benchmark on /tmp/reg20 = synth seed 7, mean v2v 45.3 mm at these values):
+# - keep=8 after "orient": 49.5 mm (s0008_p00 61 -> 146 mm: a lower-loss, worse start won), +1.3 s;
+# - keep=3 after "pose" (the refine loss picks among 3): 45.3 mm, 2 scans moved +-15 mm, +3 s;
+# - pruning "orient" to its 40 best of 112 hypotheses after 30 of 60 steps (successive halving,
+#   the survivors' runs unchanged): orient 14.5 -> 10.5 s, but 66.5 mm: the start that wins
+#   s0007_p01 was pruned (20 -> 445 mm). The ranking is not settled at step 30: on 10 scans the
+#   final top 4 sat as low as rank 39 of 112 there (23 at step 30, 51 at step 20).
+# The nearest-neighbour lookups (scipy cKDTree, ~12 s of a 23 s scan) are near their floor on
+# one core: for 112 hypotheses x 600 body points against 1000 scan points, the 112 per-step
+# trees take ~0.08 s, torch.cdist over all hypotheses 0.4-2.4 s, a matmul argmin 0.5-0.8 s.
 DEFAULT_STAGES = (
     StageConfig("orient", steps=60, body_points=600, scan_points=1000, sigma=0.10,
                 lr_rot=0.05, lr_transl=0.02, lr_pose=0.03, lr_betas=0.02, keep=4),
@@ -83,6 +93,10 @@ class FitConfig:
     # limits: tests/test_fit.py), not tuned on the benchmark.
     # "arms-down" lowers both upper arms by 0.6 rad about the forward axis (+Y lowers the left
     # arm): the relaxed standing pose (without it hanging arms were lost inside the torso).
+    # Tried: a CMU-mocap stand (clavicles raised 0.5 rad, -Y for the left one, upper arms lowered
+    # 1.1 rad and swung forward 0.5 rad: the library's cmu-01-01 medians) as an 8th start: it won
+    # no scan of /tmp/reg20 (45.4 mm); alone, from it s0009_p00 ended at 75 mm (arms 170-220 mm
+    # off), not near its GT (a CMU frame with those clavicles).
     start_bends: tuple[tuple[str, tuple[tuple[str, int, float], ...]], ...] = (
         ("arms-down", (("LeftArm", 1, 0.6), ("RightArm", 1, -0.6))),
         ("arms-forward", (("LeftArm", 2, -1.4), ("RightArm", 2, 1.4))),
@@ -126,6 +140,11 @@ class FitConfig:
     # (flexion down to -0.75, sideways up to 0.74 rad), so fixed textbook hinges fought true poses.
     weight_hinge: float = 1.0
     # Pose prior: squared local rotation (rad^2) summed over bones; weak, mostly against twist.
+    # Not weak against mocap poses: on benchmark scan s0009_p00 (a CMU frame, 87 mm) the GT pose
+    # pays 0.049 of it against the fit's 0.013 while the data terms tie (body-to-scan 0.0757 vs
+    # 0.0749, scan-to-body 0.1459 vs 0.1461), so the GT loses (0.276 vs 0.234). 0.0002 did not
+    # help: /tmp/reg20 45.2 mm (median 33.6) against 45.3 (26.3), synth seed 11 52.3 (40.0)
+    # against 51.6 (37.0); the bad fits got better, the good ones looser.
     weight_pose: float = 0.002
     # Soft joint limits: squared excess (rad^2) of |rotation| over the bone's limit, the largest
     # angle of that bone over ``limit_poses`` plus ``limit_margin_rad``, and of each rotation-vector
