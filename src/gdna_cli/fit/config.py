@@ -128,6 +128,8 @@ class FitConfig:
     # later stages (benchmark s0002_p00: 22 mm after the first stage, 39 mm at the end; mean of
     # 20 scans 63 mm); 0.5 kept it out (21 mm; mean 57 mm). 1.0 was worse on 2 of 4 scans tried.
     weight_inside: float = 0.5
+    # 1.0 tried: /tmp/reg20 50.7 mm (median 25.5) against 45.3 (26.3): s0008_p00 61 -> 19 mm
+    # but s0006_p00 159 -> 310 mm (turned the wrong way).
     outside_sigma_factor: float = 2.0
     weight_scan_to_body: float = 1.0
     # The scan-to-body term sees 2x the stage sigma: a limb hidden inside the torso still
