@@ -164,7 +164,7 @@ def warm_up_occupancy(core, targets: BodyTargets, betas: torch.Tensor, config: C
     if t.occupancy_warmup_steps <= 0 or targets.occupancy_points.shape[1] == 0:
         return float("nan")
     groups = [{"params": [*core.occupancy.parameters(), *core.generator.parameters()], "lr": t.occupancy_warmup_lr}]
-    if core.shared_grid is not None:
+    if core.shared_grid is not None:  # the grid keeps its ratio to the networks' rate (lr_grid / lr)
         groups.append({"params": [core.shared_grid], "lr": t.occupancy_warmup_lr * t.lr_grid / t.lr})
     opt = torch.optim.Adam(groups)
     z = core.z_shape.weight.detach()
