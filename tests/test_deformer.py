@@ -243,6 +243,43 @@ def test_stacked_lookup_equals_each_subjects_own_volume():
         torch.testing.assert_close(got[rows], want, atol=1e-5, rtol=1e-5)
 
 
+
+def test_smoothstep_lookup_keeps_node_values_and_has_no_kinks_at_cell_faces():
+    """Smoothstep blending: the grid's node values unchanged, the slope continuous across a cell face
+    (trilinear lookups jump there), border clamping as trilinear, gradients reach the points."""
+    from gdna_cli.grids import grid_points, sample_volume, smoothstep_in_cells
+
+    gen = torch.Generator().manual_seed(2)
+    shape = (5, 4, 6)
+    volume = torch.randn(1, 3, *shape, generator=gen, dtype=torch.float64)
+    lo, hi = torch.tensor([-1.0, -0.5, -2.0], dtype=torch.float64), torch.tensor([1.0, 0.4, 1.0], dtype=torch.float64)
+    nodes = grid_points(lo, hi, shape).double()[None]
+
+    def smooth(x):
+        return sample_volume(volume, smoothstep_in_cells(x, lo, hi, shape), lo, hi)
+
+    def trilinear(x):
+        return sample_volume(volume, x, lo, hi)
+
+    torch.testing.assert_close(smooth(nodes), trilinear(nodes), atol=1e-6, rtol=0)
+    face = nodes[:, 57:58].clone()  # an inner node (z 2, y 1, x 3); move off it in y and z, so the x-face is crossed inside cells
+    face[..., 1] += 0.013
+    face[..., 2] += 0.021
+    step = torch.tensor([1e-6, 0.0, 0.0], dtype=torch.float64)
+
+    def slope_jump(fn):
+        left = (fn(face - step) - fn(face - 2 * step)) / 1e-6
+        right = (fn(face + 2 * step) - fn(face + step)) / 1e-6
+        return float((left - right).abs().max())
+
+    assert slope_jump(trilinear) > 0.1
+    assert slope_jump(smooth) < 1e-3
+    outside = (hi + torch.tensor([0.3, -1.5, 0.2], dtype=torch.float64))[None, None]
+    torch.testing.assert_close(smooth(outside), trilinear(outside))
+    x = (torch.rand(1, 40, 3, generator=gen, dtype=torch.float64) * (hi - lo) + lo).requires_grad_()
+    smooth(x).sum().backward()
+    assert bool(torch.isfinite(x.grad).all()) and float(x.grad.abs().sum()) > 0
+
 def test_lookups_split_over_threads_equal_one_lookup(monkeypatch):
     from gdna_cli import grids
 

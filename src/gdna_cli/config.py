@@ -50,6 +50,9 @@ class ModelConfig:
     # costly finer generator level. 0 channels = the reference (none); the shape is (z, y, x).
     shared_grid_channels: int = 0
     shared_grid_shape: tuple[int, int, int] = (64, 32, 64)
+    # Ours: blend the shared grid's cell corners with smoothstep weights (C1) instead of trilinear
+    # ones (C0, whose kinks at the cell faces show as facets in the normals).
+    shared_grid_smoothstep: bool = False
     skinning_width: int = 128  # reference
     skinning_depth: int = 4  # reference
     skinning_temperature: float = 20.0  # reference: softmax(20 * logits)

@@ -29,6 +29,19 @@ def sample_volume(volume: torch.Tensor, x: torch.Tensor, box_min: torch.Tensor, 
     return out[:, :, :, 0, 0].transpose(1, 2)
 
 
+
+def smoothstep_in_cells(x: torch.Tensor, box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Points moved inside their grid cell so that a trilinear lookup at them blends the cell's corners
+    with smoothstep weights 3t^2 - 2t^3 instead of t: values C1 across cell faces (no facets in normals).
+
+    x: (..., 3) xyz; shape: the grid's (D, H, W) -> (..., 3), clamped to the box like border padding.
+    """
+    cells = torch.tensor(shape[::-1], dtype=x.dtype, device=x.device) - 1.0  # (W, H, D) - 1 along x, y, z
+    t = ((x - box_min) / (box_max - box_min)).clamp(0.0, 1.0) * cells
+    corner = t.detach().floor().minimum(cells - 1.0)
+    f = t - corner
+    return box_min + (corner + f * f * (3.0 - 2.0 * f)) / cells * (box_max - box_min)
+
 def stack_subjects(volume: torch.Tensor) -> torch.Tensor:
     """(B, C, D, H, W) -> (1, C, B*D, H, W): the subjects' volumes one above the other along depth."""
     b, c, d, h, w = volume.shape

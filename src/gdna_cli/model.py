@@ -16,7 +16,7 @@ import torch.nn as nn
 
 from gdna_cli import deformer
 from gdna_cli.config import ModelConfig
-from gdna_cli.grids import sample_volume
+from gdna_cli.grids import sample_volume, smoothstep_in_cells
 from gdna_cli.nets.generator import StyleGenerator3D
 from gdna_cli.nets.mlp import ImplicitMLP, SizeWarp, SkinningField, encoded_size, positional_encoding
 
@@ -68,7 +68,10 @@ class GDNAModel(nn.Module):
         xn = self.warp(x, betas[:, None].expand(-1, x.shape[1], -1))
         feat = sample_volume(volume, xn, self.box_min, self.box_max)
         if self.shared_grid is not None:  # one lookup for all subjects' rows
-            shared = sample_volume(self.shared_grid, xn.reshape(1, -1, 3), self.box_min, self.box_max)
+            xs = xn.reshape(1, -1, 3)
+            if self.config.shared_grid_smoothstep:
+                xs = smoothstep_in_cells(xs, self.box_min, self.box_max, self.config.shared_grid_shape)
+            shared = sample_volume(self.shared_grid, xs, self.box_min, self.box_max)
             feat = torch.cat([feat, shared.reshape(*xn.shape[:-1], -1).to(feat.dtype)], -1)
         logit, hidden = self.occupancy(torch.cat([positional_encoding(xn, self.config.encoding_frequencies), feat], -1))
         return logit[..., 0], hidden
