@@ -97,18 +97,45 @@ def one_thread():
     torch.set_num_threads(previous)
 
 
-def test_resume_is_bit_exact(data, tmp_path, one_thread):
+@pytest.mark.parametrize("decay", [0.0, 0.8])
+def test_resume_is_bit_exact(data, tmp_path, one_thread, decay):
+    """Also with a weight average: it is resumed too, and the model file holds it, not the raw weights."""
+    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=12, weight_average_decay=decay))
     full = tmp_path / "full"
-    train(data, full, dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=12)), progress=False)
+    train(data, full, cfg, progress=False)
     part = tmp_path / "part"
-    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=12))
     train(data, part, cfg, max_steps=5, progress=False)
     train(data, part, cfg, max_steps=12, resume=True, progress=False)
     a, b = losses(full), losses(part)
     assert [r["total"] for r in a] == [r["total"] for r in b]
-    wa = load_checkpoint(full / "checkpoint.pt")["model"]
-    wb = load_checkpoint(part / "checkpoint.pt")["model"]
-    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    sa, sb = load_checkpoint(full / "checkpoint.pt"), load_checkpoint(part / "checkpoint.pt")
+    assert all(torch.equal(sa["model"][k], sb["model"][k]) for k in sa["model"])
+    written = torch.load(full / "model.pt", weights_only=True)["state_dict"]
+    if decay:
+        assert all(torch.equal(sa["average"][k], sb["average"][k]) for k in sa["average"])
+        assert all(torch.equal(written[k], sa["average"][k]) for k in sa["average"])
+        assert not torch.equal(sa["average"]["z_shape.weight"], sa["model"]["z_shape.weight"])
+    else:
+        assert "average" not in sa
+        assert all(torch.equal(written[k], sa["model"][k]) for k in written)
+
+
+def test_weight_average_follows_the_weights_at_its_decay():
+    from gdna_cli.averaging import WeightAverage
+
+    net = torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        net.weight.fill_(1.0)
+    average = WeightAverage(net, decay=0.75)
+    with torch.no_grad():
+        net.weight.fill_(5.0)
+    average.update(net)
+    average.update(net)
+    assert torch.allclose(average.state_dict()["weight"], torch.full((1, 2), 5.0 - 4.0 * 0.75**2))
+    average.copy_to(net)
+    assert torch.allclose(net.weight, torch.full((1, 2), 2.75))
+    with pytest.raises(ValueError):
+        WeightAverage(net, decay=1.0)
 
 
 def test_bad_resume_and_config(data, tmp_path):

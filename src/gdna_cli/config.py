@@ -103,6 +103,9 @@ class TrainConfig:
     workers: int = 0  # DataLoader workers
     bf16_autocast: bool = False  # ours: generator and occupancy net under bfloat16 autocast (benchmarks/train_step.py)
     eval_points: int = 20_000  # held-out posed query points per scan for posed IoU
+    # Ours: the model file and metrics come from an exponential moving average of the weights
+    # with this decay per step (0 = the raw weights of the last step, as the reference).
+    weight_average_decay: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from gdna_cli.averaging import WeightAverage
 from gdna_cli.config import Config
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir
@@ -391,6 +392,9 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     if state is None:
         warm_up_skinning(model, targets, dataset.betas.to(dev), config, torch.Generator().manual_seed(t.seed + 2))
         warm_up_occupancy(model, targets, dataset.betas.to(dev), config, torch.Generator().manual_seed(t.seed + 3))
+    average = WeightAverage(model, t.weight_average_decay) if t.weight_average_decay > 0 else None
+    if average is not None and state is not None:
+        average.load_state_dict(state["average"])
     core = model
     noise = torch.Generator().manual_seed(t.seed + 1)
     if state is not None:
@@ -406,6 +410,7 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
                 "model": core.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "epoch": epoch,
                 "position": position, "seconds": seconds, "ids": dataset.ids,
                 "rng": {"torch": torch.get_rng_state(), "warp": noise.get_state()},
+                **({"average": average.state_dict()} if average is not None else {}),
             })
 
     if state is not None and dist.main:
@@ -431,6 +436,8 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
             losses["total"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
             optimizer.step()
+            if average is not None:
+                average.update(model)
             step += 1
             seconds += time.perf_counter() - started
             if log is not None and (step % t.log_every == 0 or step == steps_total):
@@ -449,6 +456,8 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
         if log is not None:
             log.close()
     checkpoint()
+    if average is not None:  # the model file and the metrics come from the averaged weights
+        average.copy_to(core)
     digest = weights_digest(core)
     if not dist.main:
         return {"rank": dist.rank, "weights_sha256": digest}
