@@ -134,6 +134,26 @@ def test_broyden_jacobian_gives_gradients_within_a_few_percent():
     assert abs(grads[1] - grads[0]) < 0.1 * abs(grads[0])
 
 
+
+def test_exact_implicit_gradient_skips_roots_with_a_singular_jacobian():
+    """A root where d is singular (a bone flattening x) gets no gradient; the others keep theirs."""
+    from gdna_cli.deformer import implicit_correction
+
+    rate = torch.tensor(2.0, requires_grad=True)
+    transforms = torch.eye(4).repeat(1, 2, 1, 1)
+    transforms[0, 0, 0, 0] = 0.0  # bone 0 flattens x: a point on it alone has a singular Jacobian
+
+    def weights_fn(p, subject):
+        t = (p[:, 0] * rate).clamp(0.0, 1.0)
+        return torch.stack([1 - t, t], -1)
+
+    x = torch.tensor([[-0.3, 0.1, 0.0], [0.2, 0.0, 0.1], [0.3, -0.1, 0.0]])
+    out = implicit_correction(x, None, torch.zeros(3, dtype=torch.long), weights_fn, transforms)
+    torch.testing.assert_close(out.detach(), x)
+    grads = [torch.autograd.grad(out[i].sum(), rate, retain_graph=True)[0] for i in range(3)]
+    assert float(grads[0]) == 0.0
+    assert all(math.isfinite(float(g)) and abs(float(g)) > 1e-3 for g in grads[1:])
+
 def test_broyden_inverse_jacobian_matches_the_exact_one():
     weights_fn = two_bone_weights(torch.tensor(6.0))
     transforms = two_bone_transforms(torch.tensor(0.7))

@@ -347,11 +347,13 @@ def implicit_correction(
     x* = x*.detach() - J^-1 (d(x*) - d(x*).detach()), so dx*/dtheta = -J^-1 dd/dtheta.
     x: (M, 3) roots; subject: (M,); jac_inv: (M, 3, 3) Broyden's final estimate (Fast-SNARF;
     free, a few percent off) or None for the inverse of the exact autograd Jacobian (SNARF;
-    three more backward passes). Returns (M, 3).
+    three more backward passes). A root whose exact Jacobian is singular carries no gradient
+    (its correction is zero) instead of stopping the step. Returns (M, 3).
     """
     x = x.detach()
     if jac_inv is None:
-        jac_inv = torch.linalg.inv(jacobian(weights_fn, transforms, x, subject))
+        inverse, info = torch.linalg.inv_ex(jacobian(weights_fn, transforms, x, subject))
+        jac_inv = torch.where((info == 0)[:, None, None], inverse, torch.zeros_like(inverse))
     d = apply_affine(blend_rows(weights_fn(x, subject), transforms, subject), x)  # differentiable
     return x - (jac_inv.detach() @ (d - d.detach())[..., None])[..., 0]
 
