@@ -79,6 +79,8 @@ def main() -> None:
     ap.add_argument("--library-starts", type=int, default=None,
                     help="start poses from the pose library (FitConfig.library_starts; default: the config's)")
     ap.add_argument("--keep", type=Path, default=None, help="write each scan's outputs (overlay.png, ...) to KEEP/<id>")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a number field of FitConfig, e.g. --set weight_pose=0.001 (repeatable)")
     args = ap.parse_args()
     import dataclasses
 
@@ -91,6 +93,12 @@ def main() -> None:
     config = FitConfig()
     if args.library_starts is not None:
         config = dataclasses.replace(config, library_starts=args.library_starts)
+    for item in args.set:
+        name, _, value = item.partition("=")
+        if not isinstance(getattr(config, name, None), (int, float)):
+            sys.exit(f"--set {item}: not a number field of FitConfig")
+        config = dataclasses.replace(config, **{name: type(getattr(config, name))(value)})
+        print(f"FitConfig.{name} = {getattr(config, name)}")
     from gdna_cli.body import load_body_model
     from gdna_cli.fit.command import register_scan, write_registration
 

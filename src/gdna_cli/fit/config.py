@@ -146,7 +146,9 @@ class FitConfig:
     # pays 0.049 of it against the fit's 0.013 while the data terms tie (body-to-scan 0.0757 vs
     # 0.0749, scan-to-body 0.1459 vs 0.1461), so the GT loses (0.276 vs 0.234). 0.0002 did not
     # help: /tmp/reg20 45.2 mm (median 33.6) against 45.3 (26.3), synth seed 11 52.3 (40.0)
-    # against 51.6 (37.0); the bad fits got better, the good ones looser.
+    # against 51.6 (37.0); the bad fits got better, the good ones looser. Ranking the hypotheses
+    # after each stage without it (optimising with it) changed no bad fit: /tmp/reg20 45.2 mm
+    # (median 27.2); their GT poses were not among the survivors.
     weight_pose: float = 0.002
     # Soft joint limits: squared excess (rad^2) of |rotation| over the bone's limit, the largest
     # angle of that bone over ``limit_poses`` plus ``limit_margin_rad``, and of each rotation-vector
