@@ -114,6 +114,12 @@ class FitConfig:
     # with the eight yaws and the bent starts above, 4 of them changed no scan's result (mean
     # 45.3 mm either way) at 1.5x the time (benchmarks/register.py --library-starts 4).
     library_starts: int = 0
+    # Tried: a greedy limb search after "orient" (each kept hypothesis tried a grid of 48 arm and
+    # 36 leg poses per limb, upper bone swung, elbow or knee bent, the rest held, and kept the
+    # lowest loss; 2 rounds, +0.4 s). With its own random stream: /tmp/reg20 45.1 mm (median 25.1),
+    # one scan changed (27.0 -> 24.5 mm). When it shared the stages' stream the mean read 43.1:
+    # other point subsets alone moved single scans by 10-40 mm (s0000_p00 10 -> 27, s0005_p00
+    # 109 -> 71), so differences of ~2 mm in the mean are noise.
 
     # -- inside/outside -----------------------------------------------------------------
     # Winding-number grid spacing and padding (metres): 2.5 cm keeps the grid ~150k points.
