@@ -392,9 +392,6 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     if state is None:
         warm_up_skinning(model, targets, dataset.betas.to(dev), config, torch.Generator().manual_seed(t.seed + 2))
         warm_up_occupancy(model, targets, dataset.betas.to(dev), config, torch.Generator().manual_seed(t.seed + 3))
-    average = WeightAverage(model, t.weight_average_decay) if t.weight_average_decay > 0 else None
-    if average is not None and state is not None:
-        average.load_state_dict(state["average"])
     core = model
     noise = torch.Generator().manual_seed(t.seed + 1)
     if state is not None:
@@ -402,6 +399,10 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     runner = StageOneLoss(core, targets, config, noise)
     if dist.world > 1:  # z_detail is unused in stage one
         runner = torch.nn.parallel.DistributedDataParallel(runner, find_unused_parameters=True)
+    # after DDP's broadcast of rank 0's weights, so every rank averages the same weights
+    average = WeightAverage(model, t.weight_average_decay) if t.weight_average_decay > 0 else None
+    if average is not None and state is not None:
+        average.load_state_dict(state["average"])
 
     def checkpoint() -> None:
         if dist.main:
