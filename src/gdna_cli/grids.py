@@ -29,7 +29,6 @@ def sample_volume(volume: torch.Tensor, x: torch.Tensor, box_min: torch.Tensor, 
     return out[:, :, :, 0, 0].transpose(1, 2)
 
 
-
 def smoothstep_in_cells(x: torch.Tensor, box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
     """Points moved inside their grid cell so that a trilinear lookup at them blends the cell's corners
     with smoothstep weights 3t^2 - 2t^3 instead of t: values C1 across cell faces (no facets in normals).
@@ -41,6 +40,7 @@ def smoothstep_in_cells(x: torch.Tensor, box_min: torch.Tensor, box_max: torch.T
     corner = t.detach().floor().minimum(cells - 1.0)
     f = t - corner
     return box_min + (corner + f * f * (3.0 - 2.0 * f)) / cells * (box_max - box_min)
+
 
 def stack_subjects(volume: torch.Tensor) -> torch.Tensor:
     """(B, C, D, H, W) -> (1, C, B*D, H, W): the subjects' volumes one above the other along depth."""
