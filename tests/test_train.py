@@ -20,7 +20,8 @@ TINY = dataclasses.replace(
     model=dataclasses.replace(CPU_SMALL.model, generator_channels=(16, 8, 8), generator_base=(4, 1, 4), occupancy_width=32,
                               occupancy_depth=3, skinning_width=32, skinning_depth=2, warp_width=16, warp_depth=2,
                               skinning_grid=(16, 4, 16), init_bones=("Hips", "LeftUpLeg", "RightUpLeg", "LeftArm", "RightArm")),
-    train=dataclasses.replace(CPU_SMALL.train, batch_size=2, lr=3e-3, max_steps=40, lr_decay_steps=40, aux_steps=10, skinning_warmup_steps=20,
+    train=dataclasses.replace(CPU_SMALL.train, batch_size=2, lr=3e-3, lr_grid=1e-2, weight_average_decay=0.0, max_steps=40,
+                              lr_decay_steps=40, aux_steps=10, skinning_warmup_steps=20,
                               occupancy_warmup_steps=20, skinning_prior=PriorSampling(count=2000, occupancy_count=2000),
                               log_every=1, eval_points=2000, checkpoint_seconds=1e9),
     sampling=SamplingConfig(near_count=4000, uniform_count=2000, surface_count=500, views=0, near_per_step=500, uniform_per_step=100),
@@ -48,9 +49,11 @@ def one_scan(tmp_path_factory, body):
 
 
 # The real cpu-small networks on one scan for 80 steps (about 45 s): TINY's nets are too small to learn in a smoke run.
+# The preset's rates are tuned for 1500 steps on 16 scans; on one scan for 80 steps they overshoot (posed IoU 0.53).
 SMOKE = dataclasses.replace(
     CPU_SMALL, name="smoke-test",
-    train=dataclasses.replace(CPU_SMALL.train, batch_size=1, max_steps=80, lr_decay_steps=80, skinning_warmup_steps=100,
+    train=dataclasses.replace(CPU_SMALL.train, batch_size=1, lr=1e-3, lr_grid=1e-2, weight_average_decay=0.9, max_steps=80,
+                              lr_decay_steps=80, skinning_warmup_steps=100,
                               occupancy_warmup_steps=100, skinning_prior=PriorSampling(count=5000, occupancy_count=5000),
                               log_every=1, eval_points=2000, checkpoint_seconds=1e9),
     sampling=SamplingConfig(near_count=8000, uniform_count=2000, surface_count=500, views=0),
@@ -197,8 +200,9 @@ def test_two_process_ddp_run_ends_with_identical_weights(data, tmp_path):
     script = tmp_path / "worker.py"
     script.write_text(
         "import json, os, sys\nfrom pathlib import Path\nfrom gdna_cli.config import load_config\nfrom gdna_cli.train import train\n"
-        "out = train(Path(sys.argv[1]), Path(sys.argv[2]), load_config(sys.argv[3]), progress=False)\n"
-        "Path(sys.argv[4], f\"rank{os.environ['RANK']}.json\").write_text(json.dumps(out))\n"
+        "if __name__ == '__main__':  # the cache workers are spawned and import this script again\n"
+        "    out = train(Path(sys.argv[1]), Path(sys.argv[2]), load_config(sys.argv[3]), progress=False)\n"
+        "    Path(sys.argv[4], f\"rank{os.environ['RANK']}.json\").write_text(json.dumps(out))\n"
     )
     run = tmp_path / "run"
     env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}

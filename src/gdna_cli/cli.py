@@ -111,7 +111,7 @@ def train(
     from gdna_cli.train import train as run_training
 
     metrics = run_training(data, out, cfg, max_steps=max_steps, resume=resume, device=device)
-    if metrics:
+    if metrics and "rank" not in metrics:  # other ranks of a distributed run return only their digest
         typer.echo(f"wrote {out}/model.pt, metrics.json, log.jsonl, loss.png: " + ", ".join(
             f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items()))
 

@@ -149,7 +149,12 @@ CPU_SMALL = Config(
         warp_depth=3,
         skinning_grid=(48, 12, 48),
     ),
-    train=dataclasses.replace(TrainConfig(), batch_size=8, max_steps=1500, lr_decay_steps=1500, grad_clip=1.0),
+    # lr, lr_grid, weight_average_decay and twice the cached points: on 16 scans (8 subjects x 2
+    # poses), 1500 steps reached posed IoU 0.914 against 0.896 at (1e-3, 1e-2, no average, 1x cache);
+    # the average with twice the cache alone gave 0.898 (docs/training.md, run E).
+    train=dataclasses.replace(TrainConfig(), batch_size=8, max_steps=1500, lr_decay_steps=1500, grad_clip=1.0,
+                              lr=2e-3, lr_grid=2e-2, weight_average_decay=0.99),
+    sampling=dataclasses.replace(SamplingConfig(), scale=2.0),
 )
 PRESETS = {"paper": PAPER, "cpu-small": CPU_SMALL}
 DEFAULT_PRESET = "cpu-small"
