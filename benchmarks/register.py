@@ -80,7 +80,8 @@ def main() -> None:
                     help="start poses from the pose library (FitConfig.library_starts; default: the config's)")
     ap.add_argument("--keep", type=Path, default=None, help="write each scan's outputs (overlay.png, ...) to KEEP/<id>")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a number field of FitConfig, e.g. --set weight_pose=0.001 (repeatable)")
+                    help="override a number field of FitConfig (--set weight_pose=0.001) or of one of its "
+                    "stages (--set orient.weight_tips=1); repeatable")
     args = ap.parse_args()
     import dataclasses
 
@@ -95,10 +96,17 @@ def main() -> None:
         config = dataclasses.replace(config, library_starts=args.library_starts)
     for item in args.set:
         name, _, value = item.partition("=")
-        if not isinstance(getattr(config, name, None), (int, float)):
-            sys.exit(f"--set {item}: not a number field of FitConfig")
-        config = dataclasses.replace(config, **{name: type(getattr(config, name))(value)})
-        print(f"FitConfig.{name} = {getattr(config, name)}")
+        stage_name, _, field = name.rpartition(".")
+        stages = {s.name: s for s in config.stages}
+        target = stages.get(stage_name) if stage_name else config
+        if target is None or not isinstance(getattr(target, field, None), (int, float)):
+            sys.exit(f"--set {item}: not a number field of FitConfig or of a stage ({', '.join(stages)})")
+        changed = dataclasses.replace(target, **{field: type(getattr(target, field))(value)})
+        if stage_name:
+            config = dataclasses.replace(config, stages=tuple(changed if s.name == stage_name else s for s in config.stages))
+        else:
+            config = changed
+        print(f"FitConfig.{name} = {value}")
     from gdna_cli.body import load_body_model
     from gdna_cli.fit.command import register_scan, write_registration
 

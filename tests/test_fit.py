@@ -167,6 +167,29 @@ def test_library_poses_are_within_the_limits_and_hinges_but_a_backward_knee_is_n
     assert excess > 0.3 and penalty(twist)[0] == pytest.approx(excess ** 2, rel=1e-4)
 
 
+def test_torso_clearance_is_zero_for_library_poses_and_positive_for_elbows_in_the_torso(body):
+    from gdna_cli.fit import register as reg
+    from gdna_cli.poses import load_pose
+
+    config = FitConfig()
+    frames = torch.cat([torch.as_tensor(np.asarray(load_pose(n, bone_names=body.bone_names).rotvec))
+                        for n in ("walk", "cmu-01-03", "arms-up", "crouch", "sit")]).float()
+
+    def clearance(pose):
+        b = pose.shape[0]
+        betas = torch.full((b, 6), 0.5)
+        state = reg.State(torch.eye(3).expand(b, 3, 3), torch.zeros(b, 3), torch.zeros(b, 3), pose, betas,
+                          torch.zeros(b), [""] * b)
+        return reg.torso_clearance(body, reg.linearise(body, betas[:1], config.betas_fd_step), state,
+                                   config.clearance_radius)
+
+    assert clearance(frames).abs().max() == 0.0
+    # Both upper arms swung in and down through the chest: the elbows end at the spine.
+    crossed = torch.zeros(1, body.num_bones, 3)
+    crossed[0, body.bone_index("LeftArm")] = torch.tensor([0.0, 1.2, 1.6])
+    crossed[0, body.bone_index("RightArm")] = torch.tensor([0.0, -1.2, -1.6])
+    assert float(clearance(crossed)[0]) > 1e-3
+
 def test_library_starts_are_distinct_library_frames_far_from_the_given_starts(body):
     from gdna_cli.fit import register as reg
 

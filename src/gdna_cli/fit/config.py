@@ -23,6 +23,7 @@ class StageConfig:
     lr_pose: float  # Adam step of the local rotations (radians); 0 freezes the pose
     lr_betas: float  # Adam step of the betas (phenotype units); 0 freezes them
     keep: int  # hypotheses kept (lowest loss) after the stage
+    weight_tips: float = 0.0  # weight of the tips term (FitConfig.tip_*); 0 leaves it out
 
 
 # Chosen by measuring on synthetic scans (benchmarks/register.py): few points and large sigma
@@ -39,9 +40,9 @@ class StageConfig:
 # trees take ~0.08 s, torch.cdist over all hypotheses 0.4-2.4 s, a matmul argmin 0.5-0.8 s.
 DEFAULT_STAGES = (
     StageConfig("orient", steps=60, body_points=600, scan_points=1000, sigma=0.10,
-                lr_rot=0.05, lr_transl=0.02, lr_pose=0.03, lr_betas=0.02, keep=4),
+                lr_rot=0.05, lr_transl=0.02, lr_pose=0.03, lr_betas=0.02, keep=4, weight_tips=3.0),
     StageConfig("pose", steps=120, body_points=2500, scan_points=3000, sigma=0.05,
-                lr_rot=0.02, lr_transl=0.01, lr_pose=0.03, lr_betas=0.02, keep=1),
+                lr_rot=0.02, lr_transl=0.01, lr_pose=0.03, lr_betas=0.02, keep=1, weight_tips=3.0),
     StageConfig("refine", steps=80, body_points=0, scan_points=8000, sigma=0.02,
                 lr_rot=0.005, lr_transl=0.003, lr_pose=0.01, lr_betas=0.01, keep=1),
 )
@@ -93,6 +94,9 @@ class FitConfig:
     # limits: tests/test_fit.py), not tuned on the benchmark.
     # "arms-down" lowers both upper arms by 0.6 rad about the forward axis (+Y lowers the left
     # arm): the relaxed standing pose (without it hanging arms were lost inside the torso).
+    # Tried: "arms-back" (upper arms 0.6 rad back and 0.6 down, elbows 0.3: hands behind the hips)
+    # for s0009_p00 (hands behind the back, fitted crossed): that scan unchanged (171 mm), /tmp/reg20
+    # 41.2 against 41.9 mm (one other scan moved 31 -> 18 mm), +14% time.
     # Tried: a CMU-mocap stand (clavicles raised 0.5 rad, -Y for the left one, upper arms lowered
     # 1.1 rad and swung forward 0.5 rad: the library's cmu-01-01 medians) as an 8th start: it won
     # no scan of /tmp/reg20 (45.4 mm); alone, from it s0009_p00 ended at 75 mm (arms 170-220 mm
@@ -120,6 +124,32 @@ class FitConfig:
     # one scan changed (27.0 -> 24.5 mm). When it shared the stages' stream the mean read 43.1:
     # other point subsets alone moved single scans by 10-40 mm (s0000_p00 10 -> 27, s0005_p00
     # 109 -> 71), so differences of ~2 mm in the mean are noise.
+
+    # -- tips: the scan's geodesic extremities (gdna_cli.fit.extremities) against the body's ----
+    # The body's tips are the extremities of the neutral rest body (the feet, the hands and the
+    # head); the scan's are found the same way on its samples. A long-range cue for the first
+    # stages: the nearest-point terms cannot pull an arm out of the torso. Left out of the last
+    # stage: a shoe's toe is 6-8 cm ahead of the body's (measured on the synthetic scans).
+    # Measured (benchmarks/register.py, mean v2v, /tmp/reg20 = synth seed 7 and /tmp/reg20b = seed
+    # 11): without tips 45.3 / 51.6 mm; body tip to nearest scan tip plus scan tip to nearest body
+    # tip 95.7 mm on reg20 (a scan whose hands were not found was fitted upside down, 1049 mm);
+    # scan tip to nearest body tip only 41.6; matched one to one 39.5 / 50.6; with the torso
+    # clearance below 39.7 / 49.5 (medians 25.4 / 30.9) at weight 1 and sigma 0.1 m. Then, with the
+    # clearance: weight 3 29.5 / 53.3; sigma 0.2 m 33.0 / 45.3; both (these values) 27.7 / 41.2
+    # (medians 23.4 / 22.3).
+    tip_count: int = 5
+    # An extremity is the farthest point within this geodesic radius (metres): the fingertips of
+    # a hand (~20 cm apart through the palm) and the toe and heel of a foot count once.
+    tip_radius: float = 0.3
+    # The surface graph of the samples: nearest neighbours, edges up to this long (metres;
+    # samples are ~1 cm apart).
+    tip_neighbours: int = 8
+    tip_max_edge: float = 0.05
+    # Geman-McClure scale of the distances (metres) between the scan's tips and the body tips
+    # matched to them one to one. A scan's hand touching the hip or thigh is not an extremity (on
+    # the 40 scans of two benchmark sets 18 of 200 tips were missed, 4 spurious), so body tips
+    # left without a scan tip cost nothing.
+    tip_sigma: float = 0.2
 
     # -- inside/outside -----------------------------------------------------------------
     # Winding-number grid spacing and padding (metres): 2.5 cm keeps the grid ~150k points.
@@ -156,6 +186,10 @@ class FitConfig:
     # after each stage without it (optimising with it) changed no bad fit: /tmp/reg20 45.2 mm
     # (median 27.2); their GT poses were not among the survivors.
     weight_pose: float = 0.002
+    # Tried: leaving the six finger bones out of this prior (mocap thumbs sit at ~2 rad: on
+    # s0009_p00 the thumbs and finger bases were 13.7 of the GT pose's 24.4 rad^2, and without
+    # them the GT pose's loss is below the fit's): /tmp/reg20 41.9 mm against 39.7, /tmp/reg20b
+    # 51.3 against 49.5 (with the tips and the torso clearance); s0009_p00 stayed at 171 mm.
     # Soft joint limits: squared excess (rad^2) of |rotation| over the bone's limit, the largest
     # angle of that bone over ``limit_poses`` plus ``limit_margin_rad``, and of each rotation-vector
     # component beyond its range over ``limit_poses`` widened by the same margin (without the
@@ -169,6 +203,12 @@ class FitConfig:
     # 0.25 rad: about 3 sigma of a 0.08 rad per-axis jitter (a pose near the library's edge,
     # slightly varied), and a person slightly beyond any mocap frame.
     limit_margin_rad: float = 0.25
+    # Torso clearance: squared depth (m^2) of the elbows and wrists inside a capsule of this radius
+    # around the spine joints (Hips to Neck). Over 56 synthetic GT poses and the 10 library poses
+    # those joints stay >= 0.124 m from the spine; a benchmark fit with the arms crossed behind
+    # the back (s0009_p00 of /tmp/reg20, v2v 168 mm) had its elbows 0.04-0.07 m from it.
+    weight_clearance: float = 100.0
+    clearance_radius: float = 0.10
     # Betas prior: squared distance from the neutral 0.5 (phenotype units^2), per value.
     weight_betas: float = 0.01
 

@@ -17,7 +17,11 @@ Losses (per hypothesis, so hypotheses are ranked by them):
   weighted by whether the point is outside the scan (winding-number grid) or inside: outside
   costs more, so loose clothing does not inflate the body;
 - scan-to-body: Geman-McClure of each scan sample's distance to the nearest body point;
-- pose prior (squared rotations), soft joint limits, betas prior.
+- tips (first stages): Geman-McClure of the distances between the scan's geodesic extremities
+  and the body's tips (feet, hands, head), matched one to one (``gdna_cli.fit.extremities``);
+- pose prior (squared rotations), soft joint limits, betas prior;
+- torso clearance: elbows and wrists kept out of the torso (squared depth inside a capsule
+  around the spine), so arms do not cross through the body.
 Betas enter through a linearisation of Anny's rest vertices and joints, re-taken at the start
 of every stage; the result is evaluated with the exact body model.
 """
@@ -44,7 +48,8 @@ class Problem:
     points: (N, 3) working-frame inlier samples (metres); scale: metres per scan unit (start
     value when free); centre: (3,) scan-frame centre; hyp_rot: (H, 3, 3) start orientations
     (body frame -> working frame); hyp_pose: (H, J, 3) start local rotations;
-    grid: winding-number grid (1, 1, D, H, W) over [grid_lo, grid_hi] or None for point clouds.
+    grid: winding-number grid (1, 1, D, H, W) over [grid_lo, grid_hi] or None for point clouds;
+    tips: (E, 3) working-frame geodesic extremities of the samples (E <= config.tip_count).
     """
 
     points: torch.Tensor
@@ -59,6 +64,7 @@ class Problem:
     grid_hi: torch.Tensor
     up_guess: str
     outliers: int
+    tips: torch.Tensor
 
 
 @dataclasses.dataclass
@@ -119,7 +125,33 @@ def prepare(scan: RawScan, body: BodyModel, config: FitConfig, *, units: str = "
         glo, ghi = torch.zeros(3), torch.ones(3)
     return Problem(points=torch.tensor(work, dtype=torch.float32), scale=float(scale), units=unit_name,
                    centre=centre, hyp_rot=hyp_rot, hyp_pose=hyp_pose, hyp_labels=hyp_labels, grid=grid,
-                   grid_lo=glo, grid_hi=ghi, up_guess=nearest_axis(up_dirs[0]), outliers=int((~keep).sum()))
+                   grid_lo=glo, grid_hi=ghi, up_guess=nearest_axis(up_dirs[0]), outliers=int((~keep).sum()),
+                   tips=torch.tensor(scan_tips(work, config), dtype=torch.float32))
+
+
+def scan_tips(points: np.ndarray, config: FitConfig) -> np.ndarray:
+    """(E, 3) geodesic extremities of working-frame samples (N, 3), farthest first."""
+    from gdna_cli.fit.extremities import geodesic_extremities, knn_graph
+
+    graph = knn_graph(points, config.tip_neighbours, config.tip_max_edge)
+    index, _ = geodesic_extremities(points, graph, config.tip_count, config.tip_radius)
+    return points[index]
+
+
+_BODY_TIPS: dict = {}
+
+
+def body_tips(body: BodyModel, config: FitConfig) -> torch.Tensor:
+    """(E,) vertex indices of the neutral rest body's geodesic extremities (feet, hands, head)."""
+    key = (id(body), config.tip_count, config.tip_radius)
+    if key not in _BODY_TIPS:
+        from gdna_cli.fit.extremities import geodesic_extremities, mesh_graph
+
+        rest = body.rest(body.neutral_betas()).vertices[0].numpy()
+        faces = body.faces.numpy()
+        index, _ = geodesic_extremities(rest, mesh_graph(rest, faces), config.tip_count, config.tip_radius)
+        _BODY_TIPS[key] = torch.from_numpy(index)
+    return _BODY_TIPS[key]
 
 
 def start_orientations(up_dirs: list[np.ndarray], points: np.ndarray, front: str, yaws_deg) -> tuple[np.ndarray, list[str]]:
@@ -387,6 +419,33 @@ def library_starts(body: BodyModel, config: FitConfig, chosen: list[np.ndarray])
     return out
 
 
+# The spine chain whose segments make the torso capsule, and the joints kept out of it.
+TORSO_CHAIN = ("Hips", "LowerBack", "Spine", "Spine1", "Neck")
+CLEARANCE_JOINTS = ("LeftForeArm", "RightForeArm", "LeftHand", "RightHand")
+
+
+def segment_distance(points: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance of points (..., 3) to the segments a-b (..., 3) (broadcast)."""
+    ab = b - a
+    t = (((points - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)).clamp(0, 1)
+    return (points - (a + t[..., None] * ab)).norm(dim=-1)
+
+
+def torso_clearance(body: BodyModel, lin: LinearBody, state: State, radius: float) -> torch.Tensor:
+    """(B,) sum of squared depths (m^2) of the elbows and wrists inside the capsule of the given
+    radius around the posed spine chain (Hips to Neck)."""
+    _, joints = lin.rest(state.betas, torch.zeros(0, dtype=torch.long))
+    movable = torch.ones(body.num_bones)
+    movable[0] = 0.0
+    transforms = forward_kinematics(state.pose * movable[None, :, None], torch.zeros(joints.shape[0], 3), joints,
+                                    body.parents)
+    posed = body.posed_joints(joints, transforms)  # (B, J, 3)
+    chain = posed[:, [body.bone_index(n) for n in TORSO_CHAIN]]
+    points = posed[:, [body.bone_index(n) for n in CLEARANCE_JOINTS]]
+    d = segment_distance(points[:, :, None], chain[:, None, :-1], chain[:, None, 1:]).amin(2)  # (B, Q)
+    return (torch.relu(radius - d) ** 2).sum(1)
+
+
 def pose_prior(state: State, config: FitConfig, priors: Priors) -> torch.Tensor:
     """(B,) pose prior, joint limits, hinge constraints and betas prior."""
     angle = state.pose.norm(dim=-1)  # (B, J)
@@ -402,9 +461,24 @@ def pose_prior(state: State, config: FitConfig, priors: Priors) -> torch.Tensor:
             + config.weight_betas * ((state.betas - 0.5) ** 2).sum(1))
 
 
+def tips_term(body_tips: torch.Tensor, scan_tips: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(B,) mean Geman-McClure distance of the scan tips (T, 3) to the body tips (B, E, 3), T <= E,
+    each scan tip matched to its own body tip (the best one-to-one matching; body tips left over
+    cost nothing: a hand against the hip is no extremity of the scan)."""
+    import itertools
+
+    e, t = body_tips.shape[1], scan_tips.shape[0]
+    d = torch.cdist(body_tips, scan_tips[None].expand(body_tips.shape[0], -1, -1))  # (B, E, T)
+    matchings = torch.tensor(list(itertools.permutations(range(e), t)))  # (P, T): body tip per scan tip
+    cost = geman_mcclure(d[:, matchings, torch.arange(t)], sigma).sum(2)  # (B, P)
+    return cost.amin(1) / t
+
+
 def stage_losses(problem: Problem, config: FitConfig, stage: StageConfig, pts: torch.Tensor,
-                 scan_sub: torch.Tensor, scan_tree, state: State, priors: Priors) -> torch.Tensor:
-    """(B,) loss of every hypothesis. pts: (B, n, 3) body points; scan_sub: (M, 3) scan samples."""
+                 scan_sub: torch.Tensor, scan_tree, state: State, priors: Priors,
+                 tip_pts: torch.Tensor | None = None) -> torch.Tensor:
+    """(B,) loss of every hypothesis. pts: (B, n, 3) body points; scan_sub: (M, 3) scan samples;
+    tip_pts: (B, E, 3) the body's tips (with stage.weight_tips > 0 and scan tips found)."""
     from scipy.spatial import cKDTree
 
     b, n, _ = pts.shape
@@ -422,7 +496,10 @@ def stage_losses(problem: Problem, config: FitConfig, stage: StageConfig, pts: t
         d = (scan_sub - pts[i, idx]).norm(dim=-1)
         sb.append(geman_mcclure(d, stage.sigma * config.scan_sigma_factor).mean())
     scan_term = config.weight_scan_to_body * torch.stack(sb)
-    return body_term + scan_term + pose_prior(state, config, priors)
+    total = body_term + scan_term + pose_prior(state, config, priors)
+    if tip_pts is not None:
+        total = total + stage.weight_tips * tips_term(tip_pts, problem.tips, config.tip_sigma)
+    return total
 
 
 def run_stage(body: BodyModel, problem: Problem, config: FitConfig, stage: StageConfig, state: State,
@@ -449,17 +526,24 @@ def run_stage(body: BodyModel, problem: Problem, config: FitConfig, stage: Stage
     for p, _ in groups:
         p.requires_grad_(True)
     opt = torch.optim.Adam([{"params": [p], "lr": lr} for p, lr in groups])
+    tips = body_tips(body, config) if stage.weight_tips > 0 and len(problem.tips) else None
+
+    def losses() -> torch.Tensor:
+        pts = world_points(body, lin, state, index, movable)
+        tip_pts = None if tips is None else world_points(body, lin, state, tips, movable)
+        total = stage_losses(problem, config, stage, pts, scan_sub, scan_tree, state, priors, tip_pts)
+        if config.weight_clearance > 0:
+            total = total + config.weight_clearance * torso_clearance(body, lin, state, config.clearance_radius)
+        return total
+
     for _ in range(stage.steps):
         opt.zero_grad()
-        pts = world_points(body, lin, state, index, movable)
-        loss = stage_losses(problem, config, stage, pts, scan_sub, scan_tree, state, priors)
-        loss.sum().backward()
+        losses().sum().backward()
         opt.step()
         with torch.no_grad():
             state.betas.clamp_(0.0, 1.0)
     with torch.no_grad():
-        pts = world_points(body, lin, state, index, movable)
-        final = stage_losses(problem, config, stage, pts, scan_sub, scan_tree, state, priors)
+        final = losses()
     for p, _ in groups:
         p.requires_grad_(False)
     return state, final.detach()
