@@ -135,8 +135,9 @@ class FitConfig:
     # tip 95.7 mm on reg20 (a scan whose hands were not found was fitted upside down, 1049 mm);
     # scan tip to nearest body tip only 41.6; matched one to one 39.5 / 50.6; with the torso
     # clearance below 39.7 / 49.5 (medians 25.4 / 30.9) at weight 1 and sigma 0.1 m. Then, with the
-    # clearance: weight 3 29.5 / 53.3; sigma 0.2 m 33.0 / 45.3; both (these values) 27.7 / 41.2
-    # (medians 23.4 / 22.3).
+    # clearance: weight 3 29.5 / 53.3; sigma 0.2 m 33.0 / 45.3; both 27.7 / 41.2 (medians 23.4 /
+    # 22.3); weight 5 and sigma 0.2 32.2 on reg20; weight 3 and sigma 0.3 (these values) 26.0 /
+    # 38.1 (medians 22.5 / 23.0).
     tip_count: int = 5
     # An extremity is the farthest point within this geodesic radius (metres): the fingertips of
     # a hand (~20 cm apart through the palm) and the toe and heel of a foot count once.
@@ -149,7 +150,7 @@ class FitConfig:
     # matched to them one to one. A scan's hand touching the hip or thigh is not an extremity (on
     # the 40 scans of two benchmark sets 18 of 200 tips were missed, 4 spurious), so body tips
     # left without a scan tip cost nothing.
-    tip_sigma: float = 0.2
+    tip_sigma: float = 0.3
 
     # -- inside/outside -----------------------------------------------------------------
     # Winding-number grid spacing and padding (metres): 2.5 cm keeps the grid ~150k points.
