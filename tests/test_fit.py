@@ -180,7 +180,9 @@ def test_torso_clearance_is_zero_for_library_poses_and_positive_for_elbows_in_th
         betas = torch.full((b, 6), 0.5)
         state = reg.State(torch.eye(3).expand(b, 3, 3), torch.zeros(b, 3), torch.zeros(b, 3), pose, betas,
                           torch.zeros(b), [""] * b)
-        return reg.torso_clearance(body, reg.linearise(body, betas[:1], config.betas_fd_step), state,
+        movable = torch.ones(body.num_bones)
+        movable[0] = 0.0
+        return reg.torso_clearance(body, reg.linearise(body, betas[:1], config.betas_fd_step), state, movable,
                                    config.clearance_radius)
 
     assert clearance(frames).abs().max() == 0.0

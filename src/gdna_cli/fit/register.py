@@ -242,8 +242,11 @@ class LinearBody:
         v0 = self.verts0 if index is None else self.verts0[:, index]
         dv = self.dverts if index is None else self.dverts[:, :, index]
         verts = v0 + torch.einsum("bk,bkvc->bvc", d, dv)
-        joints = self.joints0 + torch.einsum("bk,bkjc->bjc", d, self.djoints)
-        return verts, joints
+        return verts, self.rest_joints(betas)
+
+    def rest_joints(self, betas: torch.Tensor) -> torch.Tensor:
+        """betas (B, 6) -> rest joints (B, J, 3)."""
+        return self.joints0 + torch.einsum("bk,bkjc->bjc", betas - self.betas0, self.djoints)
 
 
 @torch.no_grad()
@@ -431,12 +434,11 @@ def segment_distance(points: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> 
     return (points - (a + t[..., None] * ab)).norm(dim=-1)
 
 
-def torso_clearance(body: BodyModel, lin: LinearBody, state: State, radius: float) -> torch.Tensor:
+def torso_clearance(body: BodyModel, lin: LinearBody, state: State, movable: torch.Tensor,
+                    radius: float) -> torch.Tensor:
     """(B,) sum of squared depths (m^2) of the elbows and wrists inside the capsule of the given
-    radius around the posed spine chain (Hips to Neck)."""
-    _, joints = lin.rest(state.betas, torch.zeros(0, dtype=torch.long))
-    movable = torch.ones(body.num_bones)
-    movable[0] = 0.0
+    radius around the posed spine chain (Hips to Neck). movable: (J,) as in world_points."""
+    joints = lin.rest_joints(state.betas)
     transforms = forward_kinematics(state.pose * movable[None, :, None], torch.zeros(joints.shape[0], 3), joints,
                                     body.parents)
     posed = body.posed_joints(joints, transforms)  # (B, J, 3)
@@ -533,7 +535,8 @@ def run_stage(body: BodyModel, problem: Problem, config: FitConfig, stage: Stage
         tip_pts = None if tips is None else world_points(body, lin, state, tips, movable)
         total = stage_losses(problem, config, stage, pts, scan_sub, scan_tree, state, priors, tip_pts)
         if config.weight_clearance > 0:
-            total = total + config.weight_clearance * torso_clearance(body, lin, state, config.clearance_radius)
+            clearance = torso_clearance(body, lin, state, movable, config.clearance_radius)
+            total = total + config.weight_clearance * clearance
         return total
 
     for _ in range(stage.steps):
