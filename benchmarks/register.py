@@ -101,7 +101,9 @@ def main() -> None:
         target = stages.get(stage_name) if stage_name else config
         if target is None or not isinstance(getattr(target, field, None), (int, float)):
             sys.exit(f"--set {item}: not a number field of FitConfig or of a stage ({', '.join(stages)})")
-        changed = dataclasses.replace(target, **{field: type(getattr(target, field))(value)})
+        current = getattr(target, field)
+        parsed = value.lower() in ("1", "true", "yes") if isinstance(current, bool) else type(current)(value)
+        changed = dataclasses.replace(target, **{field: parsed})
         if stage_name:
             config = dataclasses.replace(config, stages=tuple(changed if s.name == stage_name else s for s in config.stages))
         else:

@@ -130,6 +130,38 @@ def test_stray_points_are_set_aside(naked):
     assert keep[10000:].mean() < 0.2
 
 
+def test_distance_grid_matches_nearest_sample_distances_inside_and_beyond_its_box(naked, body):
+    from scipy.spatial import cKDTree
+
+    from gdna_cli.fit import register as reg
+
+    config = fast_config()
+    scan = RawScan(None, naked[0].astype(np.float64), naked[1])
+    problem = reg.prepare(scan, body, config, units="m")
+    pts = problem.points.numpy()
+    rng = np.random.default_rng(3)
+    near = pts[rng.choice(len(pts), 2000)] + rng.normal(scale=0.05, size=(2000, 3))
+    far = pts[rng.choice(len(pts), 200)] + rng.normal(scale=0.6, size=(200, 3))
+    query = torch.tensor(np.concatenate([near, far]), dtype=torch.float32, requires_grad=True)
+    got = reg.grid_distance(problem, query[None])[0]
+    exact = cKDTree(pts).query(query.detach().numpy())[0]
+    got = got.detach().numpy()
+    beyond = ((query.detach() < problem.grid_lo) | (query.detach() > problem.grid_hi)).any(-1).numpy()
+    assert beyond.sum() > 20
+    # in the box, trilinear between nodes grid_spacing apart: off by at most about half a cell's diagonal
+    err = np.abs(got - exact)[~beyond]
+    assert err.max() < config.grid_spacing * 0.9, err.max()
+    assert np.median(err) < config.grid_spacing / 4
+    # beyond it, the box's border value plus the way to the box: never short of the distance
+    assert (got[beyond] > exact[beyond] - config.grid_spacing).all()
+    got_t = reg.grid_distance(problem, query[None])[0]
+    got_t.sum().backward()
+    boxed = torch.maximum(torch.minimum(query.detach(), problem.grid_hi), problem.grid_lo)
+    outward = ((query.grad * (query.detach() - boxed)).sum(-1) > 0).numpy()
+    assert outward[beyond].all()  # descending the distance leads back toward the box
+    assert torch.isfinite(query.grad).all() and query.grad.norm(dim=-1).median() > 0.7  # a distance: slope ~1
+
+
 # --------------------------------------------------------------------------------------
 # The fit
 # --------------------------------------------------------------------------------------

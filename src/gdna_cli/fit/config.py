@@ -24,6 +24,10 @@ class StageConfig:
     lr_betas: float  # Adam step of the betas (phenotype units); 0 freezes them
     keep: int  # hypotheses kept (lowest loss) after the stage
     weight_tips: float = 0.0  # weight of the tips term (FitConfig.tip_*); 0 leaves it out
+    # Body-to-scan distances read from the scan's distance grid (trilinear between nodes
+    # FitConfig.grid_spacing apart, so up to ~1 cm off near the surface) instead of exact
+    # nearest-sample queries: for stages whose sigma is much wider than the spacing.
+    grid_distance: bool = False
 
 
 # Chosen by measuring on synthetic scans (benchmarks/register.py): few points and large sigma
@@ -35,12 +39,17 @@ class StageConfig:
 #   the survivors' runs unchanged): orient 14.5 -> 10.5 s, but 66.5 mm: the start that wins
 #   s0007_p01 was pruned (20 -> 445 mm). The ranking is not settled at step 30: on 10 scans the
 #   final top 4 sat as low as rank 39 of 112 there (23 at step 30, 51 at step 20).
-# The nearest-neighbour lookups (scipy cKDTree, ~12 s of a 23 s scan) are near their floor on
-# one core: for 112 hypotheses x 600 body points against 1000 scan points, the 112 per-step
-# trees take ~0.08 s, torch.cdist over all hypotheses 0.4-2.4 s, a matmul argmin 0.5-0.8 s.
+# The nearest-neighbour lookups (scipy cKDTree) took ~13.5 of a 23 s scan on one core, 5.5 s of it
+# the body-to-scan queries of "orient" (112 hypotheses x 600 points per step): "orient" reads
+# those distances from the scan's distance grid instead (/tmp/reg20 with weight_inside 0.1: 25.7
+# -> 21.2 mm, 25.2 -> 18.7 s per scan, two benchmarks side by side). The scan-to-body queries
+# against each hypothesis' body are near their floor: for 112 hypotheses x 600 body points against
+# 1000 scan points, the 112 per-step trees take ~0.08 s, torch.cdist over all hypotheses 0.4-2.4 s,
+# a matmul argmin 0.5-0.8 s.
 DEFAULT_STAGES = (
     StageConfig("orient", steps=60, body_points=600, scan_points=1000, sigma=0.10,
-                lr_rot=0.05, lr_transl=0.02, lr_pose=0.03, lr_betas=0.02, keep=4, weight_tips=3.0),
+                lr_rot=0.05, lr_transl=0.02, lr_pose=0.03, lr_betas=0.02, keep=4, weight_tips=3.0,
+                grid_distance=True),
     StageConfig("pose", steps=120, body_points=2500, scan_points=3000, sigma=0.05,
                 lr_rot=0.02, lr_transl=0.01, lr_pose=0.03, lr_betas=0.02, keep=1, weight_tips=3.0),
     StageConfig("refine", steps=80, body_points=0, scan_points=8000, sigma=0.02,
@@ -151,6 +160,13 @@ class FitConfig:
     # the 40 scans of two benchmark sets 18 of 200 tips were missed, 4 spurious), so body tips
     # left without a scan tip cost nothing.
     tip_sigma: float = 0.3
+    # Distances between matched tips up to this (metres) cost nothing: a shoe's toe is 6-8 cm ahead
+    # of the foot's, hair rises above the head; within it the surface terms place the tips.
+    # Objective floor (start at the GT params, run "pose" and "refine", mean v2v to the GT body on
+    # 8 scans of /tmp/reg20, weight_inside 0.1): tolerance 0 18.7 mm, 0.05 17.6, 0.1 16.2; the
+    # tips left out of "pose" 16.7. Benchmark with both changes: /tmp/reg20 21.2 -> 19.1 mm,
+    # /tmp/reg20b 38.6 -> 37.6 (medians 19.2 -> 18.7, 17.5 -> 18.7).
+    tip_tolerance: float = 0.1
 
     # -- inside/outside -----------------------------------------------------------------
     # Winding-number grid spacing and padding (metres): 2.5 cm keeps the grid ~150k points.
@@ -161,10 +177,15 @@ class FitConfig:
     # Body points outside the scan cost this much more than inside: loose clothes must not
     # inflate the body (the issue). Outside also uses a 2x wider sigma so it keeps pulling.
     weight_outside: float = 1.0
-    # Inside is not free: with 0.15 an arm hanging at the side drifted into the torso in the
-    # later stages (benchmark s0002_p00: 22 mm after the first stage, 39 mm at the end; mean of
-    # 20 scans 63 mm); 0.5 kept it out (21 mm; mean 57 mm). 1.0 was worse on 2 of 4 scans tried.
-    weight_inside: float = 0.5
+    # Inside is not free: before the tips and the torso clearance, with 0.15 an arm hanging at the
+    # side drifted into the torso in the later stages (benchmark s0002_p00: 22 mm after the first
+    # stage, 39 mm at the end; mean of 20 scans 63 mm); 0.5 kept it out (21 mm; mean 57 mm).
+    # With them, the pull of loose clothes on the body inside dominates: from the GT params,
+    # "pose" and "refine" ended 22.1 mm off the GT body at 0.5 (legs 35 mm: shins and feet pulled
+    # down, the body fattened), 24.1 at 1.0, 19.8 at 0.25, 18.7 at 0.1, 18.5 at 0.05 (8 scans of
+    # /tmp/reg20). Benchmark /tmp/reg20: 26.0 -> 25.7 mm (median 22.5 -> 20.2); with the distance
+    # grid in "orient" 21.2 (median 19.2); /tmp/reg20b 38.1 -> 38.6 (median 23.0 -> 17.5).
+    weight_inside: float = 0.1
     # 1.0 tried: /tmp/reg20 50.7 mm (median 25.5) against 45.3 (26.3): s0008_p00 61 -> 19 mm
     # but s0006_p00 159 -> 310 mm (turned the wrong way).
     outside_sigma_factor: float = 2.0

@@ -49,6 +49,7 @@ class Problem:
     value when free); centre: (3,) scan-frame centre; hyp_rot: (H, 3, 3) start orientations
     (body frame -> working frame); hyp_pose: (H, J, 3) start local rotations;
     grid: winding-number grid (1, 1, D, H, W) over [grid_lo, grid_hi] or None for point clouds;
+    distance: distance from each node of the same lattice to the nearest sample (1, 1, D, H, W);
     tips: (E, 3) working-frame geodesic extremities of the samples (E <= config.tip_count).
     """
 
@@ -62,6 +63,7 @@ class Problem:
     grid: torch.Tensor | None
     grid_lo: torch.Tensor
     grid_hi: torch.Tensor
+    distance: torch.Tensor
     up_guess: str
     outliers: int
     tips: torch.Tensor
@@ -90,7 +92,9 @@ class Fit:
 
 def prepare(scan: RawScan, body: BodyModel, config: FitConfig, *, units: str = "auto", up: str = "auto",
             front: str = "auto", start_poses: dict[str, np.ndarray] | None = None) -> Problem:
-    """Samples, outlier removal, units, centre, the winding-number grid and the start hypotheses."""
+    """Samples, outlier removal, units, centre, the winding-number and distance grids and the start hypotheses."""
+    from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(config.seed)
     samples = surface_samples(scan, config.sample_points, rng)
     keep = inlier_mask(samples, config.outlier_neighbours, config.outlier_factor)
@@ -118,14 +122,15 @@ def prepare(scan: RawScan, body: BodyModel, config: FitConfig, *, units: str = "
     hyp_rot = torch.tensor(np.repeat(rots, len(poses), 0), dtype=torch.float32)
     hyp_pose = torch.tensor(np.stack([p for _ in rots for p in poses.values()]), dtype=torch.float32)
     hyp_labels = [f"{lab}, {name}" for lab in labels for name in poses]
-    grid, glo, ghi = (None, None, None)
+    query, shape, glo, ghi = grid_lattice(work, config)
+    grid = None
     if scan.faces is not None:
-        grid, glo, ghi = winding_grid((scan.vertices - centre) * scale, scan.faces, work, config)
-    else:
-        glo, ghi = torch.zeros(3), torch.ones(3)
+        grid = lattice_values(winding_grid((scan.vertices - centre) * scale, scan.faces, query), shape)
+    distance = lattice_values(cKDTree(work).query(query, k=1, workers=1)[0], shape)
     return Problem(points=torch.tensor(work, dtype=torch.float32), scale=float(scale), units=unit_name,
                    centre=centre, hyp_rot=hyp_rot, hyp_pose=hyp_pose, hyp_labels=hyp_labels, grid=grid,
-                   grid_lo=glo, grid_hi=ghi, up_guess=nearest_axis(up_dirs[0]), outliers=int((~keep).sum()),
+                   grid_lo=glo, grid_hi=ghi, distance=distance, up_guess=nearest_axis(up_dirs[0]),
+                   outliers=int((~keep).sum()),
                    tips=torch.tensor(scan_tips(work, config), dtype=torch.float32))
 
 
@@ -189,33 +194,57 @@ def rotate_about(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
     return v * math.cos(angle) + np.cross(axis, v) * math.sin(angle) + axis * (axis @ v) * (1 - math.cos(angle))
 
 
-def winding_grid(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, config: FitConfig
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Winding numbers of the scan mesh on a grid around points (N, 3), all in the working frame.
-
-    Returns grid (1, 1, D, H, W) (z, y, x order, for grid_sample) and its corners lo, hi (3,).
-    """
-    from gdna_cli.geometry import winding_numbers
-
+def grid_lattice(points: np.ndarray, config: FitConfig
+                 ) -> tuple[np.ndarray, tuple[int, int, int], torch.Tensor, torch.Tensor]:
+    """The nodes of a lattice of spacing config.grid_spacing around points (N, 3), grown by
+    config.grid_padding. Returns the nodes (D*H*W, 3) in z, y, x order (for grid_sample), the
+    shape (D, H, W) and the corners lo, hi (3,)."""
     lo = points.min(0) - config.grid_padding
     hi = points.max(0) + config.grid_padding
     n = np.maximum(np.ceil((hi - lo) / config.grid_spacing).astype(int) + 1, 2)
     axes = [np.linspace(lo[i], hi[i], n[i]) for i in range(3)]
     zz, yy, xx = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
     query = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1)
-    w = np.clip(winding_numbers(vertices, faces, query), 0.0, 1.0).reshape(n[2], n[1], n[0])
-    return (torch.tensor(w, dtype=torch.float32)[None, None], torch.tensor(lo, dtype=torch.float32),
+    return (query, (int(n[2]), int(n[1]), int(n[0])), torch.tensor(lo, dtype=torch.float32),
             torch.tensor(hi, dtype=torch.float32))
 
 
+def lattice_values(values: np.ndarray, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Values at the lattice nodes (D*H*W,) -> a grid (1, 1, D, H, W) for grid_sample."""
+    return torch.tensor(values, dtype=torch.float32).reshape(shape)[None, None]
+
+
+def winding_grid(vertices: np.ndarray, faces: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Winding numbers of the scan mesh, clipped to [0, 1], at query points (N, 3) (working frame)."""
+    from gdna_cli.geometry import winding_numbers
+
+    return np.clip(winding_numbers(vertices, faces, query), 0.0, 1.0)
+
+
+def sample_grid(problem: Problem, grid: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Trilinear values of a lattice grid (1, 1, D, H, W) at points (B, N, 3) -> (B, N) (the
+    border's value outside the box)."""
+    g = (points - problem.grid_lo) / (problem.grid_hi - problem.grid_lo) * 2 - 1
+    out = torch.nn.functional.grid_sample(grid.expand(points.shape[0], -1, -1, -1, -1), g[:, :, None, None, :],
+                                          align_corners=True, padding_mode="border")
+    return out[:, 0, :, 0, 0]
+
+
 def inside_weight(problem: Problem, points: torch.Tensor) -> torch.Tensor:
-    """Interpolated winding number in [0, 1] at points (B, N, 3); 0.5 everywhere for point clouds."""
+    """Interpolated winding number in [0, 1] at points (B, N, 3) (0 outside the grid's box);
+    0.5 everywhere for point clouds."""
     if problem.grid is None:
         return torch.full(points.shape[:-1], 0.5)
-    g = (points - problem.grid_lo) / (problem.grid_hi - problem.grid_lo) * 2 - 1
-    out = torch.nn.functional.grid_sample(problem.grid.expand(points.shape[0], -1, -1, -1, -1),
-                                          g[:, :, None, None, :], align_corners=True, padding_mode="zeros")
-    return out[:, 0, :, 0, 0]
+    boxed = ((points >= problem.grid_lo) & (points <= problem.grid_hi)).all(-1)
+    return sample_grid(problem, problem.grid, points) * boxed
+
+
+def grid_distance(problem: Problem, points: torch.Tensor) -> torch.Tensor:
+    """Distance (B, N) of points (B, N, 3) to the nearest scan sample, from the distance grid:
+    trilinear inside the grid's box, plus the distance to the box outside it."""
+    boxed = torch.maximum(torch.minimum(points, problem.grid_hi), problem.grid_lo)
+    gap = ((points - boxed) ** 2).sum(-1).clamp_min(1e-12).sqrt()
+    return sample_grid(problem, problem.distance, boxed) + gap
 
 
 # --------------------------------------------------------------------------------------
@@ -463,14 +492,15 @@ def pose_prior(state: State, config: FitConfig, priors: Priors) -> torch.Tensor:
             + config.weight_betas * ((state.betas - 0.5) ** 2).sum(1))
 
 
-def tips_term(body_tips: torch.Tensor, scan_tips: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(B,) mean Geman-McClure distance of the scan tips (T, 3) to the body tips (B, E, 3), T <= E,
-    each scan tip matched to its own body tip (the best one-to-one matching; body tips left over
-    cost nothing: a hand against the hip is no extremity of the scan)."""
+def tips_term(body_tips: torch.Tensor, scan_tips: torch.Tensor, sigma: float, tolerance: float = 0.0) -> torch.Tensor:
+    """(B,) mean Geman-McClure distance, less the tolerance (m), of the scan tips (T, 3) to the body
+    tips (B, E, 3), T <= E, each scan tip matched to its own body tip (the best one-to-one matching;
+    body tips left over cost nothing: a hand against the hip is no extremity of the scan)."""
     import itertools
 
     e, t = body_tips.shape[1], scan_tips.shape[0]
     d = torch.cdist(body_tips, scan_tips[None].expand(body_tips.shape[0], -1, -1))  # (B, E, T)
+    d = torch.relu(d - tolerance)
     matchings = torch.tensor(list(itertools.permutations(range(e), t)))  # (P, T): body tip per scan tip
     cost = geman_mcclure(d[:, matchings, torch.arange(t)], sigma).sum(2)  # (B, P)
     return cost.amin(1) / t
@@ -484,9 +514,11 @@ def stage_losses(problem: Problem, config: FitConfig, stage: StageConfig, pts: t
     from scipy.spatial import cKDTree
 
     b, n, _ = pts.shape
-    flat = pts.detach().reshape(-1, 3).numpy()
-    nn = torch.from_numpy(nearest(flat, scan_tree)).reshape(b, n)
-    d_bs = (pts - problem.points[nn]).norm(dim=-1)  # (B, n)
+    if stage.grid_distance:
+        d_bs = grid_distance(problem, pts)
+    else:
+        nn = torch.from_numpy(nearest(pts.detach().reshape(-1, 3).numpy(), scan_tree)).reshape(b, n)
+        d_bs = (pts - problem.points[nn]).norm(dim=-1)  # (B, n)
     w = inside_weight(problem, pts.detach())
     sig_out = stage.sigma * config.outside_sigma_factor
     body_term = (config.weight_outside * (1 - w) * geman_mcclure(d_bs, sig_out)
@@ -500,7 +532,7 @@ def stage_losses(problem: Problem, config: FitConfig, stage: StageConfig, pts: t
     scan_term = config.weight_scan_to_body * torch.stack(sb)
     total = body_term + scan_term + pose_prior(state, config, priors)
     if tip_pts is not None:
-        total = total + stage.weight_tips * tips_term(tip_pts, problem.tips, config.tip_sigma)
+        total = total + stage.weight_tips * tips_term(tip_pts, problem.tips, config.tip_sigma, config.tip_tolerance)
     return total
 
 
