@@ -262,6 +262,10 @@ def test_bent_start_poses_bend_the_way_their_names_say_and_stay_plausible(body):
     assert left < right - 0.2
     left, right = feet("stride-right")
     assert right < left - 0.2
+    for side, other in (("Left", "Right"), ("Right", "Left")):  # one hand at the face, the other arm down
+        pose = at[f"{side.lower()}-hand-up"]
+        assert (pose[j(f"{side}Hand")] - pose[j("Head")]).norm() < 0.2
+        assert pose[j(f"{other}Hand"), 2] < at["rest"][j(f"{other}Hand"), 2] - 0.05
     priors = reg.make_priors(body, config)
     b = len(names)
     state = reg.State(torch.eye(3).expand(b, 3, 3), torch.zeros(b, 3), torch.zeros(b, 3), poses[1:],

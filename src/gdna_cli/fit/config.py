@@ -93,7 +93,7 @@ class FitConfig:
     # Start poses: library names (a-pose is the rig's rest pose) or start_bends names. The four bends took the benchmark's mean from 50.5 to 45.3 mm (s0001_p00 78 -> 17,
     # s0002_p01 121 -> 54 mm; s0006_p00 121 -> 159, s0008_p00 41 -> 61 mm) at 1.5x the time.
     start_poses: tuple[str, ...] = ("a-pose", "t-pose", "arms-down", "arms-forward", "crouch", "stride-left",
-                                    "stride-right")
+                                    "stride-right", "left-hand-up", "right-hand-up")
     # Generic start poses made by bending the rest pose: name -> (bone, rotation-vector axis,
     # radians) per bent bone (world-aligned axes: -X swings a thigh forward, +X bends a knee,
     # -Z / +Z swing the left / right upper arm forward). Not taken from the pose library: a
@@ -110,12 +110,22 @@ class FitConfig:
     # 1.1 rad and swung forward 0.5 rad: the library's cmu-01-01 medians) as an 8th start: it won
     # no scan of /tmp/reg20 (45.4 mm); alone, from it s0009_p00 ended at 75 mm (arms 170-220 mm
     # off), not near its GT (a CMU frame with those clavicles).
+    # "left-hand-up" / "right-hand-up": one hand at the face (a call, a hand on the cheek), the other
+    # arm down; an asymmetric pose the symmetric starts do not reach. The angles are an inverse-
+    # kinematics fit of the wrist to 10 cm before the head and 9 cm to its side (pose prior 0.009),
+    # rounded to 0.1 rad. /tmp/reg20b s0008_p01 (a hand at the face, fitted with the hands swapped)
+    # 185 -> 69 mm, the set 37.6 -> 31.8; /tmp/reg20 unchanged (19.1); +3.5 s per scan (two
+    # benchmarks side by side: 18.9 -> 22.6 s).
     start_bends: tuple[tuple[str, tuple[tuple[str, int, float], ...]], ...] = (
         ("arms-down", (("LeftArm", 1, 0.6), ("RightArm", 1, -0.6))),
         ("arms-forward", (("LeftArm", 2, -1.4), ("RightArm", 2, 1.4))),
         ("crouch", (("LeftUpLeg", 0, -1.0), ("RightUpLeg", 0, -1.0), ("LeftLeg", 0, 1.4), ("RightLeg", 0, 1.4))),
         ("stride-left", (("LeftUpLeg", 0, -0.5), ("RightUpLeg", 0, 0.3), ("RightLeg", 0, 0.4))),
         ("stride-right", (("RightUpLeg", 0, -0.5), ("LeftUpLeg", 0, 0.3), ("LeftLeg", 0, 0.4))),
+        ("left-hand-up", (("LeftArm", 0, -0.9), ("LeftArm", 1, -0.8), ("LeftArm", 2, -0.8), ("LeftForeArm", 0, -1.1),
+                          ("LeftForeArm", 1, -0.8), ("LeftForeArm", 2, -0.6), ("RightArm", 1, -0.6))),
+        ("right-hand-up", (("RightArm", 0, -0.9), ("RightArm", 1, 0.8), ("RightArm", 2, 0.8), ("RightForeArm", 0, -1.1),
+                           ("RightForeArm", 1, 0.8), ("RightForeArm", 2, 0.6), ("LeftArm", 1, 0.6))),
     )
     # Further start poses picked from the pose library (``limit_poses``) by farthest-point
     # sampling of the limbs' local rotations away from the starts above: a reach forward or a
