@@ -262,6 +262,10 @@ def test_bent_start_poses_bend_the_way_their_names_say_and_stay_plausible(body):
     assert left < right - 0.2
     left, right = feet("stride-right")
     assert right < left - 0.2
+    for hand, elbow, shoulder in (("LeftHand", "LeftForeArm", "LeftArm"), ("RightHand", "RightForeArm", "RightArm")):
+        pose = at["forearms-forward"]  # upper arms down, elbows bent: the forearms point forward
+        assert pose[j(elbow), 2] < pose[j(shoulder), 2] - 0.2
+        assert pose[j(hand), 1] < pose[j(elbow), 1] - 0.2 and abs(pose[j(hand), 2] - pose[j(elbow), 2]) < 0.1
     for side, other in (("Left", "Right"), ("Right", "Left")):  # one hand at the face, the other arm down
         pose = at[f"{side.lower()}-hand-up"]
         assert (pose[j(f"{side}Hand")] - pose[j("Head")]).norm() < 0.2

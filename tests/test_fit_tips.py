@@ -95,6 +95,12 @@ def test_tips_term_is_zero_at_the_tips_and_grows_with_the_gap():
     # all body tips on one scan tip: one of them matches it, the other two scan tips are far
     assert abs(float(t[3]) - 2 / 3 * (1 / 1.01)) < 1e-5  # GM(1 m, 0.1) = 1 / 1.01
     assert float(tips_term(body[:1], scan[:2], 0.1)[0]) == 0.0  # a body tip without a scan tip is free
+    # within the tolerance a gap is free (a shoe's toe ahead of the foot's); beyond it, it costs
+    # what the gap less the tolerance costs
+    loose = tips_term(body, scan, 0.1, tolerance=0.1)
+    assert float(loose[1]) == 0.0
+    near = 0.3 * 3 ** 0.5 - 0.1  # the (0.3, 0.3, 0.3) offset less the tolerance
+    assert abs(float(loose[2]) - near**2 / (near**2 + 0.01)) < 1e-5
 
 
 def test_mesh_graph_edges_are_symmetric_lengths():

@@ -93,7 +93,7 @@ class FitConfig:
     # Start poses: library names (a-pose is the rig's rest pose) or start_bends names. The four bends took the benchmark's mean from 50.5 to 45.3 mm (s0001_p00 78 -> 17,
     # s0002_p01 121 -> 54 mm; s0006_p00 121 -> 159, s0008_p00 41 -> 61 mm) at 1.5x the time.
     start_poses: tuple[str, ...] = ("a-pose", "t-pose", "arms-down", "arms-forward", "crouch", "stride-left",
-                                    "stride-right", "left-hand-up", "right-hand-up")
+                                    "stride-right", "left-hand-up", "right-hand-up", "forearms-forward")
     # Generic start poses made by bending the rest pose: name -> (bone, rotation-vector axis,
     # radians) per bent bone (world-aligned axes: -X swings a thigh forward, +X bends a knee,
     # -Z / +Z swing the left / right upper arm forward). Not taken from the pose library: a
@@ -116,6 +116,10 @@ class FitConfig:
     # rounded to 0.1 rad. /tmp/reg20b s0008_p01 (a hand at the face, fitted with the hands swapped)
     # 185 -> 69 mm, the set 37.6 -> 31.8; /tmp/reg20 unchanged (19.1); +3.5 s per scan (two
     # benchmarks side by side: 18.9 -> 22.6 s).
+    # "forearms-forward": upper arms down, elbows bent ~90 deg, forearms forward (holding something);
+    # an inverse-kinematics fit of elbows 27 cm below the shoulders and wrists 24 cm before them,
+    # rounded to 0.1 rad. Held-out /tmp/reg20c (synth seed 13, not tuned on) 24.7 -> 22.4 mm
+    # (s0001_p01 46 -> 23, s0006_p01 89 -> 67), /tmp/reg20b 31.8 -> 31.2 (s0009_p00 46 -> 32).
     start_bends: tuple[tuple[str, tuple[tuple[str, int, float], ...]], ...] = (
         ("arms-down", (("LeftArm", 1, 0.6), ("RightArm", 1, -0.6))),
         ("arms-forward", (("LeftArm", 2, -1.4), ("RightArm", 2, 1.4))),
@@ -126,6 +130,10 @@ class FitConfig:
                           ("LeftForeArm", 1, -0.8), ("LeftForeArm", 2, -0.6), ("RightArm", 1, -0.6))),
         ("right-hand-up", (("RightArm", 0, -0.9), ("RightArm", 1, 0.8), ("RightArm", 2, 0.8), ("RightForeArm", 0, -1.1),
                            ("RightForeArm", 1, 0.8), ("RightForeArm", 2, 0.6), ("LeftArm", 1, 0.6))),
+        ("forearms-forward", (("LeftArm", 0, 0.1), ("LeftArm", 1, 0.6), ("LeftArm", 2, -0.2), ("LeftForeArm", 0, -0.6),
+                              ("LeftForeArm", 1, 0.2), ("LeftForeArm", 2, -0.3), ("RightArm", 0, 0.1), ("RightArm", 1, -0.6),
+                              ("RightArm", 2, 0.2), ("RightForeArm", 0, -0.6), ("RightForeArm", 1, -0.2),
+                              ("RightForeArm", 2, 0.3))),
     )
     # Further start poses picked from the pose library (``limit_poses``) by farthest-point
     # sampling of the limbs' local rotations away from the starts above: a reach forward or a

@@ -13,12 +13,14 @@ local rotations with the root at rest, h0 its rest root joint, R = R_h exp(delta
 start orientation, k = 1 unless the scale is free.
 
 Losses (per hypothesis, so hypotheses are ranked by them):
-- body-to-scan: Geman-McClure of each body point's distance to the nearest scan sample,
-  weighted by whether the point is outside the scan (winding-number grid) or inside: outside
-  costs more, so loose clothing does not inflate the body;
+- body-to-scan: Geman-McClure of each body point's distance to the nearest scan sample (exact
+  queries, or trilinear in the scan's distance grid for the coarse first stage), weighted by
+  whether the point is outside the scan (winding-number grid) or inside: outside costs more, so
+  loose clothing does not inflate the body;
 - scan-to-body: Geman-McClure of each scan sample's distance to the nearest body point;
-- tips (first stages): Geman-McClure of the distances between the scan's geodesic extremities
-  and the body's tips (feet, hands, head), matched one to one (``gdna_cli.fit.extremities``);
+- tips (first stages): Geman-McClure of the distances (less a tolerance) between the scan's
+  geodesic extremities and the body's tips (feet, hands, head), matched one to one
+  (``gdna_cli.fit.extremities``);
 - pose prior (squared rotations), soft joint limits, betas prior;
 - torso clearance: elbows and wrists kept out of the torso (squared depth inside a capsule
   around the spine), so arms do not cross through the body.
