@@ -118,8 +118,9 @@ class FitConfig:
     # benchmarks side by side: 18.9 -> 22.6 s).
     # "forearms-forward": upper arms down, elbows bent ~90 deg, forearms forward (holding something);
     # an inverse-kinematics fit of elbows 27 cm below the shoulders and wrists 24 cm before them,
-    # rounded to 0.1 rad. Held-out /tmp/reg20c (synth seed 13, not tuned on) 24.7 -> 22.4 mm
-    # (s0001_p01 46 -> 23, s0006_p01 89 -> 67), /tmp/reg20b 31.8 -> 31.2 (s0009_p00 46 -> 32).
+    # rounded to 0.1 rad. Added after looking at a failure of /tmp/reg20c (synth seed 13, till then
+    # held out): 24.7 -> 22.4 mm (s0001_p01 46 -> 23, s0006_p01 89 -> 67, arms still crossed);
+    # /tmp/reg20b 31.8 -> 31.2 (s0009_p00 46 -> 32); /tmp/reg20 19.1 -> 18.5 (24.0 s per scan alone).
     start_bends: tuple[tuple[str, tuple[tuple[str, int, float], ...]], ...] = (
         ("arms-down", (("LeftArm", 1, 0.6), ("RightArm", 1, -0.6))),
         ("arms-forward", (("LeftArm", 2, -1.4), ("RightArm", 2, 1.4))),
