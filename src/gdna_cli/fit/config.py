@@ -196,6 +196,11 @@ class FitConfig:
     # Body points outside the scan cost this much more than inside: loose clothes must not
     # inflate the body (the issue). Outside also uses a 2x wider sigma so it keeps pulling.
     weight_outside: float = 1.0
+    # Also measured on that floor (inside 0.1, tip tolerance 0.1: 16.2 mm), not kept: the
+    # scan-to-body weight 0.5 / 0.25 15.7 / 16.3 (noise), its sigma factor 1 / 0.5 20.1 / 19.1,
+    # weight_outside 2 18.0, outside_sigma_factor 3 17.1, 160 "refine" steps 19.3 (drifts further),
+    # "refine" sigma 0.03 15.9; scan samples nearest the feet (shoes) weighted 0.3 or 0 in the
+    # scan-to-body term: "refine" alone from the GT put the legs 28-31 mm off instead of 19.
     # Inside is not free: before the tips and the torso clearance, with 0.15 an arm hanging at the
     # side drifted into the torso in the later stages (benchmark s0002_p00: 22 mm after the first
     # stage, 39 mm at the end; mean of 20 scans 63 mm); 0.5 kept it out (21 mm; mean 57 mm).
@@ -251,6 +256,9 @@ class FitConfig:
     weight_clearance: float = 100.0
     clearance_radius: float = 0.10
     # Betas prior: squared distance from the neutral 0.5 (phenotype units^2), per value.
+    # Tried 0.1 against the fattening under loose clothes: the objective's floor (GT start, "pose"
+    # and "refine", 8 scans) 16.2 -> 14.8 mm, but the benchmark /tmp/reg20 18.5 -> 20.0 mm and
+    # /tmp/reg20b 31.2 -> 32.3 (0.3 and 1.0 pulled the floor's refine far from the GT betas).
     weight_betas: float = 0.01
 
     # -- optimisation -------------------------------------------------------------------
