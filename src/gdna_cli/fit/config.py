@@ -131,10 +131,10 @@ class FitConfig:
                           ("LeftForeArm", 1, -0.8), ("LeftForeArm", 2, -0.6), ("RightArm", 1, -0.6))),
         ("right-hand-up", (("RightArm", 0, -0.9), ("RightArm", 1, 0.8), ("RightArm", 2, 0.8), ("RightForeArm", 0, -1.1),
                            ("RightForeArm", 1, 0.8), ("RightForeArm", 2, 0.6), ("LeftArm", 1, 0.6))),
-        ("forearms-forward", (("LeftArm", 0, 0.1), ("LeftArm", 1, 0.6), ("LeftArm", 2, -0.2), ("LeftForeArm", 0, -0.6),
-                              ("LeftForeArm", 1, 0.2), ("LeftForeArm", 2, -0.3), ("RightArm", 0, 0.1), ("RightArm", 1, -0.6),
-                              ("RightArm", 2, 0.2), ("RightForeArm", 0, -0.6), ("RightForeArm", 1, -0.2),
-                              ("RightForeArm", 2, 0.3))),
+        ("forearms-forward", (("LeftArm", 0, 0.1), ("LeftArm", 1, 0.6), ("LeftArm", 2, -0.2),
+                              ("LeftForeArm", 0, -0.6), ("LeftForeArm", 1, 0.2), ("LeftForeArm", 2, -0.3),
+                              ("RightArm", 0, 0.1), ("RightArm", 1, -0.6), ("RightArm", 2, 0.2),
+                              ("RightForeArm", 0, -0.6), ("RightForeArm", 1, -0.2), ("RightForeArm", 2, 0.3))),
     )
     # Further start poses picked from the pose library (``limit_poses``) by farthest-point
     # sampling of the limbs' local rotations away from the starts above: a reach forward or a
@@ -196,11 +196,6 @@ class FitConfig:
     # Body points outside the scan cost this much more than inside: loose clothes must not
     # inflate the body (the issue). Outside also uses a 2x wider sigma so it keeps pulling.
     weight_outside: float = 1.0
-    # Also measured on that floor (inside 0.1, tip tolerance 0.1: 16.2 mm), not kept: the
-    # scan-to-body weight 0.5 / 0.25 15.7 / 16.3 (noise), its sigma factor 1 / 0.5 20.1 / 19.1,
-    # weight_outside 2 18.0, outside_sigma_factor 3 17.1, 160 "refine" steps 19.3 (drifts further),
-    # "refine" sigma 0.03 15.9; scan samples nearest the feet (shoes) weighted 0.3 or 0 in the
-    # scan-to-body term: "refine" alone from the GT put the legs 28-31 mm off instead of 19.
     # Inside is not free: before the tips and the torso clearance, with 0.15 an arm hanging at the
     # side drifted into the torso in the later stages (benchmark s0002_p00: 22 mm after the first
     # stage, 39 mm at the end; mean of 20 scans 63 mm); 0.5 kept it out (21 mm; mean 57 mm).
@@ -210,7 +205,12 @@ class FitConfig:
     # /tmp/reg20). Benchmark /tmp/reg20: 26.0 -> 25.7 mm (median 22.5 -> 20.2); with the distance
     # grid in "orient" 21.2 (median 19.2); /tmp/reg20b 38.1 -> 38.6 (median 23.0 -> 17.5).
     weight_inside: float = 0.1
-    # 1.0 tried: /tmp/reg20 50.7 mm (median 25.5) against 45.3 (26.3): s0008_p00 61 -> 19 mm
+    # Also measured on the objective floor above (inside 0.1, tip tolerance 0.1: 16.2 mm), not
+    # kept: the scan-to-body weight 0.5 / 0.25 15.7 / 16.3 (noise), its sigma factor 1 / 0.5 20.1 / 19.1,
+    # weight_outside 2 18.0, outside_sigma_factor 3 17.1, 160 "refine" steps 19.3 (drifts further),
+    # "refine" sigma 0.03 15.9; scan samples nearest the feet (shoes) weighted 0.3 or 0 in the
+    # scan-to-body term: "refine" alone from the GT put the legs 28-31 mm off instead of 19.
+    # outside_sigma_factor 1.0 tried: /tmp/reg20 50.7 mm (median 25.5) against 45.3 (26.3): s0008_p00 61 -> 19 mm
     # but s0006_p00 159 -> 310 mm (turned the wrong way).
     outside_sigma_factor: float = 2.0
     weight_scan_to_body: float = 1.0
