@@ -45,7 +45,9 @@ class StageConfig:
 # -> 21.2 mm, 25.2 -> 18.7 s per scan, two benchmarks side by side). The scan-to-body queries
 # against each hypothesis' body are near their floor: for 112 hypotheses x 600 body points against
 # 1000 scan points, the 112 per-step trees take ~0.08 s, torch.cdist over all hypotheses 0.4-2.4 s,
-# a matmul argmin 0.5-0.8 s.
+# a matmul argmin 0.5-0.8 s. Fewer scan points in "orient" (600 instead of 1000) saved ~2 s per
+# scan but cost accuracy on all three sets: /tmp/reg20 18.5 -> 18.6 mm, /tmp/reg20c 22.4 -> 23.0,
+# /tmp/reg20b 31.2 -> 33.4.
 DEFAULT_STAGES = (
     StageConfig("orient", steps=60, body_points=600, scan_points=1000, sigma=0.10,
                 lr_rot=0.05, lr_transl=0.02, lr_pose=0.03, lr_betas=0.02, keep=4, weight_tips=3.0,
