@@ -31,6 +31,8 @@ of every stage; the result is evaluated with the exact body model.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 import math
 
 import numpy as np
@@ -494,16 +496,20 @@ def pose_prior(state: State, config: FitConfig, priors: Priors) -> torch.Tensor:
             + config.weight_betas * ((state.betas - 0.5) ** 2).sum(1))
 
 
+@functools.lru_cache(maxsize=None)
+def one_to_one_matchings(e: int, t: int) -> torch.Tensor:
+    """(P, T) every way to give each of t scan tips its own one of e body tips (P = e! / (e - t)!)."""
+    return torch.tensor(list(itertools.permutations(range(e), t)))
+
+
 def tips_term(body_tips: torch.Tensor, scan_tips: torch.Tensor, sigma: float, tolerance: float = 0.0) -> torch.Tensor:
     """(B,) mean Geman-McClure distance, less the tolerance (m), of the scan tips (T, 3) to the body
     tips (B, E, 3), T <= E, each scan tip matched to its own body tip (the best one-to-one matching;
     body tips left over cost nothing: a hand against the hip is no extremity of the scan)."""
-    import itertools
-
     e, t = body_tips.shape[1], scan_tips.shape[0]
     d = torch.cdist(body_tips, scan_tips[None].expand(body_tips.shape[0], -1, -1))  # (B, E, T)
     d = torch.relu(d - tolerance)
-    matchings = torch.tensor(list(itertools.permutations(range(e), t)))  # (P, T): body tip per scan tip
+    matchings = one_to_one_matchings(e, t)
     cost = geman_mcclure(d[:, matchings, torch.arange(t)], sigma).sum(2)  # (B, P)
     return cost.amin(1) / t
 
