@@ -143,9 +143,10 @@ def test_distance_grid_matches_nearest_sample_distances_inside_and_beyond_its_bo
     near = pts[rng.choice(len(pts), 2000)] + rng.normal(scale=0.05, size=(2000, 3))
     far = pts[rng.choice(len(pts), 200)] + rng.normal(scale=0.6, size=(200, 3))
     query = torch.tensor(np.concatenate([near, far]), dtype=torch.float32, requires_grad=True)
-    got = reg.grid_distance(problem, query[None])[0]
+    got_t = reg.grid_distance(problem, query[None])[0]
+    got_t.sum().backward()
     exact = cKDTree(pts).query(query.detach().numpy())[0]
-    got = got.detach().numpy()
+    got = got_t.detach().numpy()
     beyond = ((query.detach() < problem.grid_lo) | (query.detach() > problem.grid_hi)).any(-1).numpy()
     assert beyond.sum() > 20
     # in the box, trilinear between nodes grid_spacing apart: off by at most about half a cell's diagonal
@@ -154,8 +155,6 @@ def test_distance_grid_matches_nearest_sample_distances_inside_and_beyond_its_bo
     assert np.median(err) < config.grid_spacing / 4
     # beyond it, the box's border value plus the way to the box: never short of the distance
     assert (got[beyond] > exact[beyond] - config.grid_spacing).all()
-    got_t = reg.grid_distance(problem, query[None])[0]
-    got_t.sum().backward()
     boxed = torch.maximum(torch.minimum(query.detach(), problem.grid_hi), problem.grid_lo)
     outward = ((query.grad * (query.detach() - boxed)).sum(-1) > 0).numpy()
     assert outward[beyond].all()  # descending the distance leads back toward the box
