@@ -54,10 +54,10 @@ def main() -> None:
     import torch
 
     from _models import ensure_model
-    from gdna_cli import deformer
+    from gdna_cli.model import deformer
     from gdna_cli.body import load_body_model
-    from gdna_cli.modelfile import load_model_file
-    from gdna_cli.poses import load_pose
+    from gdna_cli.formats.modelfile import load_model_file
+    from gdna_cli.formats.poses import load_pose
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)

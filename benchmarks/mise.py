@@ -38,8 +38,8 @@ def main() -> None:
 
     from _models import ensure_model
     from gdna_cli.inference import InferenceConfig, extract_canonical_mesh
-    from gdna_cli.metrics import chamfer_distances
-    from gdna_cli.modelfile import load_model_file
+    from gdna_cli.evaluate.chamfer import chamfer_distances
+    from gdna_cli.formats.modelfile import load_model_file
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:

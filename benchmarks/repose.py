@@ -2,7 +2,7 @@
 
 Usage: python benchmarks/repose.py [--vertices 100000] [--frames 128]
 The avatar is the Anny body subdivided twice (weights interpolated), cut to --vertices vertices.
-Measured side by side in this run: the chunked all-frames GEMM path of gdna_cli.avatar against a
+Measured side by side in this run: the chunked all-frames GEMM path of gdna_cli.formats.avatar against a
 per-frame loop of gdna_cli.body.linear_blend_skinning (positions, then normals re-normalised). Disk writes excluded.
 Prints a table, then one JSON line of the figures. Target (the inference issue): at least 100 frames/s.
 """
@@ -19,9 +19,9 @@ TARGET_FPS = 100.0
 def big_avatar(vertices: int):
     import numpy as np
 
-    from gdna_cli.avatar import body_avatar, make_avatar
+    from gdna_cli.formats.avatar import body_avatar, make_avatar
     from gdna_cli.body import load_body_model
-    from gdna_cli.render import vertex_normals
+    from gdna_cli.geometry import vertex_normals
 
     body = load_body_model()
     base = body_avatar(body)
@@ -54,9 +54,9 @@ def main() -> None:
     import numpy as np
     import torch
 
-    from gdna_cli.avatar import iter_reposed, pose_transforms
+    from gdna_cli.formats.avatar import iter_reposed, pose_transforms
     from gdna_cli.body import linear_blend_skinning
-    from gdna_cli.poses import load_pose
+    from gdna_cli.formats.poses import load_pose
 
     torch.set_num_threads(args.threads)
     avatar = big_avatar(args.vertices)

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from gdna_cli.body import forward_kinematics, load_body_model, transform_points
-from gdna_cli.bvh import bvh_to_pose
-from gdna_cli.poses import PoseSequence, library_dir, write_pose_npz
+from gdna_cli.formats.bvh import bvh_to_pose
+from gdna_cli.formats.poses import PoseSequence, library_dir, write_pose_npz
 from gdna_cli.rotations import matrix_to_rotvec, rotation_between, rotvec_to_matrix
 
 FPS = 30.0

@@ -15,12 +15,12 @@ import numpy as np
 import torch
 import trimesh
 
-from gdna_cli import deformer
+from gdna_cli.model import deformer
 from gdna_cli.body import load_body_model
 from gdna_cli.config import CPU_SMALL, Config
 from gdna_cli.data.dataset import ScanDataset
-from gdna_cli.model import GDNAModel
-from gdna_cli.train import body_targets, load_checkpoint, warm_up_skinning
+from gdna_cli.model.fields import GDNAModel
+from gdna_cli.train.loop import body_targets, load_checkpoint, warm_up_skinning
 
 
 def main() -> None:

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from gdna_cli.body import load_body_model
-from gdna_cli.poses import library_names, load_pose
+from gdna_cli.formats.poses import library_names, load_pose
 from gdna_cli.render import contact_sheet, fit_frame, render_normal_map, save_png
 
 SIDE_YAW_DEG = 90.0

@@ -14,7 +14,7 @@ def body():
 
 @pytest.fixture(scope="session")
 def rig_skeleton(body):
-    from gdna_cli.bvh import RigSkeleton
+    from gdna_cli.formats.bvh import RigSkeleton
 
     return RigSkeleton.from_body()
 

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from gdna_cli.avatar import (
-    AVATAR_FORMAT_VERSION, META_TAG, AvatarError, body_avatar, iter_reposed, pose_transforms, read_avatar, read_mesh,
-    repose, write_avatar, write_mesh,
+from gdna_cli.formats.avatar import (
+    AVATAR_FORMAT_VERSION, META_TAG, AvatarError, body_avatar, iter_reposed, pose_transforms, read_avatar, repose,
+    write_avatar,
 )
-from gdna_cli.poses import load_pose
+from gdna_cli.formats.meshes import read_mesh, write_mesh
+from gdna_cli.formats.poses import load_pose
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +71,7 @@ def test_reposing_needs_no_body_model(rest_avatar, monkeypatch):
 
 
 def test_normals_follow_the_posed_surface(body, rest_avatar):
-    from gdna_cli.render import vertex_normals
+    from gdna_cli.geometry import vertex_normals
 
     seq = load_pose("crouch")
     verts, normals = repose(rest_avatar, seq.rotvec[:1], seq.transl[:1])

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from cli_helpers import assert_one_line_error, run
 
-from gdna_cli.poses import library_dir, library_names, read_pose_npz
+from gdna_cli.formats.poses import library_dir, library_names, read_pose_npz
 
 COMMANDS = ("synth", "train", "sample", "repose", "fit", "render", "poses")
 

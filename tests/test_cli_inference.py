@@ -7,8 +7,9 @@ import pytest
 import torch
 from cli_helpers import assert_one_line_error, run
 
-from gdna_cli.avatar import body_avatar, read_avatar, write_avatar, write_mesh
-from gdna_cli.gltf import read_glb
+from gdna_cli.formats.avatar import body_avatar, read_avatar, write_avatar
+from gdna_cli.formats.meshes import write_mesh
+from gdna_cli.formats.gltf import read_glb
 
 
 @pytest.fixture(scope="module")
@@ -64,9 +65,9 @@ def test_sample_bad_input(dev_model_file, tmp_path, monkeypatch):
     base = ["sample", "--model", dev_model_file, "--out", out, "--resolution", 32, "--no-render"]
     assert_one_line_error(*run(*base, "--count", 0), "--count 0")
     assert_one_line_error(*run(*base, "--count", -2), "--count -2")
-    import gdna_cli.modelfile
+    import gdna_cli.formats.modelfile
 
-    monkeypatch.setattr(gdna_cli.modelfile, "default_model_path", lambda: None)  # an install without the shipped model
+    monkeypatch.setattr(gdna_cli.formats.modelfile, "default_model_path", lambda: None)  # an install without the shipped model
     assert_one_line_error(*run("sample", "--count", 1, "--out", out), "--model is required")
     monkeypatch.undo()
     assert_one_line_error(*run("sample", "--model", tmp_path / "none.pt", "--count", 1, "--out", out), "no such model file")
@@ -97,7 +98,7 @@ def test_repose_frames_and_glb(avatar_file, tmp_path):
 
 
 def test_repose_bad_input(avatar_file, body, tmp_path):
-    from gdna_cli.poses import load_pose, write_pose_npz
+    from gdna_cli.formats.poses import load_pose, write_pose_npz
 
     out = tmp_path / "out"
     assert_one_line_error(*run("repose", tmp_path / "none.ply", "--pose", "walk", "--out", out), "no such avatar file")
@@ -141,8 +142,8 @@ def test_render_bad_input(avatar_file, tmp_path):
 
 def test_sample_from_a_model_without_a_surface_says_so(body, tmp_path):
     from gdna_cli.devmodels import TINY
-    from gdna_cli.model import GDNAModel
-    from gdna_cli.modelfile import write_model_file
+    from gdna_cli.model.fields import GDNAModel
+    from gdna_cli.formats.modelfile import write_model_file
 
     model = GDNAModel(TINY.model, body.num_bones, 6, 1, body.bone_names)
     with torch.no_grad():
@@ -155,7 +156,7 @@ def test_sample_from_a_model_without_a_surface_says_so(body, tmp_path):
 
 
 def test_the_shipped_default_model_loads_and_is_the_sample_default():
-    from gdna_cli.modelfile import default_model_path, load_model_file
+    from gdna_cli.formats.modelfile import default_model_path, load_model_file
 
     path = default_model_path()
     assert path is not None and path.name == "default.pt"

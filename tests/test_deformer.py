@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from gdna_cli.deformer import (
+from gdna_cli.model.deformer import (
     BroydenConfig,
     attach_gradients,
     build_skinning_grid,
@@ -137,7 +137,7 @@ def test_broyden_jacobian_gives_gradients_within_a_few_percent():
 
 def test_exact_implicit_gradient_skips_roots_with_a_singular_jacobian():
     """A root where d is singular (a bone flattening x) gets no gradient; the others keep theirs."""
-    from gdna_cli.deformer import implicit_correction
+    from gdna_cli.model.deformer import implicit_correction
 
     rate = torch.tensor(2.0, requires_grad=True)
     transforms = torch.eye(4).repeat(1, 2, 1, 1)
@@ -215,7 +215,7 @@ def test_posed_normals_match_finite_differences_of_a_posed_surface():
 
 def test_refined_grid_roots_match_the_field_roots():
     """A coarse grid's roots are off the field's; Broyden continued on the field brings them back."""
-    from gdna_cli.deformer import refine_roots
+    from gdna_cli.model.deformer import refine_roots
 
     weights_fn = two_bone_weights(torch.tensor(8.0))
     transforms = two_bone_transforms(torch.tensor(math.radians(70)))
@@ -238,7 +238,7 @@ def test_refined_grid_roots_match_the_field_roots():
 
 
 def test_unique_roots_keeps_one_of_each_distinct_root():
-    from gdna_cli.deformer import unique_roots
+    from gdna_cli.model.deformer import unique_roots
 
     x = torch.tensor([[[[0.0, 0, 0], [0.0, 0, 0.0005], [0.5, 0, 0], [0.0, 0, 0]]]])  # (1, 1, 4, 3)
     valid = torch.tensor([[[False, True, True, True]]])
@@ -249,7 +249,7 @@ def test_unique_roots_keeps_one_of_each_distinct_root():
 
 def test_stacked_lookup_equals_each_subjects_own_volume():
     """One grid_sample over subjects stacked along depth == per-subject lookups, border clamping included."""
-    from gdna_cli.grids import sample_stacked, sample_volume, stack_subjects
+    from gdna_cli.model.grids import sample_stacked, sample_volume, stack_subjects
 
     gen = torch.Generator().manual_seed(0)
     volume = torch.randn(3, 5, 6, 4, 7, generator=gen)
@@ -267,7 +267,7 @@ def test_stacked_lookup_equals_each_subjects_own_volume():
 def test_smoothstep_lookup_keeps_node_values_and_has_no_kinks_at_cell_faces():
     """Smoothstep blending: the grid's node values unchanged, the slope continuous across a cell face
     (trilinear lookups jump there), border clamping as trilinear, gradients reach the points."""
-    from gdna_cli.grids import grid_points, sample_volume, smoothstep_in_cells
+    from gdna_cli.model.grids import grid_points, sample_volume, smoothstep_in_cells
 
     gen = torch.Generator().manual_seed(2)
     shape = (5, 4, 6)
@@ -301,7 +301,7 @@ def test_smoothstep_lookup_keeps_node_values_and_has_no_kinks_at_cell_faces():
     assert bool(torch.isfinite(x.grad).all()) and float(x.grad.abs().sum()) > 0
 
 def test_lookups_split_over_threads_equal_one_lookup(monkeypatch):
-    from gdna_cli import grids
+    from gdna_cli.model import grids
 
     gen = torch.Generator().manual_seed(1)
     volume = torch.randn(1, 12, 8, 5, 9, generator=gen)
@@ -320,7 +320,7 @@ def test_lookups_split_over_threads_equal_one_lookup(monkeypatch):
 
 
 def test_refinement_with_duplicates_gives_each_repeat_its_representatives_root():
-    from gdna_cli.deformer import Roots, refine_roots, root_representatives
+    from gdna_cli.model.deformer import Roots, refine_roots, root_representatives
 
     x = torch.tensor([[[[0.0, 0, 0], [0.0002, 0, 0], [0.5, 0, 0]]]])  # candidates 0 and 1 repeat one root
     valid = torch.tensor([[[True, True, True]]])
@@ -341,7 +341,7 @@ def test_refinement_with_duplicates_gives_each_repeat_its_representatives_root()
 
 
 def test_closed_form_inverse_matches_linalg_inv():
-    from gdna_cli.deformer import inverse3x3
+    from gdna_cli.model.deformer import inverse3x3
 
     torch.manual_seed(0)
     q, _ = torch.linalg.qr(torch.randn(1000, 3, 3))

@@ -168,7 +168,7 @@ def test_distance_grid_matches_nearest_sample_distances_inside_and_beyond_its_bo
 
 def test_library_poses_are_within_the_limits_and_hinges_but_a_backward_knee_is_not(body):
     from gdna_cli.fit import register as reg
-    from gdna_cli.poses import load_pose
+    from gdna_cli.formats.poses import load_pose
 
     config = FitConfig()
     priors = reg.make_priors(body, config)
@@ -200,7 +200,7 @@ def test_library_poses_are_within_the_limits_and_hinges_but_a_backward_knee_is_n
 
 def test_torso_clearance_is_zero_for_library_poses_and_positive_for_elbows_in_the_torso(body):
     from gdna_cli.fit import register as reg
-    from gdna_cli.poses import load_pose
+    from gdna_cli.formats.poses import load_pose
 
     config = FitConfig()
     frames = torch.cat([torch.as_tensor(np.asarray(load_pose(n, bone_names=body.bone_names).rotvec))
@@ -310,7 +310,7 @@ def test_params_reproduce_the_body_in_the_normalised_frame(fitted, body):
 
 
 def test_outputs_are_written_and_readable(fitted, tmp_path, body):
-    from gdna_cli.data.params import read_params
+    from gdna_cli.formats.params import read_params
     from gdna_cli.fit.command import write_registration
 
     reg, *_ = fitted
@@ -424,7 +424,7 @@ def test_cli_writes_all_outputs(tmp_path, naked):
 
 @pytest.mark.slow
 def test_folder_writes_params_next_to_each_scan_and_caches_them(tmp_path, naked, body):
-    from gdna_cli.data.params import read_params
+    from gdna_cli.formats.params import read_params
 
     (tmp_path / "scans").mkdir()
     write_ply(tmp_path / "scans" / "a.ply", naked[0], naked[1])

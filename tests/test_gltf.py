@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gdna_cli.avatar import body_avatar, repose
-from gdna_cli.gltf import TO_GLTF, accessor_array, read_glb, top_weights, write_glb
-from gdna_cli.poses import load_pose
+from gdna_cli.formats.avatar import body_avatar, repose
+from gdna_cli.formats.gltf import TO_GLTF, accessor_array, read_glb, top_weights, write_glb
+from gdna_cli.formats.poses import load_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 # Where `npm install --prefix .tools/gltf-validator gltf-validator` puts the Khronos validator
@@ -134,7 +134,7 @@ def test_blender_style_hierarchy(canon, tmp_path):
 
 
 def test_reading_a_glb_back_gives_the_bind_pose_in_our_axes(canon, tmp_path):
-    from gdna_cli.avatar import read_mesh
+    from gdna_cli.formats.meshes import read_mesh
 
     v, f, _ = read_mesh(write_glb(tmp_path / "a.glb", canon))
     np.testing.assert_allclose(v, canon.vertices, atol=1e-6)

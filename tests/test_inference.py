@@ -14,7 +14,7 @@ from gdna_cli.inference import (
     InferenceConfig, draw_betas, draw_latent, extract_canonical_mesh, mise_steps, parse_shard, sample_avatar, sample_rng,
     shard_indices,
 )
-from gdna_cli.modelfile import load_model_file
+from gdna_cli.formats.modelfile import load_model_file
 
 LOW = InferenceConfig(resolution=64)
 
@@ -58,7 +58,7 @@ def test_betas_draws():
 
 
 def test_sampled_avatar_is_a_closed_rigged_body(avatar, modelfile, body):
-    from gdna_cli.render import vertex_normals
+    from gdna_cli.geometry import vertex_normals
 
     mesh = trimesh.Trimesh(avatar.vertices, avatar.faces, process=False)
     assert mesh.is_watertight and mesh.volume > 0.02  # one closed component, outward (a body is ~0.07 m^3)
@@ -99,14 +99,14 @@ def test_mise_gives_the_dense_mesh(modelfile):
     v_dense, f_dense, dense = extract_canonical_mesh(m, betas, z, dataclasses.replace(LOW, base_resolution=64))
     assert dense.queries == dense.dense_queries and stats.queries < dense.queries / 3
     # Values MISE never evaluated are interpolated; where the level crosses them the vertex moves a little.
-    from gdna_cli.metrics import chamfer
+    from gdna_cli.evaluate.chamfer import chamfer
 
     assert chamfer(v_mise, f_mise, v_dense, f_dense) < 1e-4
     assert abs(len(f_mise) - len(f_dense)) <= 0.001 * len(f_dense)
 
 
 def test_bf16_changes_the_mesh_by_under_a_millimetre(modelfile):
-    from gdna_cli.metrics import chamfer
+    from gdna_cli.evaluate.chamfer import chamfer
 
     m = modelfile.model
     betas, z = modelfile.train_betas[:1], modelfile.train_latents["z_shape"][:1]

@@ -1,7 +1,7 @@
 import numpy as np
 import trimesh
 
-from gdna_cli.mise import extract_isosurface, largest_component
+from gdna_cli.model.mise import extract_isosurface, largest_component
 
 
 def sphere(p):

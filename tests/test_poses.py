@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gdna_cli.errors import PoseFormatError
-from gdna_cli.poses import (
+from gdna_cli.formats.poses import (
     PoseSequence,
     library_dir,
     library_names,

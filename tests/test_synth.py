@@ -10,7 +10,7 @@ import torch
 import trimesh
 
 from gdna_cli.data.garments import LABEL
-from gdna_cli.data.params import read_params
+from gdna_cli.formats.params import read_params
 from gdna_cli.data.synth import SynthConfig, synthesize
 from gdna_cli.errors import GdnaError
 

@@ -11,8 +11,8 @@ from gdna_cli.config import CPU_SMALL, Config, ConfigError, load_config
 from gdna_cli.data.cache import SamplingConfig
 from gdna_cli.data.synth import SynthConfig, synthesize
 from gdna_cli.errors import GdnaError
-from gdna_cli.targets import PriorSampling
-from gdna_cli.train import load_checkpoint, train
+from gdna_cli.model.targets import PriorSampling
+from gdna_cli.train.loop import load_checkpoint, train
 
 TINY = dataclasses.replace(
     CPU_SMALL,
@@ -124,7 +124,7 @@ def test_resume_is_bit_exact(data, tmp_path, one_thread, decay):
 
 
 def test_weight_average_follows_the_weights_at_its_decay():
-    from gdna_cli.averaging import WeightAverage
+    from gdna_cli.train.averaging import WeightAverage
 
     net = torch.nn.Linear(2, 1)
     with torch.no_grad():
@@ -159,9 +159,9 @@ def test_bad_resume_and_config(data, tmp_path):
 
 
 def test_warm_ups_fit_the_body_weights_and_occupancy(body):
-    from gdna_cli.model import GDNAModel
-    from gdna_cli.targets import PriorSampling, body_targets
-    from gdna_cli.train import warm_up_occupancy, warm_up_skinning
+    from gdna_cli.model.fields import GDNAModel
+    from gdna_cli.model.targets import PriorSampling, body_targets
+    from gdna_cli.train.loop import warm_up_occupancy, warm_up_skinning
 
     betas = torch.tensor([[0.5] * 6, [0.2, 0.6, 0.3, 0.8, 0.9, 0.4]])
     targets = body_targets(body, betas, 2, PriorSampling(count=3000, occupancy_count=3000), seed=0)
@@ -199,7 +199,7 @@ def test_two_process_ddp_run_ends_with_identical_weights(data, tmp_path):
     )
     script = tmp_path / "worker.py"
     script.write_text(
-        "import json, os, sys\nfrom pathlib import Path\nfrom gdna_cli.config import load_config\nfrom gdna_cli.train import train\n"
+        "import json, os, sys\nfrom pathlib import Path\nfrom gdna_cli.config import load_config\nfrom gdna_cli.train.loop import train\n"
         "if __name__ == '__main__':  # the cache workers are spawned and import this script again\n"
         "    out = train(Path(sys.argv[1]), Path(sys.argv[2]), load_config(sys.argv[3]), progress=False)\n"
         "    Path(sys.argv[4], f\"rank{os.environ['RANK']}.json\").write_text(json.dumps(out))\n"
@@ -285,7 +285,7 @@ def test_config_files(tmp_path):
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path, monkeypatch):
-    from gdna_cli import train as train_module
+    from gdna_cli.train import loop as train_module
 
     real = train_module.step_losses
     calls = {"n": 0}
@@ -310,8 +310,8 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path
 
 def test_latent_codes_and_style_layers_learn_from_the_zero_start():
     """Zero-initialised codes must still get gradients (a zero style weight would be a saddle point)."""
-    from gdna_cli.model import GDNAModel
-    from gdna_cli.train import learning_rate, make_optimizer
+    from gdna_cli.model.fields import GDNAModel
+    from gdna_cli.train.loop import learning_rate, make_optimizer
 
     torch.manual_seed(0)
     cfg = CPU_SMALL
@@ -337,8 +337,8 @@ def test_latent_codes_and_style_layers_learn_from_the_zero_start():
 def test_shared_grid_is_one_learned_field_for_all_subjects():
     """The shared feature grid starts at zero, learns from a zero start, and a batch of subjects
     sees the same grid values as each subject alone."""
-    from gdna_cli.model import GDNAModel
-    from gdna_cli.train import make_optimizer
+    from gdna_cli.model.fields import GDNAModel
+    from gdna_cli.train.loop import make_optimizer
 
     torch.manual_seed(0)
     cfg = CPU_SMALL

@@ -108,7 +108,7 @@ def train(
     if not data.is_dir():
         fail(f"{data}: no such dataset folder")
     cfg = load_config(config)
-    from gdna_cli.train import train as run_training
+    from gdna_cli.train.loop import train as run_training
 
     metrics = run_training(data, out, cfg, max_steps=max_steps, resume=resume, device=device)
     if metrics and "rank" not in metrics:  # other ranks of a distributed run return only their digest
@@ -258,7 +258,7 @@ def list_poses() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from gdna_cli.poses import library_dir, library_names, read_pose_npz
+    from gdna_cli.formats.poses import library_dir, library_names, read_pose_npz
 
     table = Table(title=f"Pose library ({library_dir()})", title_justify="left")
     for col in ("name", "frames", "fps", "source"):
@@ -274,7 +274,7 @@ def list_poses() -> None:
 @user_errors
 def pose_info(pose: str = typer.Argument(..., help="A pose file (.npz or .bvh) or a library name.")) -> None:
     """Check a pose file and print what is in it."""
-    from gdna_cli.poses import load_pose, resolve_pose_path
+    from gdna_cli.formats.poses import load_pose, resolve_pose_path
 
     path = resolve_pose_path(pose)
     seq = load_pose(pose)
@@ -296,8 +296,9 @@ def convert_pose(
     ),
 ) -> None:
     """Convert between pose files and BVH (import retargets CMU motion onto the rig)."""
-    from gdna_cli.bvh import RigSkeleton
-    from gdna_cli.poses import bvh_to_pose, load_pose, pose_to_bvh, resolve_pose_path, write_pose_npz
+    from gdna_cli.formats.bvh import RigSkeleton
+    from gdna_cli.formats.bvh import bvh_to_pose, pose_to_bvh
+    from gdna_cli.formats.poses import load_pose, resolve_pose_path, write_pose_npz
 
     suffix = out.suffix.lower()
     if suffix not in (".npz", ".bvh"):

@@ -6,7 +6,6 @@ writes every file atomically, and returns the list of paths it wrote.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 from pathlib import Path
 from typing import Sequence
@@ -14,6 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from gdna_cli.errors import GdnaError
+from gdna_cli.progress import advance as _advance, progress_bar
 
 FORMATS = ("ply", "obj", "glb")
 # Yaws of the per-avatar render: front and back (render.py's convention).
@@ -33,24 +33,6 @@ def check_format(fmt: str) -> str:
     return fmt
 
 
-def progress_bar(enabled: bool = True):
-    """A rich progress bar on stderr (description, bar, n/m, elapsed, ETA); off when disabled or not a terminal."""
-    if not enabled:
-        return contextlib.nullcontext(None)
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    console = Console(stderr=True)  # stdout keeps only what was written
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("ETA"), TimeRemainingColumn(), console=console, transient=True,
-                    disable=not console.is_terminal)
-
-
-def _advance(bar, task) -> None:
-    if bar is not None:
-        bar.advance(task)
-
-
 # --------------------------------------------------------------------------------------
 # Posed outputs shared by sample and repose
 # --------------------------------------------------------------------------------------
@@ -58,7 +40,8 @@ def _advance(bar, task) -> None:
 
 def write_posed_frames(avatar, seq, folder: Path, fmt: str, *, show_progress: bool = True, label: str = "repose") -> list[Path]:
     """One posed mesh per frame (frame_0000.<fmt> ...) in folder. seq: a validated PoseSequence."""
-    from gdna_cli.avatar import iter_reposed, write_mesh
+    from gdna_cli.formats.avatar import iter_reposed
+    from gdna_cli.formats.meshes import write_mesh
 
     written = []
     with progress_bar(show_progress) as bar:
@@ -71,8 +54,8 @@ def write_posed_frames(avatar, seq, folder: Path, fmt: str, *, show_progress: bo
 
 def load_pose_for(avatar, pose: str, frames: str | None):
     """A pose (file, BVH or library name) checked against the avatar's rig and bones, sliced by frames."""
-    from gdna_cli.avatar import check_pose_for
-    from gdna_cli.poses import load_pose
+    from gdna_cli.formats.avatar import check_pose_for
+    from gdna_cli.formats.poses import load_pose
 
     seq = load_pose(pose, rig=avatar.rig, bone_names=avatar.bone_names).frames(frames)
     check_pose_for(avatar, seq, pose)
@@ -91,9 +74,9 @@ def pose_label(pose: str) -> str:
 def run_repose(avatar_path: Path, pose: str, out: Path, *, frames: str | None = None, fmt: str = "ply",
                show_progress: bool = True) -> tuple[list[Path], object]:
     """Repose an avatar file; returns (written paths, the pose sequence used)."""
-    from gdna_cli.avatar import read_avatar
+    from gdna_cli.formats.avatar import read_avatar
     from gdna_cli.fileio import ensure_output_dir
-    from gdna_cli.gltf import write_glb
+    from gdna_cli.formats.gltf import write_glb
 
     fmt = check_format(fmt)
     avatar = read_avatar(avatar_path)
@@ -112,7 +95,8 @@ def run_repose(avatar_path: Path, pose: str, out: Path, *, frames: str | None = 
 def render_strip(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None, yaws: Sequence[float], size: int
                  ) -> np.ndarray:
     """Normal maps from several yaws, all framed alike -> (len(yaws), size, size, 3) uint8."""
-    from gdna_cli.render import render_normal_maps, vertex_normals
+    from gdna_cli.geometry import vertex_normals
+    from gdna_cli.render import render_normal_maps
 
     n = vertex_normals(vertices, faces) if normals is None else normals
     maps, _, _ = render_normal_maps(np.asarray(vertices, np.float64), faces, np.asarray(n, np.float64), list(yaws), size,
@@ -142,7 +126,7 @@ def write_gif(path: Path, frames: np.ndarray, seconds_per_frame: float) -> Path:
 def run_render(meshes: Sequence[Path], out: Path, *, views: int | None = None, size: int = 512, turntable: bool = False,
                show_progress: bool = True) -> list[Path]:
     """Normal-map renders of mesh files: <stem>.png (the views side by side), or <stem>.gif with turntable."""
-    from gdna_cli.avatar import read_mesh
+    from gdna_cli.formats.meshes import read_mesh
     from gdna_cli.fileio import ensure_output_dir
     from gdna_cli.render import save_png, select_platform, view_yaws
 
@@ -211,13 +195,14 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     """
     import torch
 
-    from gdna_cli.avatar import write_avatar, write_mesh
+    from gdna_cli.formats.avatar import write_avatar
+    from gdna_cli.formats.meshes import write_mesh
     from gdna_cli.body import load_body_model
     from gdna_cli.fileio import ensure_output_dir
-    from gdna_cli.gltf import write_glb
+    from gdna_cli.formats.gltf import write_glb
     from gdna_cli.inference import (InferenceConfig, check_model_rig, mise_steps, model_id, native_bf16, parse_shard,
                                     sample_avatar, shard_indices)
-    from gdna_cli.modelfile import default_model_path, load_model_file
+    from gdna_cli.formats.modelfile import default_model_path, load_model_file
     from gdna_cli.render import save_png, select_platform
 
     fmt = check_format(req.fmt)
@@ -237,7 +222,7 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     check_model_rig(modelfile, body)
     seq = None
     if req.pose is not None:
-        from gdna_cli.poses import load_pose
+        from gdna_cli.formats.poses import load_pose
 
         seq = load_pose(req.pose, rig=modelfile.rig, bone_names=tuple(modelfile.bone_names))
     ensure_output_dir(req.out)

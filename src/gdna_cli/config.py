@@ -16,10 +16,9 @@ import dataclasses
 import tomllib
 import typing
 from pathlib import Path
+from typing import Any
 
-from gdna_cli.data.cache import SamplingConfig
 from gdna_cli.errors import GdnaError
-from gdna_cli.targets import PriorSampling
 
 # The major bones whose rigid inverses start the correspondence search (reference: 9 on SMPL:
 # pelvis, hips, knees, shoulders, elbows; here with the CMU names of the same joints).
@@ -28,6 +27,102 @@ MAJOR_BONES = ("Hips", "LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg", "LeftAr
 
 class ConfigError(GdnaError):
     """A config file or preset that cannot be used."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+    """How scans are sampled and cached, and how many samples a training step draws.
+
+    Defaults are the reference method's (gDNA; see docs/design reference.md, "Data and
+    losses"). ``scale`` multiplies the three cached point counts, so a small configuration
+    caches fewer points (per-step counts are not scaled).
+    """
+
+    # gDNA: 100k near-surface points per scan (surface samples plus Gaussian noise).
+    near_count: int = 100_000
+    # gDNA: the near-surface noise is N(0, 1 cm) per axis, in metres.
+    near_sigma: float = 0.01
+    # gDNA: 100k points uniform in a box around the scan.
+    uniform_count: int = 100_000
+    # Ours: the uniform box is the scan's bounding box grown by this much (metres) on every
+    # side; gDNA samples its normalised box, about 10 cm wider than the body at our scale.
+    uniform_padding: float = 0.1
+    # gDNA: 100k surface points with normals per scan (fine-stage normal loss).
+    surface_count: int = 100_000
+    # gDNA: normal maps from 18 views, every 20 degrees about the up axis (Z). 0 renders none.
+    views: int = 18
+    # gDNA: 256 x 256 normal maps.
+    view_size: int = 256
+    # gdna_cli.render.FRAME_MARGIN: margin of the shared framing around the scan in all views.
+    view_margin: float = 0.05
+    # Ours: multiplies near_count, uniform_count and surface_count (1 = reference).
+    scale: float = 1.0
+    # gDNA: per step and scan, 2000 near-surface points ...
+    near_per_step: int = 2000
+    # ... and 250 uniform points.
+    uniform_per_step: int = 250
+    # gDNA fine stage: the cosine normal loss uses 2000 surface points per scan.
+    surface_per_step: int = 2000
+
+    def __post_init__(self) -> None:
+        positive = ("near_count", "uniform_count", "surface_count", "view_size", "near_per_step",
+                    "uniform_per_step", "surface_per_step")
+        for name in positive:
+            if int(getattr(self, name)) < 1:
+                raise GdnaError(f"sampling config: {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("near_sigma", "scale"):
+            if not float(getattr(self, name)) > 0:
+                raise GdnaError(f"sampling config: {name} must be > 0, got {getattr(self, name)}")
+        if self.views < 0:
+            raise GdnaError(f"sampling config: views must be >= 0, got {self.views}")
+        if self.uniform_padding < 0 or self.view_margin < 0:
+            raise GdnaError("sampling config: uniform_padding and view_margin must be >= 0")
+
+    def _scaled(self, count: int) -> int:
+        return max(1, int(round(count * self.scale)))
+
+    @property
+    def cached_near(self) -> int:
+        """Near-surface points cached per scan: round(near_count * scale)."""
+        return self._scaled(self.near_count)
+
+    @property
+    def cached_uniform(self) -> int:
+        return self._scaled(self.uniform_count)
+
+    @property
+    def cached_surface(self) -> int:
+        return self._scaled(self.surface_count)
+
+    @property
+    def points_per_step(self) -> int:
+        """near_per_step + uniform_per_step: the points of one sample."""
+        return self.near_per_step + self.uniform_per_step
+
+    def cache_fields(self) -> dict[str, Any]:
+        """The values that determine a cache entry (per-step counts do not)."""
+        return dict(
+            near=self.cached_near,
+            near_sigma=float(self.near_sigma),
+            uniform=self.cached_uniform,
+            uniform_padding=float(self.uniform_padding),
+            surface=self.cached_surface,
+            views=int(self.views),
+            view_size=int(self.view_size),
+            view_margin=float(self.view_margin),
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class PriorSampling:
+    """Where the volumetric skinning prior is sampled: offsets along the body normal (m)."""
+
+    count: int = 20_000  # points per scan
+    inside: float = 0.03  # deepest offset inside the body
+    outside: float = 0.15  # farthest offset outside (loose clothes, long hair)
+    jitter: float = 0.01  # isotropic Gaussian jitter
+    occupancy_count: int = 20_000  # ours: naked-body occupancy samples per scan for the occupancy warm-up
+    occupancy_sigma: float = 0.03  # their Gaussian offset from the body surface (m)
 
 
 @dataclasses.dataclass(frozen=True)

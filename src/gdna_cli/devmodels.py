@@ -1,6 +1,6 @@
 """Model files without a training run, for tests and benchmarks: the real network, fitted briefly to bodies.
 
-:func:`fit_body_model` fits a :class:`gdna_cli.model.GDNAModel`'s canonical occupancy (generator
+:func:`fit_body_model` fits a :class:`gdna_cli.model.fields.GDNAModel`'s canonical occupancy (generator
 and occupancy net, one auto-decoder code per subject) to the inside/outside of S canonical Anny
 bodies and its skinning field to the body's weights around them. The result is body-like but
 naked and coarse: it exercises inference exactly as a trained model does (same architecture,
@@ -71,7 +71,7 @@ def labelled_pool(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, 
 
 def fit_body_model(body, betas: torch.Tensor, config: Config = TINY, fit: BodyFit = BodyFit()):
     """A GDNAModel fitted to the canonical bodies of betas (S, 6); one latent code per subject. Returns the model (eval)."""
-    from gdna_cli.model import GDNAModel
+    from gdna_cli.model.fields import GDNAModel
 
     torch.manual_seed(fit.seed)
     rng = np.random.default_rng(fit.seed)
@@ -116,7 +116,7 @@ def fit_body_model(body, betas: torch.Tensor, config: Config = TINY, fit: BodyFi
 
 def write_body_model(path: Path | str, body, betas: torch.Tensor, config: Config = TINY, fit: BodyFit = BodyFit()) -> Path:
     """Fit (:func:`fit_body_model`) and write a model file that ``gdna sample`` reads."""
-    from gdna_cli.modelfile import write_model_file
+    from gdna_cli.formats.modelfile import write_model_file
 
     model = fit_body_model(body, betas, config, fit)
     write_model_file(Path(path), model, config, body.bone_names, betas, [f"body-{i}" for i in range(len(betas))])

@@ -1,4 +1,4 @@
-"""Mesh geometry helpers: inside/outside tests by generalised winding numbers (libigl)."""
+"""Mesh geometry helpers: vertex normals, barycentric coordinates, inside/outside by generalised winding numbers (libigl)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import numpy as np
 # A point is inside where the winding number exceeds one half: robust to holes and to
 # several overlapping components (Jacobson et al. 2013).
 INSIDE_WINDING = 0.5
+# Vectors shorter than this have no direction: their unit vector is zero.
+NORMAL_EPS = 1e-12
 
 
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -57,3 +59,47 @@ def barycentric(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray)
     w = (d00 * d21 - d01 * d20) / denom
     bary = np.clip(np.stack([1.0 - v - w, v, w], 1), 0.0, 1.0)
     return bary / bary.sum(1, keepdims=True)
+
+
+def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) float64 vertices and (F, 3) int64 faces of a valid, finite, non-empty mesh; ValueError otherwise."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise ValueError(f"vertices must have shape (V, 3) with V > 0, got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise ValueError(f"faces must have shape (F, 3) with F > 0, got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be integer indices, got dtype {f.dtype}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError("faces index outside the vertex array")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("vertices contain non-finite values")
+    return v, f.astype(np.int64)
+
+
+def unit_rows(vectors: np.ndarray) -> np.ndarray:
+    """Unit vectors along rows of ``vectors`` (N,3); zero rows stay zero."""
+    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return np.where(length > NORMAL_EPS, vectors / np.maximum(length, NORMAL_EPS), 0.0)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Smooth per-vertex normals, area-weighted from face normals.
+
+    Args:
+        vertices: (V, 3) positions.
+        faces: (F, 3) vertex indices, counter-clockwise seen from outside.
+
+    Returns:
+        (V, 3) float64 unit normals (zero for vertices in no valid face).
+    """
+    v, f = check_mesh(vertices, faces)
+    tri = v[f]  # (F, 3, 3)
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # |n| = 2 * area
+    idx = f.reshape(-1)  # each face's normal goes to its three corners
+    w = np.repeat(face_n, 3, axis=0)  # (3F, 3)
+    acc = np.stack(
+        [np.bincount(idx, weights=w[:, k], minlength=len(v)) for k in range(3)], axis=1
+    )
+    return unit_rows(acc)

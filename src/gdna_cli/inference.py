@@ -18,9 +18,9 @@ import numpy as np
 import torch
 
 from gdna_cli import __version__
-from gdna_cli.avatar import Avatar, make_avatar
+from gdna_cli.formats.avatar import Avatar, make_avatar
 from gdna_cli.errors import GdnaError
-from gdna_cli.mise import IsosurfaceStats, extract_isosurface, largest_component
+from gdna_cli.model.mise import IsosurfaceStats, extract_isosurface, largest_component
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,19 +212,46 @@ def extract_canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, co
     return verts, faces, stats
 
 
+def _is_unit(normals: np.ndarray) -> np.ndarray:
+    """(V,) bool: rows of unit length, within the avatar file's tolerance."""
+    from gdna_cli.formats.avatar import NORMAL_NORM_TOL
+
+    return np.abs(np.linalg.norm(normals, axis=1) - 1) <= NORMAL_NORM_TOL
+
+
+def _any_face_normal(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float32: the unit normal of each vertex's largest adjacent face (+Z where every face is degenerate)."""
+    cross = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    area = np.linalg.norm(cross, axis=1)
+    best = np.full(len(verts), -1.0)
+    out = np.tile(np.array([0.0, 0.0, 1.0]), (len(verts), 1))
+    order = np.argsort(area)  # larger faces written last win
+    for corner in range(3):
+        idx = faces[order, corner]
+        better = area[order] > best[idx]
+        out[idx[better]] = cross[order][better] / np.maximum(area[order][better, None], 1e-30)
+        best[idx[better]] = area[order][better]
+    out[best <= 0] = (0.0, 0.0, 1.0)
+    return out.astype(np.float32)
+
+
 def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: InferenceConfig) -> CanonicalMesh:
     """The canonical mesh of one subject with its vertex normals and skinning weights. betas: (1, 6); z_shape: (1, Z)."""
-    from gdna_cli.render import vertex_normals
+    from gdna_cli.geometry import vertex_normals
 
     volume = feature_volume(model, z_shape)
     verts, faces, stats = extract_canonical_mesh(model, betas, z_shape, config, volume=volume)
     if len(faces) == 0:
         raise GdnaError("the model's canonical occupancy has no surface for this sample (an untrained model?)")
-    normals = occupancy_normals(model, verts, betas, volume, config)
+    field_n = occupancy_normals(model, verts, betas, volume, config)
     mesh_n = vertex_normals(verts, faces).astype(np.float32)
     # Where the field's gradient vanishes or points inward (a ReLU net's flat or folded spots), use the mesh's.
-    bad = (np.abs(np.linalg.norm(normals, axis=1) - 1) > 1e-3) | ((normals * mesh_n).sum(1) <= 0)
+    normals = field_n.copy()
+    bad = ~_is_unit(normals) | ((normals * mesh_n).sum(1) <= 0)
     normals[bad] = mesh_n[bad]
+    # A pinched vertex whose face normals cancel has no mesh normal either: the field's, else any face's.
+    still = ~_is_unit(normals)
+    normals[still] = np.where(_is_unit(field_n[still])[:, None], field_n[still], _any_face_normal(verts, faces)[still])
     weights = vertex_skinning_weights(model, verts, betas, z_shape, config)
     return CanonicalMesh(verts.astype(np.float32), faces, normals, weights, stats)
 

@@ -53,6 +53,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from gdna_cli.errors import GdnaError
+from gdna_cli.geometry import check_mesh as _check_mesh, unit_rows as _normalise, vertex_normals
 
 __all__ = [
     "RendererUnavailable",
@@ -97,8 +98,6 @@ DEPTH_CLEARANCE = 0.1
 # Near-plane distance for the orthographic camera, as a fraction of the
 # clearance (must be > 0 for a valid projection).
 NEAR_FRACTION = 0.5
-# Smallest length treated as a non-zero normal when normalising.
-NORMAL_EPS = 1e-12
 # Degrees in a full turn, for evenly spaced view yaws.
 FULL_TURN_DEG = 360.0
 # Maximum 8-bit channel value; normal encoding is (n + 1) / 2 * 255.
@@ -298,49 +297,6 @@ def _get_renderer(size: int) -> Any:
 # ---------------------------------------------------------------------------
 # Geometry helpers (pure numpy)
 # ---------------------------------------------------------------------------
-
-
-def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
-        raise ValueError(f"vertices must have shape (V, 3) with V > 0, got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-        raise ValueError(f"faces must have shape (F, 3) with F > 0, got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"faces must be integer indices, got dtype {f.dtype}")
-    if f.min() < 0 or f.max() >= len(v):
-        raise ValueError("faces index outside the vertex array")
-    if not np.all(np.isfinite(v)):
-        raise ValueError("vertices contain non-finite values")
-    return v, f.astype(np.int64)
-
-
-def _normalise(vectors: np.ndarray) -> np.ndarray:
-    """Unit vectors along rows of ``vectors`` (N,3); zero rows stay zero."""
-    length = np.linalg.norm(vectors, axis=1, keepdims=True)
-    return np.where(length > NORMAL_EPS, vectors / np.maximum(length, NORMAL_EPS), 0.0)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Smooth per-vertex normals, area-weighted from face normals.
-
-    Args:
-        vertices: (V, 3) positions.
-        faces: (F, 3) vertex indices, counter-clockwise seen from outside.
-
-    Returns:
-        (V, 3) float64 unit normals (zero for vertices in no valid face).
-    """
-    v, f = _check_mesh(vertices, faces)
-    tri = v[f]  # (F, 3, 3)
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # |n| = 2 * area
-    idx = f.reshape(-1)  # each face's normal goes to its three corners
-    w = np.repeat(face_n, 3, axis=0)  # (3F, 3)
-    acc = np.stack(
-        [np.bincount(idx, weights=w[:, k], minlength=len(v)) for k in range(3)], axis=1
-    )
-    return _normalise(acc)
 
 
 def camera_rotation(yaw_deg: float) -> np.ndarray:

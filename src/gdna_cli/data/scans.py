@@ -4,7 +4,7 @@ Dataset folder (``DATA``)::
 
     DATA/scans/<id>.<ply|obj|glb|off|stl>   posed scan mesh, metres, Z up (glTF files: Y up,
                                             converted on load), possibly open, several components
-    DATA/scans/<id>.npz                     body params (gdna_cli.data.params: rig, betas, rotvec, transl)
+    DATA/scans/<id>.npz                     body params (gdna_cli.formats.params: rig, betas, rotvec, transl)
     DATA/dataset.json                       optional: {"format_version": 1, "ids": [...],
                                             "subjects": {id: subject}, "splits": {"train": [...], ...}}
     DATA/gt/<id>.npz                        evaluation only: never read here
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from gdna_cli.body import RIG
-from gdna_cli.data.params import ScanParams, read_params
+from gdna_cli.formats.params import ScanParams, read_params
 from gdna_cli.errors import GdnaError
 
 __all__ = [

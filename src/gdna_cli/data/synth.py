@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -25,11 +24,11 @@ import numpy as np
 import torch
 
 from gdna_cli.data.garments import LABEL, LABELS, BodyFrame, Outfit, OutfitConfig, Query
-from gdna_cli.data.params import ScanParams, write_npz_deterministic, write_params
+from gdna_cli.formats.params import ScanParams, write_npz_deterministic, write_params
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir
 from gdna_cli.geometry import barycentric, signed_distance
-from gdna_cli.mise import extract_isosurface, largest_component
+from gdna_cli.model.mise import extract_isosurface, largest_component
 
 GENERATOR_VERSION = "gdna-synth-1"
 DATASET_FORMAT_VERSION = 1
@@ -282,7 +281,7 @@ def subject_done(out: Path, subject: int, k: int) -> bool:
 def make_subject(subject: int, seed: int, k: int, out: Path, config: SynthConfig) -> dict:
     """Build and write one subject's K scans; returns its summary for dataset.json."""
     from gdna_cli.body import RIG, load_body_model
-    from gdna_cli.poses import load_pose
+    from gdna_cli.formats.poses import load_pose
 
     start = time.perf_counter()
     body = load_body_model()

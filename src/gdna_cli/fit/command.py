@@ -142,7 +142,7 @@ def one_way_distances(problem, verts_w: np.ndarray, faces: np.ndarray, scan: Raw
     """Mean scan-to-body and body-to-scan distances (metres) in the working frame."""
     from scipy.spatial import cKDTree
 
-    from gdna_cli.metrics import point_to_mesh
+    from gdna_cli.evaluate.chamfer import point_to_mesh
 
     pts = problem.points.numpy()
     s2b = point_to_mesh(pts, verts_w, faces).mean()
@@ -156,7 +156,7 @@ def one_way_distances(problem, verts_w: np.ndarray, faces: np.ndarray, scan: Raw
 def params_arrays(reg: Registration) -> dict:
     """body.npz contents: the dataset params plus the frame transform."""
     from gdna_cli.body import RIG
-    from gdna_cli.data.params import PARAMS_FORMAT_VERSION
+    from gdna_cli.formats.params import PARAMS_FORMAT_VERSION
 
     return dict(format_version=np.int64(PARAMS_FORMAT_VERSION), rig=np.str_(RIG),
                 betas=np.asarray(reg.betas, np.float32), rotvec=np.asarray(reg.rotvec, np.float32),
@@ -167,8 +167,8 @@ def params_arrays(reg: Registration) -> dict:
 
 def write_registration(reg: Registration, out: Path, *, overlay: bool = True) -> list[Path]:
     """Write body.ply, body.npz, metrics.json and overlay.png to out; all or none."""
-    from gdna_cli.avatar import write_mesh
-    from gdna_cli.data.params import write_npz_deterministic
+    from gdna_cli.formats.meshes import write_mesh
+    from gdna_cli.formats.params import write_npz_deterministic
     from gdna_cli.fileio import atomic_output, ensure_output_dir
     from gdna_cli.render import save_png
 
@@ -235,8 +235,8 @@ def register_folder(folder: Path, *, units: str = "auto", up: str = "auto", fron
     skipped with a line: its params cannot describe it in its own frame (the contract is metres).
     Per-scan metrics go to ``<id>.fit.json``. Returns counts.
     """
-    from gdna_cli.commands import progress_bar
-    from gdna_cli.data.params import ScanParams, write_params
+    from gdna_cli.progress import progress_bar
+    from gdna_cli.formats.params import ScanParams, write_params
     from gdna_cli.body import RIG
 
     scans = folder_scans(folder)

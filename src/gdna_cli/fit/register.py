@@ -381,7 +381,7 @@ def make_priors(body: BodyModel, config: FitConfig = FitConfig()) -> Priors:
     key = (id(body), config.limit_poses, config.limit_margin_rad)
     if key in _PRIORS:
         return _PRIORS[key]
-    from gdna_cli.poses import load_pose
+    from gdna_cli.formats.poses import load_pose
 
     joints = body.rest(body.neutral_betas()).joints[0]
     idx, flex, side = [], [], []
@@ -409,7 +409,7 @@ def make_priors(body: BodyModel, config: FitConfig = FitConfig()) -> Priors:
 
 def start_poses(body: BodyModel, config: FitConfig) -> dict[str, np.ndarray]:
     """The start poses of config.start_poses: library names or names of config.start_bends. Each (J, 3)."""
-    from gdna_cli.poses import load_pose
+    from gdna_cli.formats.poses import load_pose
 
     bends = dict(config.start_bends)
     out = {}
@@ -434,7 +434,7 @@ LIMB_BONES = ("LeftArm", "RightArm", "LeftForeArm", "RightForeArm", "LeftUpLeg",
 def library_starts(body: BodyModel, config: FitConfig, chosen: list[np.ndarray]) -> dict[str, np.ndarray]:
     """config.library_starts library frames farthest (limb rotations, Euclidean) from the
     chosen poses and each other; the root rotation zeroed. Names "library:<pose>[<frame>]"."""
-    from gdna_cli.poses import load_pose
+    from gdna_cli.formats.poses import load_pose
 
     limbs = [body.bone_index(b) for b in LIMB_BONES]
     frames, names = [], []

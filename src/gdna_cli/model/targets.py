@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from gdna_cli.geometry import barycentric, inside, signed_distance
-from gdna_cli.render import vertex_normals
+from gdna_cli.config import PriorSampling
+from gdna_cli.geometry import vertex_normals
 
 
 @dataclasses.dataclass
@@ -41,18 +42,6 @@ class BodyTargets:
 
     def to(self, device: torch.device | str) -> "BodyTargets":
         return BodyTargets(**{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)})
-
-
-@dataclasses.dataclass(frozen=True)
-class PriorSampling:
-    """Where the volumetric skinning prior is sampled: offsets along the body normal (m)."""
-
-    count: int = 20_000  # points per scan
-    inside: float = 0.03  # deepest offset inside the body
-    outside: float = 0.15  # farthest offset outside (loose clothes, long hair)
-    jitter: float = 0.01  # isotropic Gaussian jitter
-    occupancy_count: int = 20_000  # ours: naked-body occupancy samples per scan for the occupancy warm-up
-    occupancy_sigma: float = 0.03  # their Gaussian offset from the body surface (m)
 
 
 def closest_point_weights(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
-from gdna_cli.grids import grid_points, sample_stacked, stack_subjects
+from gdna_cli.model.grids import grid_points, sample_stacked, stack_subjects
 
 # A skinning field: canonical points (M, 3) and the subject of each row (M,) -> weights (M, J).
 WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]

@@ -29,6 +29,7 @@ import torch
 
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output
+from gdna_cli.formats.ply import BASE_PROPS, FACE_DTYPE, face_block, ply_header
 
 AVATAR_KIND = "gdna-avatar"
 AVATAR_FORMAT_VERSION = 1
@@ -47,8 +48,6 @@ NORMAL_NORM_TOL = 1e-3
 REPOSE_CHUNK_FLOATS = 1 << 22
 # Smallest normal length divided by when re-normalising posed normals.
 NORMAL_EPS = 1e-12
-_BASE_PROPS = ("x", "y", "z", "nx", "ny", "nz")
-_FACE_DTYPE = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
 
 
 class AvatarError(GdnaError):
@@ -180,8 +179,8 @@ def write_avatar(path: Path | str, avatar: Avatar) -> Path:
     """Write an avatar file atomically (temp file + rename)."""
     path = Path(path)
     check_avatar(avatar, str(path))
-    header = _ply_header(
-        len(avatar.vertices), len(avatar.faces), _BASE_PROPS + tuple(weight_property(j) for j in range(avatar.num_bones)),
+    header = ply_header(
+        len(avatar.vertices), len(avatar.faces), BASE_PROPS + tuple(weight_property(j) for j in range(avatar.num_bones)),
         comments=_meta_comments(avatar.metadata()),
     )
     vertex_block = np.concatenate([avatar.vertices, avatar.normals, avatar.weights], axis=1).astype("<f4")
@@ -189,7 +188,7 @@ def write_avatar(path: Path | str, avatar: Avatar) -> Path:
         with open(tmp, "wb") as fh:
             fh.write(header)
             fh.write(vertex_block.tobytes())
-            fh.write(_face_block(avatar.faces))
+            fh.write(face_block(avatar.faces))
     return path
 
 
@@ -224,19 +223,19 @@ def read_avatar(path: Path | str) -> Avatar:
     try:
         bone_names = tuple(str(b) for b in meta["bone_names"])
         elements = _parse_elements(lines, name)
-        want_props = list(_BASE_PROPS) + [weight_property(j) for j in range(len(bone_names))]
+        want_props = list(BASE_PROPS) + [weight_property(j) for j in range(len(bone_names))]
         (vname, nv, vprops), (fname, nf, fprops) = elements
         if vname != "vertex" or fname != "face" or vprops != [("float", p) for p in want_props] or fprops != [
             ("list uchar int", "vertex_indices")]:
             raise AvatarError(f"{name}: unexpected PLY layout for a {len(bone_names)}-bone avatar")
         vbytes = nv * len(want_props) * 4
-        fbytes = nf * _FACE_DTYPE.itemsize
+        fbytes = nf * FACE_DTYPE.itemsize
         if len(body) < vbytes + fbytes:
             raise AvatarError(f"{name}: truncated ({len(body)} of {vbytes + fbytes} data bytes)")
         if len(body) > vbytes + fbytes:
             raise AvatarError(f"{name}: {len(body) - vbytes - fbytes} unexpected bytes after the mesh data")
         block = np.frombuffer(body, "<f4", count=nv * len(want_props)).reshape(nv, len(want_props))
-        faces = np.frombuffer(body, _FACE_DTYPE, count=nf, offset=vbytes)
+        faces = np.frombuffer(body, FACE_DTYPE, count=nf, offset=vbytes)
         if nf and not (faces["n"] == 3).all():
             raise AvatarError(f"{name}: faces must be triangles")
         return make_avatar(
@@ -287,93 +286,6 @@ def _meta_comments(meta: dict) -> list[str]:
     return [META_TAG + text[i:i + META_CHUNK] for i in range(0, len(text), META_CHUNK)]
 
 
-def _ply_header(num_vertices: int, num_faces: int, float_props: tuple[str, ...], comments: list[str] = ()) -> bytes:
-    lines = ["ply", "format binary_little_endian 1.0", *comments, f"element vertex {num_vertices}"]
-    lines += [f"property float {p}" for p in float_props]
-    lines += [f"element face {num_faces}", "property list uchar int vertex_indices", "end_header"]
-    return ("\n".join(lines) + "\n").encode("ascii")
-
-
-def _face_block(faces: np.ndarray) -> bytes:
-    block = np.empty(len(faces), _FACE_DTYPE)
-    block["n"] = 3
-    block["i"] = faces
-    return block.tobytes()
-
-
-# --------------------------------------------------------------------------------------
-# Posed mesh output (ply / obj)
-# --------------------------------------------------------------------------------------
-
-MESH_FORMATS = ("ply", "obj")
-
-
-def write_mesh(path: Path | str, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> Path:
-    """Write a plain mesh atomically as binary PLY or OBJ (by suffix). vertices, normals: (V, 3); faces: (F, 3)."""
-    path = Path(path)
-    suffix = path.suffix.lower().lstrip(".")
-    if suffix not in MESH_FORMATS:
-        raise GdnaError(f"{path}: mesh output must end in .ply or .obj")
-    v = np.asarray(vertices, np.float32)
-    f = np.asarray(faces, np.int64)
-    with atomic_output(path) as tmp:
-        with open(tmp, "wb") as fh:
-            if suffix == "ply":
-                props = _BASE_PROPS if normals is not None else _BASE_PROPS[:3]
-                fh.write(_ply_header(len(v), len(f), props))
-                cols = [v] if normals is None else [v, np.asarray(normals, np.float32)]
-                fh.write(np.concatenate(cols, 1).astype("<f4").tobytes())
-                fh.write(_face_block(f))
-            else:
-                fh.write(_obj_text(v, f, normals).encode("ascii"))
-    return path
-
-
-def _obj_text(v: np.ndarray, f: np.ndarray, normals: np.ndarray | None) -> str:
-    parts = ["# gdna-cli mesh: metres, Z up, body facing -Y\n", _rows("v", v)]
-    if normals is not None:
-        parts.append(_rows("vn", np.asarray(normals, np.float32)))
-        idx = (f + 1).astype(str)
-        parts.append("".join(f"f {a}//{a} {b}//{b} {c}//{c}\n" for a, b, c in idx))
-    else:
-        parts.append("".join(f"f {a} {b} {c}\n" for a, b, c in (f + 1)))
-    return "".join(parts)
-
-
-def _rows(tag: str, a: np.ndarray) -> str:
-    return "".join(f"{tag} {x:.6g} {y:.6g} {z:.6g}\n" for x, y, z in a.tolist())
-
-
-def read_mesh(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Any mesh file trimesh reads (avatar files included) -> vertices (V, 3), faces (F, 3), normals (V, 3) or None.
-
-    Avatar files keep their stored normals; other meshes return None (the renderer computes them).
-    glTF files are converted back to our axes and read in their bind pose (no animation).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise GdnaError(f"{path}: no such mesh file")
-    if path.suffix.lower() == ".ply":
-        head = path.open("rb").read(4096)
-        if META_TAG.encode() in head:
-            avatar = read_avatar(path)
-            return avatar.vertices, avatar.faces, avatar.normals
-    import trimesh
-
-    try:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for unreadable files
-        raise GdnaError(f"{path}: not a readable mesh ({type(exc).__name__})") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise GdnaError(f"{path}: no triangles in this mesh file")
-    vertices = np.asarray(mesh.vertices, np.float64)
-    if path.suffix.lower() in (".glb", ".gltf"):  # glTF is Y up, front +Z: back to Z up, front -Y (bind pose)
-        from gdna_cli.gltf import TO_GLTF
-
-        vertices = vertices @ TO_GLTF
-    return vertices.astype(np.float32), np.asarray(mesh.faces, np.int64), None
-
-
 # --------------------------------------------------------------------------------------
 # Reposing
 # --------------------------------------------------------------------------------------
@@ -381,7 +293,7 @@ def read_mesh(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray | No
 
 def check_pose_for(avatar: Avatar, seq, name: str = "pose") -> None:
     """A pose sequence must be for the avatar's rig and bones; one-line GdnaError otherwise."""
-    from gdna_cli.poses import validate_pose
+    from gdna_cli.formats.poses import validate_pose
 
     validate_pose(seq, rig=avatar.rig, bone_names=avatar.bone_names, name=name)
 
@@ -461,7 +373,7 @@ def body_avatar(body, betas=None, *, canonical: bool = False) -> Avatar:
     reproduces :meth:`gdna_cli.body.BodyModel.posed_vertices` exactly.
     """
     from gdna_cli.body import anny_version, check_betas
-    from gdna_cli.render import vertex_normals
+    from gdna_cli.geometry import vertex_normals
 
     betas = check_betas(body.neutral_betas()[0] if betas is None else betas)
     with torch.no_grad():

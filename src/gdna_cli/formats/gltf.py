@@ -12,7 +12,7 @@ A point (x, y, z) is written as (x, z, -y), a proper rotation (:data:`TO_GLTF`).
 Bind pose: every joint node carries only a translation (its head relative to its parent's
 head), so at rest the joints' global transforms are pure translations G_j and the inverse
 bind matrices are their inverses. A frame's LBS transform M_j (canonical -> posed, see
-:func:`gdna_cli.avatar.pose_transforms`) is reproduced by giving joint j the global transform
+:func:`gdna_cli.formats.avatar.pose_transforms`) is reproduced by giving joint j the global transform
 M_j G_j; its local transform is (M_p G_p)^-1 M_j G_j, a rotation and a translation.
 """
 
@@ -26,11 +26,12 @@ import numpy as np
 import torch
 
 from gdna_cli import __version__
-from gdna_cli.avatar import Avatar, pose_transforms
+from gdna_cli.formats.avatar import Avatar, pose_transforms
 from gdna_cli.fileio import atomic_output
+from gdna_cli.formats.conventions import TO_GLTF
 
-# Our axes -> glTF's: x -> x, z (up) -> y, -y (front) -> z.
-TO_GLTF = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+__all__ = ["TO_GLTF", "write_glb", "read_glb", "glb_document", "top_weights"]
+
 # glTF skinning influences per vertex in one JOINTS_0/WEIGHTS_0 set.
 MAX_INFLUENCES = 4
 

@@ -25,7 +25,8 @@ import torch
 
 from gdna_cli.errors import PoseFormatError
 from gdna_cli.fileio import atomic_output
-from gdna_cli.poses import PoseSequence
+from gdna_cli.formats.conventions import BVH_TO_RIG
+from gdna_cli.formats.sequence import PoseSequence
 from gdna_cli.rotations import (
     euler_to_matrix,
     kabsch,
@@ -35,8 +36,6 @@ from gdna_cli.rotations import (
     rotvec_to_matrix,
 )
 
-# Rig axes from BVH axes: x -> x, y (up) -> z, z (forward) -> -y.
-BVH_TO_RIG = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 # CMU names that differ from the rig's bone names.
 BONE_ALIASES = {
     "LFingers": "LeftHandFinger1",

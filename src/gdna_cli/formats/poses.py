@@ -10,8 +10,6 @@ library file when no such file exists in the working directory.
 
 from __future__ import annotations
 
-import dataclasses
-import os
 import zipfile
 from importlib import resources
 from pathlib import Path
@@ -20,6 +18,9 @@ import numpy as np
 
 from gdna_cli.errors import PoseFormatError
 from gdna_cli.fileio import atomic_output
+from gdna_cli.formats.sequence import PoseSequence, parse_frame_slice
+
+__all__ = ["PoseSequence", "parse_frame_slice"]
 
 POSE_FORMAT_VERSION = 1
 REQUIRED_KEYS = ("rig", "bone_names", "rotvec", "transl", "fps")
@@ -27,54 +28,6 @@ LIBRARY_PACKAGE = "gdna_cli"
 LIBRARY_DIR = ("assets", "poses")
 # Angles beyond this (radians) are not rotations anyone meant: more than two full turns.
 MAX_ROTVEC_NORM = 4 * np.pi
-
-
-@dataclasses.dataclass
-class PoseSequence:
-    """T frames of one rig. rotvec: (T, J, 3) float32; transl: (T, 3) float32."""
-
-    rig: str
-    bone_names: tuple[str, ...]
-    rotvec: np.ndarray
-    transl: np.ndarray
-    fps: float
-    source: str = ""
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.rotvec.shape[0])
-
-    def frames(self, spec: str | None) -> "PoseSequence":
-        """A slice of frames, ``a:b:step`` in Python's slice syntax (``None`` or ``""`` keeps all)."""
-        if not spec:
-            return self
-        sl = parse_frame_slice(spec)
-        idx = np.arange(self.num_frames)[sl]
-        if idx.size == 0:
-            raise PoseFormatError(f"frames {spec!r} selects no frame of a {self.num_frames}-frame pose")
-        step = sl.step or 1
-        return dataclasses.replace(
-            self, rotvec=self.rotvec[idx], transl=self.transl[idx], fps=self.fps / abs(step)
-        )
-
-
-def parse_frame_slice(spec: str) -> slice:
-    """``"10"``, ``"0:30"``, ``"::2"``, ``"5:-5:3"`` -> slice. One frame index gives a one-frame slice."""
-    parts = spec.split(":")
-    try:
-        nums = [int(p) if p.strip() else None for p in parts]
-    except ValueError:
-        raise PoseFormatError(f"frames {spec!r}: expected a:b:step with integers") from None
-    if len(nums) == 1:
-        if nums[0] is None:
-            raise PoseFormatError("frames: empty frame selection")
-        i = nums[0]
-        return slice(i, i + 1 if i != -1 else None)
-    if len(nums) > 3:
-        raise PoseFormatError(f"frames {spec!r}: expected a:b:step")
-    if len(nums) == 3 and nums[2] == 0:
-        raise PoseFormatError(f"frames {spec!r}: step must not be zero")
-    return slice(*nums)
 
 
 # --------------------------------------------------------------------------------------
@@ -199,26 +152,14 @@ def load_pose(spec: str | Path, *, rig: str | None = None, bone_names: tuple[str
     """Load and validate a pose file, BVH file or library name for the body model's rig.
 
     ``rig``/``bone_names`` default to the Anny rig; passing them avoids loading the body model
-    for .npz files. BVH files are retargeted onto the body model (see :func:`bvh_to_pose`).
+    for .npz files. BVH files are retargeted onto the body model (see :func:`gdna_cli.formats.bvh.bvh_to_pose`).
     """
     from gdna_cli.body import RIG
 
     path = resolve_pose_path(spec)
     if path.suffix.lower() == ".bvh":
+        from gdna_cli.formats.bvh import bvh_to_pose
+
         return bvh_to_pose(path)
     seq = read_pose_npz(path)
     return validate_pose(seq, rig=rig or RIG, bone_names=bone_names, name=str(spec))
-
-
-def bvh_to_pose(path: Path | str, **kwargs) -> PoseSequence:
-    """Retarget a CMU-skeleton BVH file onto the rig; see :func:`gdna_cli.bvh.bvh_to_pose`."""
-    from gdna_cli import bvh
-
-    return bvh.bvh_to_pose(path, **kwargs)
-
-
-def pose_to_bvh(seq: PoseSequence, path: Path | str, **kwargs) -> Path:
-    """Write a pose as a skeleton-only BVH file; see :func:`gdna_cli.bvh.pose_to_bvh`."""
-    from gdna_cli import bvh
-
-    return bvh.pose_to_bvh(seq, path, **kwargs)

@@ -26,12 +26,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from gdna_cli.averaging import WeightAverage
+from gdna_cli.train.averaging import WeightAverage
 from gdna_cli.config import Config
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir
-from gdna_cli.modelfile import write_model_file
-from gdna_cli.targets import BodyTargets, body_targets
+from gdna_cli.formats.modelfile import write_model_file
+from gdna_cli.model.targets import BodyTargets, body_targets
 
 CHECKPOINT_VERSION = 3  # 2: two optimizer groups (networks, latent codes); 3: the shared feature grid
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -345,8 +345,8 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     """Stage one. Writes RUN/checkpoint.pt, log.jsonl, loss.png, model.pt and metrics.json."""
     from gdna_cli.body import RIG, load_body_model
     from gdna_cli.data.dataset import ScanDataset, make_loader
-    from gdna_cli.model import GDNAModel
-    from gdna_cli.plots import write_loss_plot
+    from gdna_cli.model.fields import GDNAModel
+    from gdna_cli.train.plots import write_loss_plot
 
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     # Softplus(beta=100) underflows into denormal floats, which run 10-100x slower on x86 CPUs.

@@ -80,7 +80,7 @@ def write_model_file(path: Path, core, config, bone_names, train_betas: torch.Te
 def load_model_file(path: Path | str, device: str | torch.device = "cpu") -> ModelFile:
     """Read and build a model file safely; one-line GdnaError when it is missing, corrupt, foreign or of another version."""
     from gdna_cli.config import Config, ConfigError
-    from gdna_cli.model import GDNAModel
+    from gdna_cli.model.fields import GDNAModel
 
     path = Path(path)
     if not path.is_file():
