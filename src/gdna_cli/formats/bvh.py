@@ -127,7 +127,8 @@ def parse_bvh(text: str, name: str = "BVH") -> BvhMotion:
     channels: list[list[str]] = []
     end_sites: list[list[float]] = []
 
-    def joint(parent: int) -> None:
+    def open_joint(parent: int) -> int:
+        """Read a joint's name, OFFSET and CHANNELS; returns its index."""
         index = len(names)
         names.append(tok.next())
         parents.append(parent)
@@ -144,23 +145,25 @@ def parse_bvh(text: str, name: str = "BVH") -> BvhMotion:
         if bad:
             raise tok.fail(f"unknown channel {bad[0]!r}")
         channels.append(chans)
-        while True:
-            word = tok.next()
-            if word == "}":
-                return
-            if word == "JOINT":
-                joint(index)
-            elif word == "End":
-                tok.expect("Site")
-                tok.expect("{")
-                tok.expect("OFFSET")
-                end_sites[index] = tok.floats(3)
-                tok.expect("}")
-            else:
-                tok.pos -= 1
-                raise tok.fail(f"expected JOINT, End Site or '}}', found {word!r}")
+        return index
 
-    joint(-1)
+    # Iterative over an explicit stack of open joints, so any nesting depth parses.
+    stack = [open_joint(-1)]
+    while stack:
+        word = tok.next()
+        if word == "}":
+            stack.pop()
+        elif word == "JOINT":
+            stack.append(open_joint(stack[-1]))
+        elif word == "End":
+            tok.expect("Site")
+            tok.expect("{")
+            tok.expect("OFFSET")
+            end_sites[stack[-1]] = tok.floats(3)
+            tok.expect("}")
+        else:
+            tok.pos -= 1
+            raise tok.fail(f"expected JOINT, End Site or '}}', found {word!r}")
     tok.expect("MOTION")
     tok.expect("Frames:")
     num_frames = tok.floats(1)[0]

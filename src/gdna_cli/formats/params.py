@@ -15,6 +15,7 @@ import numpy as np
 
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output
+from gdna_cli.formats.npz import open_npz, real_array
 
 PARAMS_FORMAT_VERSION = 1
 PARAMS_KEYS = ("rig", "betas", "rotvec", "transl")
@@ -69,20 +70,16 @@ def read_params(path: Path | str, *, rig: str, num_bones: int) -> ScanParams:
     """Read and validate a params file; :class:`ScanParamsError` (one line) on any problem."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with open_npz(path, ScanParamsError, "params .npz") as data:
             missing = [k for k in PARAMS_KEYS if k not in data.files]
             if missing:
                 raise ScanParamsError(f"{path}: missing keys {', '.join(missing)}")
             p = ScanParams(
                 rig=str(data["rig"]),
-                betas=np.asarray(data["betas"], np.float32),
-                rotvec=np.asarray(data["rotvec"], np.float32),
-                transl=np.asarray(data["transl"], np.float32),
+                **{k: real_array(data[k], k, str(path), ScanParamsError) for k in ("betas", "rotvec", "transl")},
             )
     except ScanParamsError:
         raise
-    except FileNotFoundError:
-        raise ScanParamsError(f"{path}: no params file") from None
     except Exception as exc:  # corrupt archive, pickled objects, bad dtype
         raise ScanParamsError(f"{path}: unreadable params ({type(exc).__name__})") from None
     if p.rig != rig:

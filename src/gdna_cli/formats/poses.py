@@ -18,6 +18,7 @@ import numpy as np
 
 from gdna_cli.errors import PoseFormatError
 from gdna_cli.fileio import atomic_output
+from gdna_cli.formats.npz import open_npz, real_array
 from gdna_cli.formats.sequence import PoseSequence, parse_frame_slice
 
 __all__ = ["PoseSequence", "parse_frame_slice"]
@@ -65,15 +66,15 @@ def read_pose_npz(path: Path) -> PoseSequence:
     """Read a pose .npz without pickles. Structural checks only; see :func:`validate_pose`."""
     name = str(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with open_npz(path, PoseFormatError, "pose .npz") as data:
             missing = [k for k in REQUIRED_KEYS if k not in data.files]
             if missing:
                 raise PoseFormatError(f"{name}: not a pose file, missing keys {', '.join(missing)}")
             version = int(data["format_version"]) if "format_version" in data.files else POSE_FORMAT_VERSION
             if version > POSE_FORMAT_VERSION:
                 raise PoseFormatError(f"{name}: pose format version {version} is newer than this gdna-cli supports ({POSE_FORMAT_VERSION})")
-            rotvec = np.asarray(data["rotvec"], dtype=np.float32)
-            transl = np.asarray(data["transl"], dtype=np.float32)
+            rotvec = real_array(data["rotvec"], "rotvec", name, PoseFormatError)
+            transl = real_array(data["transl"], "transl", name, PoseFormatError)
             if rotvec.ndim == 2:  # one frame stored without its frame axis
                 rotvec = rotvec[None]
             if transl.ndim == 1:
@@ -88,8 +89,6 @@ def read_pose_npz(path: Path) -> PoseSequence:
             )
     except PoseFormatError:
         raise
-    except FileNotFoundError:
-        raise PoseFormatError(f"{name}: no such file") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, TypeError, KeyError) as exc:
         raise PoseFormatError(f"{name}: not a readable pose .npz ({_first_line(exc)})") from None
 

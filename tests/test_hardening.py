@@ -1,0 +1,113 @@
+"""Hostile and careless input to the file readers: one line naming the problem, never a traceback (issue 20)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from cli_helpers import assert_one_line_error, run
+from gdna_cli.errors import GdnaError
+from gdna_cli.formats.bvh import parse_bvh
+from gdna_cli.formats.params import ScanParams, read_params, write_params
+from gdna_cli.formats.poses import PoseSequence, read_pose_npz, write_pose_npz
+
+J = 31
+
+
+def nested_bvh(depth: int) -> str:
+    """A chain of ``depth`` joints, each the child of the one before, one frame of zeros."""
+    lines = ["HIERARCHY", "ROOT j0", "{", "OFFSET 0 0 0", "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+    for i in range(1, depth):
+        lines += [f"JOINT j{i}", "{", "OFFSET 0 1 0", "CHANNELS 3 Zrotation Xrotation Yrotation"]
+    lines += ["End Site", "{", "OFFSET 0 1 0", "}"] + ["}"] * depth
+    width = 6 + 3 * (depth - 1)
+    lines += ["MOTION", "Frames: 1", "Frame Time: 0.033", " ".join(["0"] * width)]
+    return "\n".join(lines) + "\n"
+
+
+def test_a_deeply_nested_bvh_parses_without_recursion():
+    motion = parse_bvh(nested_bvh(1000), "deep.bvh")
+    assert len(motion.skeleton.names) == 1000
+    assert motion.skeleton.parents[:3] == [-1, 0, 1] and motion.skeleton.parents[-1] == 998
+    assert motion.frames.shape == (1, 6 + 3 * 999)
+
+
+def test_a_bvh_nesting_parses_the_same_as_before():
+    motion = parse_bvh(nested_bvh(3), "small.bvh")
+    assert motion.skeleton.names == ["j0", "j1", "j2"]
+    assert motion.skeleton.parents == [-1, 0, 1]
+    np.testing.assert_array_equal(motion.skeleton.offsets, [[0, 0, 0], [0, 1, 0], [0, 1, 0]])
+    assert np.isnan(motion.skeleton.end_sites[:2]).all() and list(motion.skeleton.end_sites[2]) == [0, 1, 0]
+
+
+def test_cli_refuses_a_deeply_nested_bvh_of_the_wrong_rig_in_one_line(tmp_path):
+    path = tmp_path / "deep.bvh"
+    path.write_text(nested_bvh(1000))
+    code, out = run("poses", "info", path)
+    assert_one_line_error(code, out, "deep.bvh")
+
+
+def pose(**changes) -> PoseSequence:
+    base = dict(rig="cmu_mb", bone_names=tuple(f"b{i}" for i in range(J)), rotvec=np.zeros((1, J, 3), np.float32),
+                transl=np.zeros((1, 3), np.float32), fps=30.0)
+    base.update(changes)
+    return PoseSequence(**base)
+
+
+def test_random_bytes_as_a_pose_file_name_the_format_not_pickles(tmp_path):
+    path = tmp_path / "noise.npz"
+    path.write_bytes(np.random.default_rng(0).bytes(512))
+    with pytest.raises(GdnaError) as err:
+        read_pose_npz(path)
+    assert "pickle" not in str(err.value).lower() and "not an .npz archive" in str(err.value)
+
+
+def test_random_bytes_as_params_name_the_format(tmp_path):
+    path = tmp_path / "noise.npz"
+    path.write_bytes(b"\x93NUMPY" + np.random.default_rng(1).bytes(300))
+    with pytest.raises(GdnaError) as err:
+        read_params(path, rig="cmu_mb", num_bones=J)
+    assert "pickle" not in str(err.value).lower()
+
+
+def test_a_folder_given_as_a_pose_file_says_so(tmp_path):
+    (tmp_path / "poses.npz").mkdir()
+    with pytest.raises(GdnaError, match="is a folder"):
+        read_pose_npz(tmp_path / "poses.npz")
+    with pytest.raises(GdnaError, match="is a folder"):
+        read_params(tmp_path / "poses.npz", rig="cmu_mb", num_bones=J)
+
+
+@pytest.mark.parametrize("key", ["rotvec", "transl"])
+def test_complex_pose_arrays_are_refused_without_a_warning(tmp_path, key):
+    path = tmp_path / "c.npz"
+    good = pose()
+    arrays = dict(rig=np.str_("cmu_mb"), bone_names=np.array(good.bone_names), rotvec=good.rotvec, transl=good.transl,
+                  fps=np.float64(30.0))
+    arrays[key] = arrays[key].astype(np.complex64) + 1j
+    np.savez(path, **arrays)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(GdnaError, match=f"{key} must hold real numbers"):
+            read_pose_npz(path)
+
+
+def test_complex_params_are_refused(tmp_path):
+    path = tmp_path / "p.npz"
+    write_params(path, ScanParams("cmu_mb", np.full(6, 0.5, np.float32), np.zeros((J, 3), np.float32),
+                                  np.zeros(3, np.float32)))
+    with np.load(path) as data:
+        arrays = dict(data)
+    arrays["betas"] = arrays["betas"].astype(np.complex64)
+    np.savez(path, **arrays)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(GdnaError, match="betas must hold real numbers"):
+            read_params(path, rig="cmu_mb", num_bones=J)
+
+
+def test_valid_files_still_read(tmp_path):
+    path = write_pose_npz(tmp_path / "ok.npz", pose())
+    assert read_pose_npz(path).rotvec.shape == (1, J, 3)
