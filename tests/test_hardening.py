@@ -111,3 +111,14 @@ def test_complex_params_are_refused(tmp_path):
 def test_valid_files_still_read(tmp_path):
     path = write_pose_npz(tmp_path / "ok.npz", pose())
     assert read_pose_npz(path).rotvec.shape == (1, J, 3)
+
+
+def test_an_avatar_of_another_rig_is_blamed_not_the_valid_pose(tmp_path, body):
+    from gdna_cli.formats.avatar import body_avatar, write_avatar
+
+    avatar = body_avatar(body)
+    avatar.rig = "smpl"
+    path = write_avatar(tmp_path / "smpl_avatar.ply", avatar)
+    code, out = run("repose", path, "--pose", "walk", "--out", tmp_path / "out")
+    assert_one_line_error(code, out, "smpl_avatar.ply: made for rig 'smpl'")
+    assert not (tmp_path / "out").exists()

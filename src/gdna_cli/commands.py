@@ -52,11 +52,12 @@ def write_posed_frames(avatar, seq, folder: Path, fmt: str, *, show_progress: bo
     return written
 
 
-def load_pose_for(avatar, pose: str, frames: str | None):
+def load_pose_for(avatar, pose: str, frames: str | None, avatar_name: str = "avatar"):
     """A pose (file, BVH or library name) checked against the avatar's rig and bones, sliced by frames."""
-    from gdna_cli.formats.avatar import check_pose_for
+    from gdna_cli.formats.avatar import check_avatar_rig, check_pose_for
     from gdna_cli.formats.poses import load_pose
 
+    check_avatar_rig(avatar, avatar_name)
     seq = load_pose(pose, rig=avatar.rig, bone_names=avatar.bone_names).frames(frames)
     check_pose_for(avatar, seq, pose)
     return seq
@@ -80,7 +81,7 @@ def run_repose(avatar_path: Path, pose: str, out: Path, *, frames: str | None = 
 
     fmt = check_format(fmt)
     avatar = read_avatar(avatar_path)
-    seq = load_pose_for(avatar, pose, frames)
+    seq = load_pose_for(avatar, pose, frames, str(avatar_path))
     ensure_output_dir(out)
     if fmt == "glb":
         return [write_glb(out / f"{Path(avatar_path).stem}_{pose_label(pose)}.glb", avatar, seq.rotvec, seq.transl, seq.fps)], seq

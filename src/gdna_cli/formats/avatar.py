@@ -291,6 +291,14 @@ def _meta_comments(meta: dict) -> list[str]:
 # --------------------------------------------------------------------------------------
 
 
+def check_avatar_rig(avatar: Avatar, name: str = "avatar") -> None:
+    """Reposing needs gdna-cli's rig: an avatar that claims another one is named in one line (AvatarError)."""
+    from gdna_cli.body import RIG
+
+    if avatar.rig != RIG:
+        raise AvatarError(f"{name}: made for rig {avatar.rig!r}, but gdna-cli's poses use rig {RIG!r}")
+
+
 def check_pose_for(avatar: Avatar, seq, name: str = "pose") -> None:
     """A pose sequence must be for the avatar's rig and bones; one-line GdnaError otherwise."""
     from gdna_cli.formats.poses import validate_pose
