@@ -2,10 +2,11 @@
 
 Usage: python benchmarks/register.py DATA [--count 20] [--seed 0] [--threads 1] [--library-starts N]
 [--keep DIR]
-DATA is a `gdna synth` folder (e.g. `gdna synth --subjects 10 --poses-per-subject 2 --seed 7
---out /tmp/reg20`). Each scan gets a random rotation (one of the 24 axis-aligned frames times a
-random turn about the body's up), a unit change (m, cm, mm in turn) and 1% outliers (debris
-triangles of the mean face size scattered in the box grown by 20%, so ~1% of the surface samples).
+DATA is a `gdna synth` folder (e.g. the benchmark set of docs/registration.md: `gdna synth
+--subjects 10 --poses-per-subject 2 --seed 7 --out DATA`). Each scan gets a random rotation (one
+of the 24 axis-aligned frames times a random turn about the body's up), a unit change (m, cm, mm
+in turn) and 1% outliers (debris triangles of the mean face size scattered in the box grown by
+20%, so ~1% of the surface samples).
 Prints a table of per-scan results measured in this run, then one JSON line of the figures.
 Targets (the body-registration issue): mean vertex-to-vertex error against the GT posed naked body
 at most 25 mm; correct units and up axis on all scans; at most 30 s per scan on the 2-core machine.
@@ -77,10 +78,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--library-starts", type=int, default=None,
-                    help="start poses from the pose library (FitConfig.library_starts; default: the config's)")
+                    help="start poses from the pose library (RegistrationConfig.library_starts; default: the config's)")
     ap.add_argument("--keep", type=Path, default=None, help="write each scan's outputs (overlay.png, ...) to KEEP/<id>")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a number field of FitConfig (--set weight_pose=0.001) or of one of its "
+                    help="override a number field of RegistrationConfig (--set weight_pose=0.001) or of one of its "
                     "stages (--set orient.weight_tips=1); repeatable")
     args = ap.parse_args()
     import dataclasses
@@ -89,9 +90,9 @@ def main() -> None:
     import trimesh
 
     torch.set_num_threads(args.threads)
-    from gdna_cli.fit.config import FitConfig
+    from gdna_cli.fit.config import RegistrationConfig
 
-    config = FitConfig()
+    config = RegistrationConfig()
     if args.library_starts is not None:
         config = dataclasses.replace(config, library_starts=args.library_starts)
     for item in args.set:
@@ -100,7 +101,7 @@ def main() -> None:
         stages = {s.name: s for s in config.stages}
         target = stages.get(stage_name) if stage_name else config
         if target is None or not isinstance(getattr(target, field, None), (int, float)):
-            sys.exit(f"--set {item}: not a number field of FitConfig or of a stage ({', '.join(stages)})")
+            sys.exit(f"--set {item}: not a number field of RegistrationConfig or of a stage ({', '.join(stages)})")
         current = getattr(target, field)
         parsed = value.lower() in ("1", "true", "yes") if isinstance(current, bool) else type(current)(value)
         changed = dataclasses.replace(target, **{field: parsed})
@@ -108,7 +109,7 @@ def main() -> None:
             config = dataclasses.replace(config, stages=tuple(changed if s.name == stage_name else s for s in config.stages))
         else:
             config = changed
-        print(f"FitConfig.{name} = {value}")
+        print(f"RegistrationConfig.{name} = {value}")
     from gdna_cli.body import load_body_model
     from gdna_cli.fit.command import register_scan, write_registration
 

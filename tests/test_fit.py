@@ -12,7 +12,7 @@ import torch
 from typer.testing import CliRunner
 
 from gdna_cli.cli import app
-from gdna_cli.fit.config import DEFAULT_STAGES, FitConfig
+from gdna_cli.fit.config import DEFAULT_STAGES, RegistrationConfig
 from gdna_cli.fit.scan import (RawScan, ScanError, infer_units, inlier_mask, load_scan, nearest_axis,
                                principal_axes, robust_extent)
 
@@ -47,10 +47,10 @@ def naked(body):
     return verts, body.faces.numpy(), betas[0].numpy(), rotvec[0].numpy(), transl[0].numpy()
 
 
-def fast_config(**kw) -> FitConfig:
+def fast_config(**kw) -> RegistrationConfig:
     """Fewer steps and starts than the defaults (the benchmark measures those)."""
     stages = tuple(dataclasses.replace(s, steps=s.steps // 2) for s in DEFAULT_STAGES)
-    return dataclasses.replace(FitConfig(), stages=stages, start_poses=("a-pose",), library_starts=0, **kw)
+    return dataclasses.replace(RegistrationConfig(), stages=stages, start_poses=("a-pose",), library_starts=0, **kw)
 
 
 def with_debris(v: np.ndarray, f: np.ndarray, fraction: float, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -82,13 +82,13 @@ def write_ply(path, v, f=None):
                                          (2.3, "m"), (150.0, "cm"), (95.0, "in")])
 def test_units_from_extent(height, unit):
     # 95 is 0.95 m in cm or 2.41 m in inches: both fit; the one nearer 1.7 m (log scale) wins.
-    assert infer_units(height, FitConfig())[0] == unit
+    assert infer_units(height, RegistrationConfig())[0] == unit
 
 
 @pytest.mark.parametrize("height", [0.017, 17.0, 17000.0, 1.0e6])
 def test_no_unit_fits_gives_a_free_scale_to_a_typical_height(height):
-    name, scale = infer_units(height, FitConfig())
-    assert name == "free" and height * scale == pytest.approx(FitConfig().typical_height_m)
+    name, scale = infer_units(height, RegistrationConfig())
+    assert name == "free" and height * scale == pytest.approx(RegistrationConfig().typical_height_m)
 
 
 @pytest.mark.parametrize("up", ["x", "-x", "y", "-y", "z", "-z"])
@@ -125,7 +125,8 @@ def test_stray_points_are_set_aside(naked):
     pts = surface_samples(RawScan(None, naked[0].astype(np.float64), naked[1]), 10000, rng)
     lo, hi = pts.min(0), pts.max(0)
     out = rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), size=(500, 3))  # 5%
-    keep = inlier_mask(np.concatenate([pts, out]), FitConfig().outlier_neighbours, FitConfig().outlier_factor)
+    config = RegistrationConfig()
+    keep = inlier_mask(np.concatenate([pts, out]), config.outlier_neighbours, config.outlier_factor)
     assert keep[:10000].mean() > 0.99
     assert keep[10000:].mean() < 0.2
 
@@ -170,7 +171,7 @@ def test_library_poses_are_within_the_limits_and_hinges_but_a_backward_knee_is_n
     from gdna_cli.fit import register as reg
     from gdna_cli.formats.poses import load_pose
 
-    config = FitConfig()
+    config = RegistrationConfig()
     priors = reg.make_priors(body, config)
     frames = torch.cat([torch.as_tensor(np.asarray(load_pose(n, bone_names=body.bone_names).rotvec))
                         for n in ("walk", "cmu-01-03", "arms-up")]).float()
@@ -202,7 +203,7 @@ def test_torso_clearance_is_zero_for_library_poses_and_positive_for_elbows_in_th
     from gdna_cli.fit import register as reg
     from gdna_cli.formats.poses import load_pose
 
-    config = FitConfig()
+    config = RegistrationConfig()
     frames = torch.cat([torch.as_tensor(np.asarray(load_pose(n, bone_names=body.bone_names).rotvec))
                         for n in ("walk", "cmu-01-03", "arms-up", "crouch", "sit")]).float()
 
@@ -226,7 +227,7 @@ def test_torso_clearance_is_zero_for_library_poses_and_positive_for_elbows_in_th
 def test_library_starts_are_distinct_library_frames_far_from_the_given_starts(body):
     from gdna_cli.fit import register as reg
 
-    config = dataclasses.replace(FitConfig(), start_poses=("a-pose",), library_starts=3)
+    config = dataclasses.replace(RegistrationConfig(), start_poses=("a-pose",), library_starts=3)
     starts = reg.start_poses(body, config)
     names = list(starts)
     assert names[0] == "a-pose" and len(names) == 4 and all(n.startswith("library:") for n in names[1:])
@@ -241,7 +242,7 @@ def test_library_starts_are_distinct_library_frames_far_from_the_given_starts(bo
 def test_bent_start_poses_bend_the_way_their_names_say_and_stay_plausible(body):
     from gdna_cli.fit import register as reg
 
-    config = FitConfig()
+    config = RegistrationConfig()
     names = [n for n, _ in config.start_bends]
     starts = reg.start_poses(body, dataclasses.replace(config, start_poses=tuple(names)))
     assert list(starts) == names
@@ -397,7 +398,7 @@ def test_bad_flags(tmp_path, naked):
 
 def test_many_faces_are_subsampled_with_a_notice(tmp_path, naked):
     path = write_ply(tmp_path / "s.ply", naked[0], naked[1])
-    scan = load_scan(path, dataclasses.replace(FitConfig(), max_faces=5000))
+    scan = load_scan(path, dataclasses.replace(RegistrationConfig(), max_faces=5000))
     assert len(scan.faces) == 5000 and "using a random 5,000" in scan.notices[0]
 
 

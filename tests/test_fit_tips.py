@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from gdna_cli.fit.config import FitConfig
+from gdna_cli.fit.config import RegistrationConfig
 from gdna_cli.fit.extremities import geodesic_extremities, knn_graph, mesh_graph
 
 
@@ -62,7 +62,7 @@ def test_body_tips_are_feet_hands_and_head_and_found_on_a_posed_scan(body):
 
     from gdna_cli.fit.register import body_tips, scan_tips
 
-    config = FitConfig()
+    config = RegistrationConfig()
     tips = body_tips(body, config)
     assert len(tips) == 5
     weights = body.skinning_weights[tips]  # (5, J): the bone each tip hangs from

@@ -6,8 +6,8 @@ Presets:
 - ``cpu-small`` (default): sized so that stage one trains on a 2-core CPU in about two hours.
 
 Every field notes its origin. ``load_config`` reads a preset name or a TOML file whose tables
-(``[model]``, ``[train]``, ``[sampling]``) override a preset (``preset = "cpu-small"`` at the top picks the base); unknown keys and wrong
-types are refused with one line.
+(``[model]``, ``[train]``, ``[sampling]``) override a preset (``preset = "cpu-small"`` at the top picks the base); unknown keys, wrong
+types and values outside a field's choices (its ``Literal`` type) are refused with one line.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import dataclasses
 import tomllib
 import typing
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from gdna_cli.errors import GdnaError
 
@@ -27,6 +27,10 @@ MAJOR_BONES = ("Hips", "LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg", "LeftAr
 
 class ConfigError(GdnaError):
     """A config file or preset that cannot be used."""
+
+
+# The activations gdna_cli.model.nets.mlp.make_activation builds.
+Activation = Literal["softplus", "relu"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,7 +142,7 @@ class ModelConfig:
     occupancy_width: int = 256  # reference
     occupancy_depth: int = 4  # reference
     occupancy_skip: int | None = None  # reference "skip at layer 4" of a 4-layer net: no inner skip
-    occupancy_activation: str = "softplus"  # reference: Softplus(beta=100)
+    occupancy_activation: Activation = "softplus"  # reference: Softplus(beta=100)
     encoding_frequencies: int = 4  # reference: 4 frequencies, 27-d
     # Ours: a learned feature grid shared by all subjects (size-neutral space), sampled next to
     # the generated volume: the fine detail every body has (faces, hands, hems) without a
@@ -151,7 +155,7 @@ class ModelConfig:
     skinning_width: int = 128  # reference
     skinning_depth: int = 4  # reference
     skinning_temperature: float = 20.0  # reference: softmax(20 * logits)
-    skinning_activation: str = "softplus"  # reference
+    skinning_activation: Activation = "softplus"  # reference
     skinning_encoding_frequencies: int = 0  # reference: raw xyz
     warp_width: int = 128  # reference
     warp_depth: int = 4  # reference
@@ -258,9 +262,9 @@ DEFAULT_PRESET = "cpu-small"
 def load_config(spec: str | Path | None) -> Config:
     """A preset name or a TOML file (tables ``[model]``/``[train]`` override the preset named by ``preset``)."""
     if spec is None:
-        return PRESETS[DEFAULT_PRESET]
+        return _checked(PRESETS[DEFAULT_PRESET], f"preset {DEFAULT_PRESET}")
     if str(spec) in PRESETS:
-        return PRESETS[str(spec)]
+        return _checked(PRESETS[str(spec)], f"preset {spec}")
     path = Path(spec)
     if not path.exists():
         raise ConfigError(f"{spec}: not a preset ({', '.join(PRESETS)}) and no such file")
@@ -277,7 +281,26 @@ def load_config(spec: str | Path | None) -> Config:
             raise ConfigError(f"{path}: unknown section {section!r} (use [model], [train] and [sampling])")
         merged[section].update(values)
     merged["name"] = f"{base_name}+{path.name}"
-    return _build(Config, merged, str(path))
+    return _checked(_build(Config, merged, str(path)), str(path))
+
+
+def _checked(config, where: str):
+    """``config`` after checking every ``Literal``-typed field in it and in its nested dataclasses."""
+    hints = typing.get_type_hints(type(config))
+    for field in dataclasses.fields(config):
+        value, hint = getattr(config, field.name), hints[field.name]
+        if dataclasses.is_dataclass(value):
+            _checked(value, where)
+        elif isinstance(value, tuple) and value and all(dataclasses.is_dataclass(v) for v in value):
+            for item in value:
+                _checked(item, where)
+        elif _has_literal(hint):
+            _coerce(value, hint, f"{where}: {type(config).__name__}.{field.name}")
+    return config
+
+
+def _has_literal(hint) -> bool:
+    return typing.get_origin(hint) is Literal or any(_has_literal(a) for a in typing.get_args(hint))
 
 
 def _build(cls, data: dict, where: str):
@@ -310,6 +333,10 @@ def _coerce(value, hint, where: str):
                 raise ConfigError(f"{where} must have {len(args)} values")
             return tuple(_coerce(v, a, where) for v, a in zip(value, args))
         return tuple(_coerce(v, inner, where) for v in value)
+    if origin is Literal:
+        if any(type(value) is type(a) and value == a for a in args):
+            return value
+        raise ConfigError(f"{where} must be one of {', '.join(map(repr, args))}, got {value!r}")
     if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
         if value is None and type(None) in args:
             return None

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from gdna_cli.errors import GdnaError
-from gdna_cli.fit.config import AXES, UNITS, FitConfig
+from gdna_cli.fit.config import AXES, UNITS, RegistrationConfig
 from gdna_cli.fit.scan import SCAN_EXTENSIONS, RawScan, axis_vector, load_scan, nearest_axis, notice
 
 BODY_FORMAT_VERSION = 1
@@ -63,7 +63,7 @@ def check_output_dir(path: Path) -> None:
 
 
 def register_scan(path: Path, *, units: str = "auto", up: str = "auto", front: str = "auto",
-                  config: FitConfig = FitConfig(), device: str | None = None,
+                  config: RegistrationConfig = RegistrationConfig(), device: str | None = None,
                   log: Callable[[str], None] = notice) -> Registration:
     """Register the body model to one scan file (see gdna_cli.fit.register)."""
     from gdna_cli.body import load_body_model
@@ -228,7 +228,7 @@ def scan_frame_params(reg: Registration) -> tuple[np.ndarray, np.ndarray]:
 
 
 def register_folder(folder: Path, *, units: str = "auto", up: str = "auto", front: str = "auto",
-                    config: FitConfig = FitConfig(), show_progress: bool = True) -> dict:
+                    config: RegistrationConfig = RegistrationConfig(), show_progress: bool = True) -> dict:
     """Register every scan of a folder and write ``<id>.npz`` params next to each (dataset layout).
 
     Scans that already have params are kept (the params are the cache). A scan not in metres is

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from gdna_cli.body import BodyModel, linear_blend_skinning, forward_kinematics
-from gdna_cli.fit.config import FitConfig, StageConfig
+from gdna_cli.fit.config import RegistrationConfig, StageConfig
 from gdna_cli.fit.scan import (RawScan, ScanError, axis_vector, infer_units, inlier_mask, nearest_axis,
                                principal_axes, robust_extent, surface_samples)
 from gdna_cli.rotations import matrix_to_rotvec, rotvec_to_matrix
@@ -94,7 +94,7 @@ class Fit:
 # --------------------------------------------------------------------------------------
 
 
-def prepare(scan: RawScan, body: BodyModel, config: FitConfig, *, units: str = "auto", up: str = "auto",
+def prepare(scan: RawScan, body: BodyModel, config: RegistrationConfig, *, units: str = "auto", up: str = "auto",
             front: str = "auto", start_poses: dict[str, np.ndarray] | None = None) -> Problem:
     """Samples, outlier removal, units, centre, the winding-number and distance grids and the start hypotheses."""
     from scipy.spatial import cKDTree
@@ -138,7 +138,7 @@ def prepare(scan: RawScan, body: BodyModel, config: FitConfig, *, units: str = "
                    tips=torch.tensor(scan_tips(work, config), dtype=torch.float32))
 
 
-def scan_tips(points: np.ndarray, config: FitConfig) -> np.ndarray:
+def scan_tips(points: np.ndarray, config: RegistrationConfig) -> np.ndarray:
     """(E, 3) geodesic extremities of working-frame samples (N, 3), farthest first."""
     from gdna_cli.fit.extremities import geodesic_extremities, knn_graph
 
@@ -150,7 +150,7 @@ def scan_tips(points: np.ndarray, config: FitConfig) -> np.ndarray:
 _BODY_TIPS: dict = {}
 
 
-def body_tips(body: BodyModel, config: FitConfig) -> torch.Tensor:
+def body_tips(body: BodyModel, config: RegistrationConfig) -> torch.Tensor:
     """(E,) vertex indices of the neutral rest body's geodesic extremities (feet, hands, head)."""
     key = (id(body), config.tip_count, config.tip_radius)
     if key not in _BODY_TIPS:
@@ -198,7 +198,7 @@ def rotate_about(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
     return v * math.cos(angle) + np.cross(axis, v) * math.sin(angle) + axis * (axis @ v) * (1 - math.cos(angle))
 
 
-def grid_lattice(points: np.ndarray, config: FitConfig
+def grid_lattice(points: np.ndarray, config: RegistrationConfig
                  ) -> tuple[np.ndarray, tuple[int, int, int], torch.Tensor, torch.Tensor]:
     """The nodes of a lattice of spacing config.grid_spacing around points (N, 3), grown by
     config.grid_padding. Returns the nodes (D*H*W, 3) in z, y, x order (for grid_sample), the
@@ -375,7 +375,7 @@ HINGES = (("LeftLeg", "LeftFoot", 1.0), ("RightLeg", "RightFoot", 1.0),
 _PRIORS: dict = {}
 
 
-def make_priors(body: BodyModel, config: FitConfig = FitConfig()) -> Priors:
+def make_priors(body: BodyModel, config: RegistrationConfig = RegistrationConfig()) -> Priors:
     """Joint limits and hinge ranges from the pose library (config.limit_poses) widened by
     config.limit_margin_rad; hinge axes from the neutral body's rest bone directions."""
     key = (id(body), config.limit_poses, config.limit_margin_rad)
@@ -407,7 +407,7 @@ def make_priors(body: BodyModel, config: FitConfig = FitConfig()) -> Priors:
     return _PRIORS[key]
 
 
-def start_poses(body: BodyModel, config: FitConfig) -> dict[str, np.ndarray]:
+def start_poses(body: BodyModel, config: RegistrationConfig) -> dict[str, np.ndarray]:
     """The start poses of config.start_poses: library names or names of config.start_bends. Each (J, 3)."""
     from gdna_cli.formats.poses import load_pose
 
@@ -431,7 +431,7 @@ LIMB_BONES = ("LeftArm", "RightArm", "LeftForeArm", "RightForeArm", "LeftUpLeg",
               "LowerBack", "Spine")
 
 
-def library_starts(body: BodyModel, config: FitConfig, chosen: list[np.ndarray]) -> dict[str, np.ndarray]:
+def library_starts(body: BodyModel, config: RegistrationConfig, chosen: list[np.ndarray]) -> dict[str, np.ndarray]:
     """config.library_starts library frames farthest (limb rotations, Euclidean) from the
     chosen poses and each other; the root rotation zeroed. Names "library:<pose>[<frame>]"."""
     from gdna_cli.formats.poses import load_pose
@@ -481,7 +481,7 @@ def torso_clearance(body: BodyModel, lin: LinearBody, state: State, movable: tor
     return (torch.relu(radius - d) ** 2).sum(1)
 
 
-def pose_prior(state: State, config: FitConfig, priors: Priors) -> torch.Tensor:
+def pose_prior(state: State, config: RegistrationConfig, priors: Priors) -> torch.Tensor:
     """(B,) pose prior, joint limits, hinge constraints and betas prior."""
     angle = state.pose.norm(dim=-1)  # (B, J)
     hinge = state.pose[:, priors.hinge_index]  # (B, K, 3)
@@ -514,7 +514,7 @@ def tips_term(body_tips: torch.Tensor, scan_tips: torch.Tensor, sigma: float, to
     return cost.amin(1) / t
 
 
-def stage_losses(problem: Problem, config: FitConfig, stage: StageConfig, pts: torch.Tensor,
+def stage_losses(problem: Problem, config: RegistrationConfig, stage: StageConfig, pts: torch.Tensor,
                  scan_sub: torch.Tensor, scan_tree, state: State, priors: Priors,
                  tip_pts: torch.Tensor | None = None) -> torch.Tensor:
     """(B,) loss of every hypothesis. pts: (B, n, 3) body points; scan_sub: (M, 3) scan samples;
@@ -544,7 +544,7 @@ def stage_losses(problem: Problem, config: FitConfig, stage: StageConfig, pts: t
     return total
 
 
-def run_stage(body: BodyModel, problem: Problem, config: FitConfig, stage: StageConfig, state: State,
+def run_stage(body: BodyModel, problem: Problem, config: RegistrationConfig, stage: StageConfig, state: State,
               free_scale: bool, rng: np.random.Generator) -> tuple[State, torch.Tensor]:
     """Optimise every hypothesis of ``state`` for one stage; returns the state and (B,) final losses."""
     from scipy.spatial import cKDTree
@@ -603,7 +603,7 @@ def linearise_unique(body: BodyModel, betas: torch.Tensor, step: float) -> Linea
     return linearise(body, betas, step)
 
 
-def register(body: BodyModel, problem: Problem, config: FitConfig, progress=None) -> Fit:
+def register(body: BodyModel, problem: Problem, config: RegistrationConfig, progress=None) -> Fit:
     """Run all stages over the hypotheses of ``problem``, keeping the best few after each."""
     import time
 

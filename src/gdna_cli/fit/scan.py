@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gdna_cli.errors import GdnaError
-from gdna_cli.fit.config import AXES, UNITS, FitConfig
+from gdna_cli.fit.config import AXES, UNITS, RegistrationConfig
 
 SCAN_EXTENSIONS = ("ply", "obj", "glb", "gltf", "off", "stl", "xyz")
 
@@ -34,7 +34,7 @@ class RawScan:
     notices: list[str] = dataclasses.field(default_factory=list)
 
 
-def load_scan(path: Path | str, config: FitConfig = FitConfig()) -> RawScan:
+def load_scan(path: Path | str, config: RegistrationConfig = RegistrationConfig()) -> RawScan:
     """Read a mesh or point cloud and check it; :class:`ScanError` with one line on bad input."""
     path = Path(path)
     if not path.is_file():
@@ -88,7 +88,7 @@ def _read_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     raise ScanError(f"{path}: not a mesh or point cloud ({type(loaded).__name__})")
 
 
-def check_scan(scan: RawScan, config: FitConfig) -> None:
+def check_scan(scan: RawScan, config: RegistrationConfig) -> None:
     """Refuse NaN, too few points, bad face indices, and lines or planes (one line each)."""
     v, f, name = scan.vertices, scan.faces, scan.path
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
@@ -154,7 +154,7 @@ def robust_extent(points: np.ndarray, axis: np.ndarray, quantile: float) -> floa
     return float(hi - lo)
 
 
-def infer_units(height: float, config: FitConfig) -> tuple[str, float]:
+def infer_units(height: float, config: RegistrationConfig) -> tuple[str, float]:
     """(unit name, metres per unit) for a person's extent in scan units; ("free", guess) when none fits.
 
     Among the units that make the person 0.5-2.5 m tall, the one nearest 1.7 m (log scale).
