@@ -1,5 +1,6 @@
 """The work behind ``gdna sample``, ``gdna repose`` and ``gdna render``: output naming, progress bars, renders.
 
+The computation is the Python API's (:mod:`gdna_cli.api`); this module adds the files and progress bars.
 Each ``run_*`` function validates everything it can before any expensive work or any write,
 writes every file atomically, and returns the list of paths it wrote.
 """
@@ -18,8 +19,6 @@ from gdna_cli.progress import advance as _advance, progress_bar
 FORMATS = ("ply", "obj", "glb")
 # Yaws of the per-avatar render: front and back (render.py's convention).
 FRONT_BACK = (0.0, 180.0)
-# Frame margin of renders (fraction of the half extent), as render.fit_frame's default.
-RENDER_MARGIN = 0.05
 # Views of a turntable when --views is not given.
 TURNTABLE_VIEWS = 36
 # Seconds per turntable frame.
@@ -52,16 +51,6 @@ def write_posed_frames(avatar, seq, folder: Path, fmt: str, *, show_progress: bo
     return written
 
 
-def load_pose_for(avatar, pose: str, frames: str | None):
-    """A pose (file, BVH or library name) checked against the avatar's rig and bones, sliced by frames."""
-    from gdna_cli.formats.avatar import check_pose_for
-    from gdna_cli.formats.poses import load_pose
-
-    seq = load_pose(pose, rig=avatar.rig, bone_names=avatar.bone_names).frames(frames)
-    check_pose_for(avatar, seq, pose)
-    return seq
-
-
 def pose_label(pose: str) -> str:
     return Path(pose).stem or "pose"
 
@@ -74,13 +63,14 @@ def pose_label(pose: str) -> str:
 def run_repose(avatar_path: Path, pose: str, out: Path, *, frames: str | None = None, fmt: str = "ply",
                show_progress: bool = True) -> tuple[list[Path], object]:
     """Repose an avatar file; returns (written paths, the pose sequence used)."""
+    from gdna_cli.api import resolve_pose
     from gdna_cli.formats.avatar import read_avatar
     from gdna_cli.fileio import ensure_output_dir
     from gdna_cli.formats.gltf import write_glb
 
     fmt = check_format(fmt)
     avatar = read_avatar(avatar_path)
-    seq = load_pose_for(avatar, pose, frames)
+    seq = resolve_pose(avatar, pose, frames)
     ensure_output_dir(out)
     if fmt == "glb":
         return [write_glb(out / f"{Path(avatar_path).stem}_{pose_label(pose)}.glb", avatar, seq.rotvec, seq.transl, seq.fps)], seq
@@ -90,18 +80,6 @@ def run_repose(avatar_path: Path, pose: str, out: Path, *, frames: str | None = 
 # --------------------------------------------------------------------------------------
 # gdna render
 # --------------------------------------------------------------------------------------
-
-
-def render_strip(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None, yaws: Sequence[float], size: int
-                 ) -> np.ndarray:
-    """Normal maps from several yaws, all framed alike -> (len(yaws), size, size, 3) uint8."""
-    from gdna_cli.geometry import vertex_normals
-    from gdna_cli.render import render_normal_maps
-
-    n = vertex_normals(vertices, faces) if normals is None else normals
-    maps, _, _ = render_normal_maps(np.asarray(vertices, np.float64), faces, np.asarray(n, np.float64), list(yaws), size,
-                                    RENDER_MARGIN)
-    return maps
 
 
 def side_by_side(images: Sequence[np.ndarray], labels: Sequence[str] | None = None) -> np.ndarray:
@@ -126,6 +104,7 @@ def write_gif(path: Path, frames: np.ndarray, seconds_per_frame: float) -> Path:
 def run_render(meshes: Sequence[Path], out: Path, *, views: int | None = None, size: int = 512, turntable: bool = False,
                show_progress: bool = True) -> list[Path]:
     """Normal-map renders of mesh files: <stem>.png (the views side by side), or <stem>.gif with turntable."""
+    from gdna_cli.api import render_strip
     from gdna_cli.formats.meshes import read_mesh
     from gdna_cli.fileio import ensure_output_dir
     from gdna_cli.render import save_png, select_platform, view_yaws
@@ -195,14 +174,13 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     """
     import torch
 
+    from gdna_cli.api import inference_config, iter_samples, load_model, render_strip
     from gdna_cli.formats.avatar import write_avatar
     from gdna_cli.formats.meshes import write_mesh
-    from gdna_cli.body import load_body_model
     from gdna_cli.fileio import ensure_output_dir
     from gdna_cli.formats.gltf import write_glb
-    from gdna_cli.inference import (InferenceConfig, check_model_rig, mise_steps, model_id, native_bf16, parse_shard,
-                                    sample_avatar, shard_indices)
-    from gdna_cli.formats.modelfile import default_model_path, load_model_file
+    from gdna_cli.inference import parse_shard, shard_indices
+    from gdna_cli.formats.modelfile import default_model_path
     from gdna_cli.render import save_png, select_platform
 
     fmt = check_format(req.fmt)
@@ -211,33 +189,27 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     if req.truncation is not None and not req.truncation > 0:
         raise GdnaError(f"--truncation {req.truncation:g}: must be positive (a bound on |eps| of the latent draw)")
     device = torch.device(req.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    config = InferenceConfig(resolution=req.resolution, bf16=native_bf16(device) if req.bf16 is None else req.bf16)
-    mise_steps(config)
+    config = inference_config(req.resolution, req.bf16, device)
     shard = parse_shard(req.shard)
     model_path = req.model if req.model is not None else default_model_path()
     if model_path is None:
         raise GdnaError("--model is required: this install ships no default model (train one with gdna train)")
-    modelfile = load_model_file(model_path, device)
-    body = load_body_model()
-    check_model_rig(modelfile, body)
+    model = load_model(model_path, device)
     seq = None
     if req.pose is not None:
         from gdna_cli.formats.poses import load_pose
 
-        seq = load_pose(req.pose, rig=modelfile.rig, bone_names=tuple(modelfile.bone_names))
+        seq = load_pose(req.pose, rig=model.rig, bone_names=model.bone_names)
     ensure_output_dir(req.out)
     if req.render:
         select_platform()
-    identity = model_id(model_path)
     written: list[Path] = []
     renders: list[tuple[str, np.ndarray]] = []
     todo = shard_indices(req.count, shard)
     with progress_bar(show_progress) as bar:
         task = bar.add_task("sample", total=len(todo)) if bar is not None else None
-        for k in todo:
+        for k, avatar in iter_samples(model, todo, req.seed, config=config, truncation=req.truncation, betas=req.betas):
             stem = f"avatar_{k:03d}"
-            avatar = sample_avatar(modelfile, body, k, req.seed, truncation=req.truncation, betas=req.betas,
-                                   config=config, model_identity=identity)
             written.append(write_avatar(req.out / f"{stem}.ply", avatar))
             if fmt == "glb":
                 pose_args = (seq.rotvec, seq.transl, seq.fps) if seq is not None else (None, None, 30.0)

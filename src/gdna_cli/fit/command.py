@@ -66,15 +66,32 @@ def register_scan(path: Path, *, units: str = "auto", up: str = "auto", front: s
                   config: FitConfig = FitConfig(), device: str | None = None,
                   log: Callable[[str], None] = notice) -> Registration:
     """Register the body model to one scan file (see gdna_cli.fit.register)."""
-    from gdna_cli.body import load_body_model
-    from gdna_cli.fit import register as reg
+    check_choices(units, up, front)
+    del device  # the registration runs on the CPU (KD-trees); the body model is built there
+    start = time.perf_counter()
+    return register_loaded(load_scan(path, config), units=units, up=up, front=front, config=config, log=log,
+                           start=start)
 
+
+def check_choices(units: str, up: str, front: str) -> None:
     check_choice(units, ("auto", *UNITS, "free"), "--units")
     check_choice(up, ("auto", *AXES), "--up")
     check_choice(front, ("auto", *AXES), "--front")
-    del device  # the registration runs on the CPU (KD-trees); the body model is built there
-    start = time.perf_counter()
-    scan = load_scan(path, config)
+
+
+def register_loaded(scan: RawScan, *, units: str = "auto", up: str = "auto", front: str = "auto",
+                    config: FitConfig = FitConfig(), log: Callable[[str], None] = notice,
+                    start: float | None = None) -> Registration:
+    """Register the body model to a loaded scan (:func:`load_scan`, :func:`scan_from_arrays`).
+
+    ``start``: the :func:`time.perf_counter` the reported seconds count from (default: now).
+    """
+    from gdna_cli.body import load_body_model
+    from gdna_cli.fit import register as reg
+
+    check_choices(units, up, front)
+    start = time.perf_counter() if start is None else start
+    path = scan.path
     for line in scan.notices:
         log(line)
     body = load_body_model("cpu")

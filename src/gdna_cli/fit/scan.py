@@ -45,12 +45,27 @@ def load_scan(path: Path | str, config: FitConfig = FitConfig()) -> RawScan:
     if path.stat().st_size == 0:
         raise ScanError(f"{path}: the file is empty")
     vertices, faces = _read_xyz(path) if ext == "xyz" else _read_trimesh(path)
-    scan = RawScan(path, vertices, faces)
+    return _checked(RawScan(path, vertices, faces), config)
+
+
+def scan_from_arrays(vertices, faces=None, config: FitConfig = FitConfig(), name: str = "scan") -> RawScan:
+    """A scan held in memory: vertices (V, 3) and optional triangles (F, 3) (None or empty: a point cloud).
+
+    Checked as :func:`load_scan` checks a file; ``name`` stands for the file name in messages.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = None if faces is None or len(faces) == 0 else np.asarray(faces, np.int64)
+    return _checked(RawScan(Path(name), v, f), config)
+
+
+def _checked(scan: RawScan, config: FitConfig) -> RawScan:
+    """Check a scan, and keep a random ``config.max_faces`` of its faces when it has more (with a notice)."""
     check_scan(scan, config)
+    faces = scan.faces
     if faces is not None and len(faces) > config.max_faces:
         keep = np.random.default_rng(config.seed).choice(len(faces), config.max_faces, replace=False)
         scan.faces = faces[np.sort(keep)]
-        scan.notices.append(f"{path.name}: {len(faces):,} faces; using a random {config.max_faces:,} of them")
+        scan.notices.append(f"{scan.path.name}: {len(faces):,} faces; using a random {config.max_faces:,} of them")
     return scan
 
 

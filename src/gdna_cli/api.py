@@ -1,0 +1,393 @@
+"""The Python API: what ``gdna sample``, ``gdna repose``, ``gdna render`` and ``gdna fit --body-only`` do,
+as functions that return arrays and dataclasses instead of writing files.
+
+Example::
+
+    from gdna_cli import api
+
+    model = api.load_model()                                   # the shipped default model
+    avatars = api.sample(model, count=2, seed=0, resolution=128)
+    posed = api.repose(avatars[0], "walk")                     # (T, V, 3) vertices and normals
+    front, back = api.render(avatars[0], views=2, size=256)    # (256, 256, 3) uint8 each
+
+The objects are the ones the CLI writes: an :class:`~gdna_cli.formats.avatar.Avatar` is what an
+avatar file holds (``write_avatar(path, avatar)`` / ``read_avatar(path)`` in
+:mod:`gdna_cli.formats.avatar`), and ``api.sample(model, count=n, seed=s)`` gives exactly the avatars
+``gdna sample --count n --seed s`` writes at the same resolution and bf16 setting. The commands
+(:mod:`gdna_cli.commands`) call the functions here and add the file output and progress bars.
+
+Importing this module is light (numpy only); torch and the body model load on first use. Errors in
+the input raise :class:`~gdna_cli.errors.GdnaError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from gdna_cli.errors import GdnaError
+
+if TYPE_CHECKING:  # heavy modules: imported inside the functions
+    import torch
+
+    from gdna_cli.body import BodyModel
+    from gdna_cli.fit.command import Registration
+    from gdna_cli.formats.avatar import Avatar
+    from gdna_cli.formats.modelfile import ModelFile
+    from gdna_cli.formats.sequence import PoseSequence
+    from gdna_cli.inference import InferenceConfig
+
+__all__ = ["Model", "PosedMeshes", "load_model", "sample", "iter_samples", "repose", "render", "fit"]
+
+# Frame margin of renders (fraction of the half extent), as render.fit_frame's default.
+RENDER_MARGIN = 0.05
+
+
+# --------------------------------------------------------------------------------------
+# Models
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Model:
+    """A model file loaded for sampling: the network and its metadata (``modelfile``), the body model
+    it was trained on (``body``), and ``model_id`` ('<file name> sha256:<16 hex>'), which every avatar
+    sampled from it records."""
+
+    modelfile: ModelFile
+    body: BodyModel
+    model_id: str
+
+    @property
+    def path(self) -> Path:
+        return self.modelfile.path
+
+    @property
+    def device(self) -> torch.device:
+        return self.modelfile.model.box_min.device
+
+    @property
+    def rig(self) -> str:
+        return self.modelfile.rig
+
+    @property
+    def bone_names(self) -> tuple[str, ...]:
+        return tuple(self.modelfile.bone_names)
+
+
+def load_model(path: str | Path | None = None, device: str | torch.device | None = None) -> Model:
+    """Load a model file written by ``gdna train`` (``RUN/model.pt``), or the shipped default model.
+
+    Args:
+        path: the model file; None: the model shipped with gdna-cli.
+        device: "cpu", "cuda", a torch.device; None: CUDA when present, else the CPU.
+
+    Returns:
+        a :class:`Model` for :func:`sample`.
+
+    Example::
+
+        model = gdna_cli.load_model()                      # the default model
+        mine = gdna_cli.load_model("runs/first/model.pt", device="cpu")
+    """
+    import torch
+
+    from gdna_cli.body import load_body_model
+    from gdna_cli.formats.modelfile import default_model_path, load_model_file
+    from gdna_cli.inference import check_model_rig, model_id
+
+    if path is None:
+        path = default_model_path()
+        if path is None:
+            raise GdnaError("give a model file: this install ships no default model (train one with gdna train)")
+    dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    modelfile = load_model_file(path, dev)
+    body = load_body_model()
+    check_model_rig(modelfile, body)
+    return Model(modelfile, body, model_id(modelfile.path))
+
+
+def _as_model(model: Model | str | Path | None) -> Model:
+    return model if isinstance(model, Model) else load_model(model)
+
+
+# --------------------------------------------------------------------------------------
+# Sampling
+# --------------------------------------------------------------------------------------
+
+
+def inference_config(resolution: int, bf16: bool | None, device: torch.device) -> InferenceConfig:
+    """The meshing settings of a sample run; bf16 None: where the device has native bf16. Checks the resolution."""
+    from gdna_cli.inference import InferenceConfig, mise_steps, native_bf16
+
+    config = InferenceConfig(resolution=resolution, bf16=native_bf16(device) if bf16 is None else bool(bf16))
+    mise_steps(config)
+    return config
+
+
+def iter_samples(model: Model, indices: Iterable[int], seed: int, *, config: InferenceConfig,
+                 truncation: float | None = None, betas: np.ndarray | None = None) -> Iterator[tuple[int, Avatar]]:
+    """(k, avatar) for each sample index k of the run with ``seed``, one at a time (as ``gdna sample`` writes them).
+
+    Sample k draws from its own random stream, so it does not depend on which other indices are drawn.
+    betas: (6,) float32 already checked, or None (drawn from the training subjects' distribution).
+    """
+    from gdna_cli.inference import sample_avatar
+
+    for k in indices:
+        yield k, sample_avatar(model.modelfile, model.body, k, seed, truncation=truncation, betas=betas,
+                               config=config, model_identity=model.model_id)
+
+
+def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 0, truncation: float | None = None,
+           betas=None, resolution: int = 256, bf16: bool | None = False) -> list[Avatar]:
+    """Sample new avatars: rigged canonical meshes with skinning weights (the avatar files of ``gdna sample``).
+
+    Args:
+        model: a :class:`Model` from :func:`load_model`, a model file path, or None (the default model).
+        count: number of avatars; they are samples 0 .. count-1 of the run with ``seed``.
+        seed: random seed; the same seed gives the same avatars as ``gdna sample --seed``.
+        truncation: draw the latents with |eps| <= truncation standard deviations (None: no bound).
+        betas: body shape of every avatar, (6,) in [0, 1] (gender, age, muscle, weight, height,
+            proportions); None: drawn from the training subjects' distribution.
+        resolution: mesh resolution along the canonical box's longest side, 32 x a power of two
+            (256, the CLI's default, takes about a minute per avatar on a laptop CPU; 64 or 128 for a quick look).
+        bf16: bf16 autocast for the occupancy queries; None: where the hardware has native bf16
+            (the CLI's default). False gives the CLI's output with ``--no-bf16``.
+
+    Returns:
+        ``count`` :class:`~gdna_cli.formats.avatar.Avatar` objects, each with vertices (V, 3) float32,
+        faces (F, 3) int64, normals (V, 3), weights (V, J) (J = 31 bones), betas (6,), z_shape and z_detail.
+
+    Example::
+
+        avatars = gdna_cli.sample(model, count=4, seed=1, resolution=128)
+        write_avatar("a.ply", avatars[0])   # from gdna_cli.formats.avatar
+    """
+    from gdna_cli.body import check_betas
+
+    if count < 1:
+        raise GdnaError(f"count {count}: must be at least 1")
+    if truncation is not None and not truncation > 0:
+        raise GdnaError(f"truncation {truncation:g}: must be positive (a bound on |eps| of the latent draw)")
+    checked = check_betas(betas, name="betas")[0].numpy() if betas is not None else None
+    model = _as_model(model)
+    config = inference_config(resolution, bf16, model.device)
+    return [avatar for _, avatar in iter_samples(model, range(count), seed, config=config, truncation=truncation,
+                                                 betas=checked)]
+
+
+# --------------------------------------------------------------------------------------
+# Reposing
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class PosedMeshes:
+    """An avatar in every frame of a pose: vertices (T, V, 3) and unit normals (T, V, 3) float32, the
+    avatar's faces (F, 3), the frame rate and the pose sequence used. ``posed[t]`` is (vertices, normals)
+    of frame t; ``posed.mesh(t)`` is (vertices, faces, normals), which :func:`render` takes."""
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    fps: float
+    pose: PoseSequence
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.vertices.shape[0])
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def __getitem__(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.vertices[t], self.normals[t]
+
+    def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        return zip(self.vertices, self.normals)
+
+    def mesh(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.vertices[t], self.faces, self.normals[t]
+
+
+def _as_avatar(avatar: Avatar | str | Path) -> Avatar:
+    from gdna_cli.formats.avatar import Avatar, read_avatar
+
+    return avatar if isinstance(avatar, Avatar) else read_avatar(avatar)
+
+
+def resolve_pose(avatar: Avatar, pose: PoseSequence | str | Path, frames: str | None = None) -> PoseSequence:
+    """A pose (a PoseSequence, a pose file, a BVH file or a library name) checked against the avatar's rig
+    and bones, sliced by ``frames`` ('a:b:step', None: all)."""
+    from gdna_cli.formats.avatar import check_pose_for
+    from gdna_cli.formats.poses import load_pose
+    from gdna_cli.formats.sequence import PoseSequence
+
+    if isinstance(pose, PoseSequence):
+        name = pose.source or "pose"
+    else:
+        name = str(pose)
+        pose = load_pose(pose, rig=avatar.rig, bone_names=avatar.bone_names)
+    seq = pose.frames(frames)
+    check_pose_for(avatar, seq, name)
+    return seq
+
+
+def repose(avatar: Avatar | str | Path, pose: PoseSequence | str | Path, frames: str | None = None) -> PosedMeshes:
+    """Pose an avatar by linear blend skinning (no network): the meshes ``gdna repose`` writes, in memory.
+
+    Args:
+        avatar: an :class:`~gdna_cli.formats.avatar.Avatar` or an avatar file path.
+        pose: a :class:`~gdna_cli.formats.sequence.PoseSequence`, a pose file (.npz), a CMU BVH file, or a
+            library name ("walk", "run", "t-pose", ...; ``gdna poses`` lists them).
+        frames: the frames to use, 'a:b:step' as in Python slices (None: all).
+
+    Returns:
+        :class:`PosedMeshes` with vertices and normals (T, V, 3) float32 and the avatar's faces (F, 3).
+
+    Example::
+
+        posed = gdna_cli.repose(avatar, "walk")
+        verts0, normals0 = posed[0]          # frame 0: (V, 3) each
+    """
+    from gdna_cli.formats.avatar import iter_reposed
+
+    avatar = _as_avatar(avatar)
+    seq = resolve_pose(avatar, pose, frames)
+    out = list(iter_reposed(avatar, seq.rotvec, seq.transl))
+    return PosedMeshes(np.stack([v for v, _ in out]), np.stack([n for _, n in out]), avatar.faces, float(seq.fps), seq)
+
+
+# --------------------------------------------------------------------------------------
+# Rendering
+# --------------------------------------------------------------------------------------
+
+
+def render_strip(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None, yaws: Sequence[float], size: int
+                 ) -> np.ndarray:
+    """Normal maps from several yaws, all framed alike -> (len(yaws), size, size, 3) uint8."""
+    from gdna_cli.geometry import vertex_normals
+    from gdna_cli.render import render_normal_maps
+
+    n = vertex_normals(vertices, faces) if normals is None else normals
+    maps, _, _ = render_normal_maps(np.asarray(vertices, np.float64), faces, np.asarray(n, np.float64), list(yaws), size,
+                                    RENDER_MARGIN)
+    return maps
+
+
+def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """vertices (V, 3), faces (F, 3), normals (V, 3) or None from what :func:`render` takes."""
+    from gdna_cli.formats.meshes import read_mesh
+
+    if isinstance(mesh, (str, Path)):
+        return read_mesh(mesh)
+    if isinstance(mesh, PosedMeshes):
+        raise GdnaError("render one frame of posed meshes: render(posed.mesh(t))")
+    if isinstance(mesh, (tuple, list)) and len(mesh) in (2, 3):
+        v, f, n = (*mesh, None) if len(mesh) == 2 else mesh
+    elif hasattr(mesh, "vertices") and hasattr(mesh, "faces"):  # an Avatar, a trimesh.Trimesh, ...
+        v, f, n = mesh.vertices, mesh.faces, getattr(mesh, "normals", None)
+    else:
+        raise GdnaError(f"render: expected an avatar, a mesh file, (vertices, faces[, normals]) or a mesh object, "
+                        f"got {type(mesh).__name__}")
+    v, f = np.asarray(v, np.float64), np.asarray(f, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise GdnaError(f"render: vertices must be (V, 3) and faces (F, 3), got {v.shape} and {f.shape}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise GdnaError("render: face indices out of range")
+    if n is not None and np.shape(n) != v.shape:
+        raise GdnaError(f"render: normals must be {v.shape}, got {np.shape(n)}")
+    return v, f, None if n is None else np.asarray(n, np.float64)
+
+
+def render(mesh, views: int | Sequence[float] = 2, size: int = 512) -> list[np.ndarray]:
+    """Camera-space normal maps of a mesh (orthographic, framed on the body; gDNA's colours), as ``gdna render``.
+
+    Args:
+        mesh: an :class:`~gdna_cli.formats.avatar.Avatar` (its stored normals), a mesh file path, a
+            (vertices (V, 3), faces (F, 3)[, normals (V, 3)]) tuple such as ``PosedMeshes.mesh(t)``, or an
+            object with ``vertices`` and ``faces`` (a trimesh.Trimesh). Metres, Z up, facing -Y.
+        views: N evenly spaced views turning from the front (2: front and back), or a list of yaws in degrees.
+        size: image side in pixels (at least 16).
+
+    Returns:
+        one (size, size, 3) uint8 image per view, all framed alike.
+
+    Example::
+
+        front, back = gdna_cli.api.render(avatar, views=2, size=256)
+        PIL.Image.fromarray(front).save("front.png")
+    """
+    from gdna_cli.render import select_platform, view_yaws
+
+    if isinstance(views, (int, np.integer)):
+        if views < 1:
+            raise GdnaError(f"views {views}: must be at least 1")
+        yaws = view_yaws(int(views))
+    else:
+        yaws = [float(y) for y in views]
+        if not yaws:
+            raise GdnaError("views: give at least one yaw")
+    if size < 16:
+        raise GdnaError(f"size {size}: must be at least 16 pixels")
+    v, f, n = _mesh_arrays(mesh)
+    select_platform()  # fail early, with the package names, when no offscreen OpenGL works
+    return list(render_strip(v, f, n, yaws, size))
+
+
+# --------------------------------------------------------------------------------------
+# Fitting
+# --------------------------------------------------------------------------------------
+
+
+def fit(scan, body_only: bool = True, *, units: str = "auto", up: str = "auto", front: str = "auto", config=None,
+        verbose: bool = True) -> Registration:
+    """Register the body model to a raw scan (``gdna fit --body-only``): betas, pose, orientation and units.
+
+    Args:
+        scan: a scan file (ply, obj, glb, off, stl, xyz), a point cloud (N, 3), a (vertices (V, 3), faces (F, 3))
+            tuple, or an object with ``vertices`` (and ``faces``), such as a trimesh.Trimesh. Any units,
+            up axis and facing.
+        body_only: must be True: fitting the generative model's latents is not built yet.
+        units: auto|m|cm|mm|in|free (auto: from the extent; free: a fitted scale).
+        up, front: auto|x|y|z|-x|-y|-z: the scan's up axis and the axis the person faces.
+        config: a :class:`gdna_cli.fit.config.FitConfig` (None: the defaults the CLI uses).
+        verbose: print the guesses (units, axes, notices) on stderr as the CLI does.
+
+    Returns:
+        a :class:`gdna_cli.fit.command.Registration`: body_scan (V, 3) the fitted body in the scan's frame and
+        units, body_norm (V, 3) in the normalised frame, faces (F, 3), betas (6,), rotvec (J, 3), transl (3,),
+        scan_to_normalised (4, 4) and metrics (what metrics.json holds). ``write_registration(reg, out)``
+        (same module) writes the CLI's files.
+
+    Example::
+
+        reg = gdna_cli.api.fit("scan.obj", units="cm")
+        print(reg.metrics["scan_to_body_mean_m"], reg.betas)
+    """
+    if not body_only:
+        raise GdnaError("fit: latent fitting (body_only=False) is not built yet; use body_only=True for body "
+                        "registration")
+    import time
+
+    from gdna_cli.fit.command import check_choices, register_loaded
+    from gdna_cli.fit.config import FitConfig
+    from gdna_cli.fit.scan import load_scan, notice, scan_from_arrays
+
+    config = FitConfig() if config is None else config
+    check_choices(units, up, front)
+    start = time.perf_counter()
+    if isinstance(scan, (str, Path)):
+        raw = load_scan(scan, config)
+    elif isinstance(scan, (tuple, list)) and len(scan) == 2:
+        raw = scan_from_arrays(scan[0], scan[1], config)
+    elif hasattr(scan, "vertices"):
+        raw = scan_from_arrays(scan.vertices, getattr(scan, "faces", None), config)
+    else:
+        raw = scan_from_arrays(scan, None, config)
+    return register_loaded(raw, units=units, up=up, front=front, config=config,
+                           log=notice if verbose else (lambda message: None), start=start)
