@@ -140,10 +140,10 @@ def test_fit_registers_arrays_in_memory(body):
     """A naked body in centimetres, as arrays (fast fitting settings)."""
     import dataclasses
 
-    from gdna_cli.fit.config import DEFAULT_STAGES, FitConfig
+    from gdna_cli.fit.config import DEFAULT_STAGES, RegistrationConfig
 
     stages = tuple(dataclasses.replace(s, steps=s.steps // 2) for s in DEFAULT_STAGES)
-    config = dataclasses.replace(FitConfig(), stages=stages, start_poses=("a-pose",), library_starts=0)
+    config = dataclasses.replace(RegistrationConfig(), stages=stages, start_poses=("a-pose",), library_starts=0)
     v = body.rest(body.neutral_betas()).vertices[0].numpy().astype(np.float64)
     reg = api.fit((100.0 * v, body.faces.numpy()), config=config, verbose=False)
     assert reg.metrics["units"] == "cm" and reg.metrics["up"] == "z"

@@ -357,7 +357,7 @@ def fit(scan, body_only: bool = True, *, units: str = "auto", up: str = "auto", 
         body_only: must be True: fitting the generative model's latents is not built yet.
         units: auto|m|cm|mm|in|free (auto: from the extent; free: a fitted scale).
         up, front: auto|x|y|z|-x|-y|-z: the scan's up axis and the axis the person faces.
-        config: a :class:`gdna_cli.fit.config.FitConfig` (None: the defaults the CLI uses).
+        config: a :class:`gdna_cli.fit.config.RegistrationConfig` (None: the defaults the CLI uses).
         verbose: print the guesses (units, axes, notices) on stderr as the CLI does.
 
     Returns:
@@ -377,10 +377,10 @@ def fit(scan, body_only: bool = True, *, units: str = "auto", up: str = "auto", 
     import time
 
     from gdna_cli.fit.command import check_choices, register_loaded
-    from gdna_cli.fit.config import FitConfig
+    from gdna_cli.fit.config import RegistrationConfig
     from gdna_cli.fit.scan import load_scan, notice, scan_from_arrays
 
-    config = FitConfig() if config is None else config
+    config = RegistrationConfig() if config is None else config
     check_choices(units, up, front)
     start = time.perf_counter()
     if isinstance(scan, (str, Path)):

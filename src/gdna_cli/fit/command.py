@@ -80,7 +80,7 @@ def check_choices(units: str, up: str, front: str) -> None:
 
 
 def register_loaded(scan: RawScan, *, units: str = "auto", up: str = "auto", front: str = "auto",
-                    config: FitConfig = FitConfig(), log: Callable[[str], None] = notice,
+                    config: RegistrationConfig = RegistrationConfig(), log: Callable[[str], None] = notice,
                     start: float | None = None) -> Registration:
     """Register the body model to a loaded scan (:func:`load_scan`, :func:`scan_from_arrays`).
 

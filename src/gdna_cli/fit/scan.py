@@ -48,7 +48,7 @@ def load_scan(path: Path | str, config: RegistrationConfig = RegistrationConfig(
     return _checked(RawScan(path, vertices, faces), config)
 
 
-def scan_from_arrays(vertices, faces=None, config: FitConfig = FitConfig(), name: str = "scan") -> RawScan:
+def scan_from_arrays(vertices, faces=None, config: RegistrationConfig = RegistrationConfig(), name: str = "scan") -> RawScan:
     """A scan held in memory: vertices (V, 3) and optional triangles (F, 3) (None or empty: a point cloud).
 
     Checked as :func:`load_scan` checks a file; ``name`` stands for the file name in messages.
@@ -58,7 +58,7 @@ def scan_from_arrays(vertices, faces=None, config: FitConfig = FitConfig(), name
     return _checked(RawScan(Path(name), v, f), config)
 
 
-def _checked(scan: RawScan, config: FitConfig) -> RawScan:
+def _checked(scan: RawScan, config: RegistrationConfig) -> RawScan:
     """Check a scan, and keep a random ``config.max_faces`` of its faces when it has more (with a notice)."""
     check_scan(scan, config)
     faces = scan.faces
