@@ -14,8 +14,9 @@ import pytest
 import trimesh
 
 from gdna_cli.data import cache
-from gdna_cli.data.cache import SamplingConfig, cache_path, compute_scan_cache, prepare_dataset, sample_surface
+from gdna_cli.data.cache import SamplingConfig, cache_path, compute_scan_cache, prepare_dataset
 from gdna_cli.errors import GdnaError
+from gdna_cli.geometry import sample_surface
 from test_scans import _dataset, _pose, _posed
 
 # Small caches keep the suite fast: 5k points per set, no normal maps unless a test asks.

@@ -1,4 +1,4 @@
-"""Tests for gdna_cli.data.scans: the dataset folder contract (and the names it re-exports).
+"""Tests for gdna_cli.data.scans: the dataset folder contract.
 
 The dataset-writing helpers here (``_pose``, ``_posed``, ``_write_scan``, ``_dataset``) are
 shared with test_cache.py, test_dataset.py and test_render.py.
@@ -6,7 +6,6 @@ shared with test_cache.py, test_dataset.py and test_render.py.
 
 from __future__ import annotations
 
-import importlib
 import logging
 from pathlib import Path
 
@@ -146,17 +145,13 @@ def test_glb_is_turned_z_up(tmp_path: Path) -> None:
     assert len(f) == 12
 
 
-# --------------------------------------------------------------------------- re-exports
+# --------------------------------------------------------------------------- public names
 
 
-def test_moved_names_are_reexported() -> None:
-    """Every public name of scans.py before the split is still importable from it."""
+def test_public_names_are_defined_here() -> None:
+    """scans.py exports what it defines; names that moved to cache.py, dataset.py and render.py
+    are imported from those modules (no forwarding from here)."""
     for name in scans.__all__:
-        assert getattr(scans, name) is not None, name
-    for module, names in scans._MOVED.items():
-        home = importlib.import_module(module)
-        for name in names:
-            assert getattr(scans, name) is getattr(home, name), name
-            assert name in dir(scans)
-    with pytest.raises(AttributeError):
-        scans.no_such_name  # noqa: B018
+        assert getattr(scans, name).__module__ == scans.__name__, name
+    for moved in ("prepare_dataset", "ScanDataset", "render_normal_maps", "CACHE_FORMAT_VERSION"):
+        assert not hasattr(scans, moved), moved

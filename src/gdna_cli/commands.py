@@ -193,11 +193,10 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     obj, avatar_<k>.obj (canonical). Unless rendering is off: avatar_<k>.png (front, back) and, for an unsharded
     run, contact_sheet.png.
     """
-    import torch
-
     from gdna_cli.formats.avatar import write_avatar
     from gdna_cli.formats.meshes import write_mesh
     from gdna_cli.body import load_body_model
+    from gdna_cli.devices import choose_device
     from gdna_cli.fileio import ensure_output_dir
     from gdna_cli.formats.gltf import write_glb
     from gdna_cli.inference import (InferenceConfig, check_model_rig, mise_steps, model_id, native_bf16, parse_shard,
@@ -210,7 +209,7 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
         raise GdnaError(f"--count {req.count}: must be at least 1")
     if req.truncation is not None and not req.truncation > 0:
         raise GdnaError(f"--truncation {req.truncation:g}: must be positive (a bound on |eps| of the latent draw)")
-    device = torch.device(req.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = choose_device(req.device)
     config = InferenceConfig(resolution=req.resolution, bf16=native_bf16(device) if req.bf16 is None else req.bf16)
     mise_steps(config)
     shard = parse_shard(req.shard)

@@ -1,12 +1,16 @@
-"""Atomic file output: nothing half-written is ever left behind."""
+"""Atomic file output (nothing half-written is ever left behind), output folders and file digests."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
 
 from gdna_cli.errors import GdnaError
+
+# Bytes per read when hashing files.
+HASH_CHUNK = 1 << 20
 
 
 class atomic_output:
@@ -49,3 +53,12 @@ def ensure_output_dir(path: Path | str, what: str = "output folder") -> Path:
     if not os.access(path, os.W_OK):
         raise GdnaError(f"{path}: {what} is not writable")
     return path
+
+
+def file_sha256(path: Path | str) -> str:
+    """SHA-256 (hex) of a file's bytes, read in chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(HASH_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()

@@ -1,4 +1,5 @@
-"""Mesh geometry helpers: vertex normals, barycentric coordinates, inside/outside by generalised winding numbers (libigl)."""
+"""Mesh geometry helpers: face cross products, vertex normals, area-uniform surface samples, barycentric
+coordinates, inside/outside by generalised winding numbers (libigl), and the top-k skinning weights."""
 
 from __future__ import annotations
 
@@ -9,6 +10,11 @@ import numpy as np
 INSIDE_WINDING = 0.5
 # Vectors shorter than this have no direction: their unit vector is zero.
 NORMAL_EPS = 1e-12
+# Angle-weighted normals follow trimesh (Trimesh.vertex_normals, Thuerrner & Wuethrich 1998) to the
+# bit: its zero-length threshold for face normals and edges (trimesh.util.TOL_ZERO) and the
+# corner angle below which a triangle counts as degenerate and gets no weight (trimesh tol.merge).
+ANGLE_NORMAL_EPS = np.finfo(np.float64).resolution * 100
+DEGENERATE_ANGLE = 1e-8
 
 
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -84,22 +90,111 @@ def unit_rows(vectors: np.ndarray) -> np.ndarray:
     return np.where(length > NORMAL_EPS, vectors / np.maximum(length, NORMAL_EPS), 0.0)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Smooth per-vertex normals, area-weighted from face normals.
+def face_cross_products(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 3): cross product of each face's edges (counter-clockwise: outward); its norm is twice the face area."""
+    tri = vertices[faces]
+    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+
+def vertex_normals(
+    vertices: np.ndarray, faces: np.ndarray, *, face_cross: np.ndarray | None = None, weighting: str = "area"
+) -> np.ndarray:
+    """Smooth per-vertex normals from the face normals around each vertex.
 
     Args:
         vertices: (V, 3) positions.
         faces: (F, 3) vertex indices, counter-clockwise seen from outside.
+        face_cross: (F, 3) precomputed :func:`face_cross_products` of these faces (area weighting only).
+        weighting: "area": face normals weighted by face area; "angle": unit face normals weighted
+            by the corner angle at the vertex, as ``trimesh.Trimesh.vertex_normals``.
 
     Returns:
         (V, 3) float64 unit normals (zero for vertices in no valid face).
     """
     v, f = check_mesh(vertices, faces)
-    tri = v[f]  # (F, 3, 3)
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # |n| = 2 * area
-    idx = f.reshape(-1)  # each face's normal goes to its three corners
-    w = np.repeat(face_n, 3, axis=0)  # (3F, 3)
-    acc = np.stack(
-        [np.bincount(idx, weights=w[:, k], minlength=len(v)) for k in range(3)], axis=1
+    if weighting == "angle":
+        return _angle_weighted_normals(v, f)
+    if weighting != "area":
+        raise ValueError(f"weighting must be 'area' or 'angle', got {weighting!r}")
+    face_n = face_cross_products(v, f) if face_cross is None else face_cross  # |n| = 2 * area
+    return unit_rows(_scatter_to_vertices(f, np.repeat(face_n, 3, axis=0), len(v)))
+
+
+def _scatter_to_vertices(faces: np.ndarray, corner_values: np.ndarray, num_vertices: int) -> np.ndarray:
+    """(V, 3) sums of per-corner vectors (3F, 3), ordered as ``faces.reshape(-1)``, at their vertices."""
+    idx = faces.reshape(-1)
+    return np.stack(
+        [np.bincount(idx, weights=corner_values[:, k], minlength=num_vertices) for k in range(3)], axis=1
     )
-    return unit_rows(acc)
+
+
+def _row_dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) dot products of rows, summed as trimesh.util.diagonal_dot sums them."""
+    return np.dot(a * b, [1.0] * a.shape[1])
+
+
+def _unitize(vectors: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """trimesh.util.unitize: rows (N, 3) scaled by 1/length where length > eps (others by their
+    length, as trimesh does), and the (N,) mask of those rows."""
+    norm = np.sqrt(_row_dots(vectors, vectors))
+    valid = norm > eps
+    norm[valid] **= -1
+    return vectors * norm.reshape((-1, 1)), valid
+
+
+def _angle_weighted_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Corner-angle-weighted unit face normals summed at vertices, computed as trimesh computes them."""
+    tri = v[f]
+    edges = tri[:, 1:] - tri[:, :2]  # (b - a, c - b): trimesh's face cross product
+    face_n, has_normal = _unitize(np.cross(edges[:, 0], edges[:, 1]), ANGLE_NORMAL_EPS)
+    face_n[~has_normal] = 0.0
+    ab = _unitize(tri[:, 1] - tri[:, 0], ANGLE_NORMAL_EPS)[0]
+    ac = _unitize(tri[:, 2] - tri[:, 0], ANGLE_NORMAL_EPS)[0]
+    bc = _unitize(tri[:, 2] - tri[:, 1], ANGLE_NORMAL_EPS)[0]
+    angles = np.zeros((len(f), 3))
+    angles[:, 0] = np.arccos(np.clip(_row_dots(ab, ac), -1, 1))
+    angles[:, 1] = np.arccos(np.clip(_row_dots(-ab, bc), -1, 1))
+    angles[:, 2] = np.pi - angles[:, 0] - angles[:, 1]
+    angles[(angles < DEGENERATE_ANGLE).any(axis=1), :] = 0.0
+    ok = _row_dots(face_n, face_n) > 0.5  # faces without a unit normal give no weight
+    f, face_n, angles = f[ok], face_n[ok], angles[ok]
+    if not angles.all():  # thin faces: equal weights at vertices that would otherwise get none
+        weight = np.bincount(f.ravel(), weights=angles.ravel(), minlength=len(v))
+        angles = np.where(weight[f] > 0.0, angles, 1.0)
+    summed = _scatter_to_vertices(f, angles.reshape(-1, 1) * np.repeat(face_n, 3, axis=0), len(v))
+    return _unitize(summed, ANGLE_NORMAL_EPS)[0]
+
+
+def sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator, *,
+    face_cross: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area-uniform random points on a triangle mesh (independent of vertex density).
+
+    vertices: (V, 3); faces: (F, 3); face_cross: optional precomputed :func:`face_cross_products`.
+    Returns points (N, 3) float64, the face of each point (N,) and its barycentric coordinates
+    (N, 3). Draws 3 * count uniform numbers from rng. ValueError for a mesh without area.
+    """
+    cross = face_cross_products(vertices, faces) if face_cross is None else face_cross
+    cdf = np.cumsum(np.linalg.norm(cross, axis=1))
+    if not cdf[-1] > 0:
+        raise ValueError("the mesh has zero surface area")
+    face = np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right")
+    face = np.minimum(face, len(faces) - 1)
+    # Uniform on a triangle: (1 - sqrt(r1), sqrt(r1)(1 - r2), sqrt(r1) r2) (Osada et al. 2002).
+    r1, r2 = rng.random((2, count))
+    s = np.sqrt(r1)
+    bary = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)
+    points = np.einsum("nk,nkd->nd", bary, vertices[faces[face]])
+    return points, face, bary
+
+
+def top_k_weights(weights: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k largest skinning weights per vertex, renormalised to sum to 1.
+
+    weights: (V, J) -> bone indices (V, k) int64 (descending weight; equal weights by bone
+    index) and their weights (V, k) float64.
+    """
+    idx = np.argsort(-weights, axis=1, kind="stable")[:, :k]
+    w = np.take_along_axis(weights, idx, axis=1).astype(np.float64)
+    return idx, w / w.sum(1, keepdims=True)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import math
 from pathlib import Path
 from typing import Callable
@@ -20,6 +19,7 @@ import torch
 from gdna_cli import __version__
 from gdna_cli.formats.avatar import Avatar, make_avatar
 from gdna_cli.errors import GdnaError
+from gdna_cli.fileio import file_sha256
 from gdna_cli.model.mise import IsosurfaceStats, extract_isosurface, largest_component
 
 
@@ -67,11 +67,7 @@ def mise_steps(config: InferenceConfig) -> int:
 
 def model_id(path: Path) -> str:
     """'<file name> sha256:<first 16 hex digits>' of a model file: which model made an avatar."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return f"{Path(path).name} sha256:{digest.hexdigest()[:16]}"
+    return f"{Path(path).name} sha256:{file_sha256(path)[:16]}"
 
 
 # --------------------------------------------------------------------------------------

@@ -42,23 +42,16 @@ from typing import Any
 import numpy as np
 
 from gdna_cli.formats.params import write_npz_deterministic
-from gdna_cli.data.scans import (
-    ScanEntry,
-    ScanMeshError,
-    SkippedScan,
-    face_cross_products,
-    list_scans,
-    load_scan_mesh,
-    one_line,
-)
+from gdna_cli.data.scans import ScanEntry, ScanMeshError, SkippedScan, list_scans, load_scan_mesh, one_line
 from gdna_cli.config import SamplingConfig
 from gdna_cli.errors import GdnaError
-from gdna_cli.fileio import ensure_output_dir
+from gdna_cli.fileio import ensure_output_dir, file_sha256
+from gdna_cli.geometry import face_cross_products, sample_surface, vertex_normals
+from gdna_cli.progress import advance, progress_bar
 
 __all__ = [
     "SamplingConfig",
     "PrepareSummary",
-    "sample_surface",
     "cache_key",
     "cache_path",
     "cache_is_current",
@@ -79,8 +72,6 @@ logger = logging.getLogger(__name__)
 CACHE_DIRNAME = "cache"
 # Bump when the cache contents or their computation change: every entry is then recomputed.
 CACHE_FORMAT_VERSION = 1
-# Bytes per read when hashing files.
-HASH_CHUNK = 1 << 20
 # Bytes of the key digest used to seed an entry's random draws (128 bits).
 SEED_BYTES = 16
 # Mesa llvmpipe's rasteriser thread count; each caching worker gets its share of the cores.
@@ -105,41 +96,11 @@ def _unit(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.divide(vectors, norm, out=np.zeros_like(vectors), where=norm > 0), ok
 
 
-def _vertex_normals(faces: np.ndarray, face_cross: np.ndarray, num_vertices: int) -> np.ndarray:
-    """Area-weighted smooth vertex normals (V, 3) float64 (zero where undefined)."""
-    acc = np.zeros((num_vertices, 3))
-    for corner in range(3):
-        for axis in range(3):
-            acc[:, axis] += np.bincount(faces[:, corner], weights=face_cross[:, axis], minlength=num_vertices)
-    return _unit(acc)[0]
-
-
-def sample_surface(
-    vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator, *,
-    face_cross: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Area-uniform random points on a triangle mesh (independent of vertex density).
-
-    vertices: (V, 3); faces: (F, 3). Returns points (N, 3) float64, the face of each point
-    (N,) and barycentric coordinates (N, 3).
-    """
-    cross = face_cross_products(vertices, faces) if face_cross is None else face_cross
-    cdf = np.cumsum(np.linalg.norm(cross, axis=1))
-    face = np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right")
-    face = np.minimum(face, len(faces) - 1)
-    # Uniform on a triangle: (1 - sqrt(r1), sqrt(r1)(1 - r2), sqrt(r1) r2) (Osada et al. 2002).
-    r1, r2 = rng.random((2, count))
-    s = np.sqrt(r1)
-    bary = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)
-    points = np.einsum("nk,nkd->nd", bary, vertices[faces[face]])
-    return points, face, bary
-
-
 def _surface_normals(
-    faces: np.ndarray, face_cross: np.ndarray, vertex_normals: np.ndarray, face: np.ndarray, bary: np.ndarray
+    faces: np.ndarray, face_cross: np.ndarray, vnormals: np.ndarray, face: np.ndarray, bary: np.ndarray
 ) -> np.ndarray:
     """Smooth unit normals (N, 3) at surface samples; the face normal where the smooth one vanishes."""
-    smooth, ok = _unit(np.einsum("nk,nkd->nd", bary, vertex_normals[faces[face]]))
+    smooth, ok = _unit(np.einsum("nk,nkd->nd", bary, vnormals[faces[face]]))
     flat, _ = _unit(face_cross[face])
     return np.where(ok[:, None], smooth, flat)
 
@@ -149,21 +110,13 @@ def _surface_normals(
 # ---------------------------------------------------------------------------------------
 
 
-def _file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(HASH_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def cache_key(entry: ScanEntry, config: SamplingConfig) -> str:
     """SHA-256 (hex) of the cache format, the mesh and params file bytes and the cache config."""
     doc = dict(
         format_version=CACHE_FORMAT_VERSION,
-        mesh=_file_digest(entry.mesh_path),
+        mesh=file_sha256(entry.mesh_path),
         mesh_ext=entry.mesh_path.suffix.lower(),
-        params=_file_digest(entry.params_path),
+        params=file_sha256(entry.params_path),
         config=config.cache_fields(),
     )
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
@@ -205,7 +158,7 @@ def compute_scan_cache(mesh_path: Path | str, config: SamplingConfig, key: str) 
     vertices, faces = load_scan_mesh(mesh_path)
     rng = np.random.default_rng(_seed_from_key(key))
     cross = face_cross_products(vertices, faces)
-    vnormals = _vertex_normals(faces, cross, len(vertices))
+    vnormals = vertex_normals(vertices, faces, face_cross=cross)
     n_near, n_uniform, n_surface = config.cached_near, config.cached_uniform, config.cached_surface
 
     # One area-uniform draw: the first n_near rows seed the near-surface points, the rest are
@@ -368,17 +321,17 @@ def _prepare_entries(
 
 
 def _run_tasks(tasks: list[_CacheTask], workers: int, progress: bool) -> list[tuple[str, float, str | None]]:
-    """Run cache tasks inline (1 worker) or in spawned processes, with a rich progress bar."""
+    """Run cache tasks inline (1 worker) or in spawned processes, with a progress bar."""
     if not tasks:
         return []
     workers = max(1, min(workers, len(tasks)))
-    with _progress_bar(progress) as bar:
-        job = bar.add_task("caching scans", total=len(tasks))
+    with progress_bar(progress, transient=False) as bar:
+        job = bar.add_task("caching scans", total=len(tasks)) if bar is not None else None
         if workers == 1:
             results = []
             for task in tasks:
                 results.append(_run_cache_task(task))
-                bar.advance(job)
+                advance(bar, job)
             return results
         return _run_pool(tasks, workers, bar, job)
 
@@ -396,24 +349,13 @@ def _run_pool(tasks: list[_CacheTask], workers: int, bar: Any, job: Any) -> list
         futures = [pool.submit(_run_cache_task, t) for t in tasks]
         for future in concurrent.futures.as_completed(futures):
             results.append(future.result())
-            bar.advance(job)
+            advance(bar, job)
     except concurrent.futures.process.BrokenProcessPool:
         raise GdnaError("a scan-caching worker process died; rerun with one worker") from None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
     order = {t.scan_id: i for i, t in enumerate(tasks)}
     return sorted(results, key=lambda r: order[r[0]])
-
-
-def _progress_bar(enabled: bool) -> Any:
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    return Progress(
-        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-        TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
-        console=Console(stderr=True), disable=not enabled,
-    )
 
 
 # ---------------------------------------------------------------------------------------

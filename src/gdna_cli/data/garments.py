@@ -20,6 +20,8 @@ import math
 
 import numpy as np
 
+from gdna_cli.geometry import vertex_normals
+
 MM = 1e-3
 
 # Garment labels stored per vertex in gt/<id>.npz.
@@ -93,15 +95,12 @@ class BodyFrame:
 
     @staticmethod
     def from_arrays(vertices, faces, weights, bone_names, joints, tails) -> "BodyFrame":
-        import trimesh
-
-        mesh = trimesh.Trimesh(vertices, faces, process=False)
         index = {n: i for i, n in enumerate(bone_names)}
         groups = np.stack([weights[:, [index[b] for b in bones]].sum(1) for bones in GROUPS.values()], 1)
         return BodyFrame(
             vertices=np.asarray(vertices, np.float64),
             faces=np.asarray(faces, np.int64),
-            normals=np.asarray(mesh.vertex_normals, np.float64),
+            normals=vertex_normals(vertices, faces, weighting="angle"),  # as trimesh computes them
             groups=groups,
             joints={n: np.asarray(joints[i], np.float64) for n, i in index.items()},
             tails={n: np.asarray(tails[i], np.float64) for n, i in index.items()},

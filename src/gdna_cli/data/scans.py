@@ -15,14 +15,12 @@ Without ``dataset.json`` every scan file with a params file is one id, its own s
 vertices, no faces) are skipped with a one-line warning naming the file.
 
 The per-scan sample caches live in :mod:`gdna_cli.data.cache`, the training ``Dataset`` in
-:mod:`gdna_cli.data.dataset` and the multi-view normal maps in :mod:`gdna_cli.render`; their
-public names are importable from here too, as before the split.
+:mod:`gdna_cli.data.dataset` and the multi-view normal maps in :mod:`gdna_cli.render`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import logging
 from pathlib import Path
@@ -33,29 +31,16 @@ import numpy as np
 from gdna_cli.body import RIG
 from gdna_cli.formats.params import ScanParams, read_params
 from gdna_cli.errors import GdnaError
+from gdna_cli.geometry import face_cross_products
 
 __all__ = [
-    "SamplingConfig",
     "ScanEntry",
     "SkippedScan",
     "ScanSurvey",
     "ScanMeshError",
-    "PrepareSummary",
     "survey_scans",
     "list_scans",
     "load_scan_mesh",
-    "sample_surface",
-    "cache_key",
-    "cache_path",
-    "cache_is_current",
-    "compute_scan_cache",
-    "write_scan_cache",
-    "read_cache_key",
-    "render_normal_maps",
-    "prepare_dataset",
-    "ScanDataset",
-    "make_loader",
-    "set_loader_epoch",
 ]
 
 logger = logging.getLogger(__name__)
@@ -327,45 +312,3 @@ def _check_scan_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> Non
         raise ScanMeshError(f"{path}: faces index vertices that do not exist")
     if not face_cross_products(vertices, faces).any():
         raise ScanMeshError(f"{path}: the mesh has zero surface area")
-
-
-def face_cross_products(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(F, 3): cross product of each face's edges; its norm is twice the face area."""
-    tri = vertices[faces]
-    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-
-
-# ---------------------------------------------------------------------------------------
-# Names that moved to other modules
-# ---------------------------------------------------------------------------------------
-
-
-# Public names of this module before the split, now defined in these modules. They are resolved
-# on first use (PEP 562) because gdna_cli.data.cache and gdna_cli.data.dataset import this
-# module: importing them here eagerly would be circular.
-_MOVED: dict[str, tuple[str, ...]] = {
-    "gdna_cli.data.cache": (
-        "SamplingConfig", "PrepareSummary", "sample_surface", "cache_key", "cache_path",
-        "cache_is_current", "compute_scan_cache", "write_scan_cache", "read_cache_key",
-        "prepare_dataset", "default_workers", "CACHE_DIRNAME", "CACHE_FORMAT_VERSION",
-        "HASH_CHUNK", "SEED_BYTES", "LLVMPIPE_THREADS_ENV", "ZIP_LOCAL_HEADER_SIZE",
-        "ZIP_LOCAL_HEADER_SIGNATURE", "ZIP_NAME_LEN_OFFSET", "ZIP_EXTRA_LEN_OFFSET",
-    ),
-    "gdna_cli.data.dataset": (
-        "ScanDataset", "make_loader", "set_loader_epoch", "BODY_BATCH", "MAX_OPEN_CACHES",
-    ),
-    "gdna_cli.render": ("render_normal_maps",),
-}
-_HOME_OF = {name: module for module, names in _MOVED.items() for name in names}
-
-
-def __getattr__(name: str) -> Any:
-    """A moved name, looked up in the module that defines it now."""
-    module = _HOME_OF.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_HOME_OF))

@@ -27,8 +27,10 @@ from gdna_cli.data.garments import LABEL, LABELS, BodyFrame, Outfit, OutfitConfi
 from gdna_cli.formats.params import ScanParams, write_npz_deterministic, write_params
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir
-from gdna_cli.geometry import barycentric, signed_distance
+from gdna_cli.formats.meshes import write_mesh
+from gdna_cli.geometry import barycentric, signed_distance, top_k_weights
 from gdna_cli.model.mise import extract_isosurface, largest_component
+from gdna_cli.progress import advance, progress_bar
 
 GENERATOR_VERSION = "gdna-synth-1"
 DATASET_FORMAT_VERSION = 1
@@ -256,21 +258,6 @@ def pose_subject(subj: CanonicalSubject, body, rotvec: np.ndarray, transl: np.nd
     return posed.numpy(), naked.numpy(), transl
 
 
-def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    import trimesh
-
-    mesh = trimesh.Trimesh(vertices.astype(np.float32), faces.astype(np.int32), process=False)
-    data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", include_attributes=False)
-    with atomic_output(path) as tmp:
-        tmp.write_bytes(data)
-
-
-def top_k_weights(weights: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    idx = np.argsort(-weights, axis=1)[:, :k]
-    w = np.take_along_axis(weights, idx, 1)
-    return idx.astype(np.uint8), (w / w.sum(1, keepdims=True)).astype(np.float32)
-
-
 def subject_done(out: Path, subject: int, k: int) -> bool:
     return all(
         (out / "scans" / f"{scan_id(subject, i)}.{ext}").exists() and (out / "gt" / f"{scan_id(subject, i)}.npz").exists()
@@ -289,6 +276,7 @@ def make_subject(subject: int, seed: int, k: int, out: Path, config: SynthConfig
     library = {name: load_pose(name, bone_names=body.bone_names) for name, _ in config.pose_sources}
     rng = np.random.default_rng([seed, subject, 1])
     idx, w = top_k_weights(subj.weights, GT_TOP_K)
+    idx, w = idx.astype(np.uint8), w.astype(np.float32)
     poses = []
     for i in range(k):
         rotvec, transl, source = draw_pose(rng, config, library)
@@ -300,7 +288,7 @@ def make_subject(subject: int, seed: int, k: int, out: Path, config: SynthConfig
             posed_body_vertices=naked.astype(np.float32), body_faces=body.faces.numpy().astype(np.int32),
         ), compress=True)
         write_params(out / "scans" / f"{sid}.npz", ScanParams(RIG, subj.betas, rotvec, transl))
-        write_ply(out / "scans" / f"{sid}.ply", posed, subj.faces)
+        write_mesh(out / "scans" / f"{sid}.ply", posed, subj.faces)
         poses.append(source)
     return {
         "subject": subject, "betas": [round(float(b), 6) for b in subj.betas], "outfit": subj.outfit.description,
@@ -397,8 +385,8 @@ def synthesize(out: Path, subjects: int, poses_per_subject: int, seed: int = 0, 
             summaries[s] = json.loads(_summary_path(out, s).read_text())
     start = time.perf_counter()
     jobs = [(s, seed, poses_per_subject, out, config) for s in todo]
-    with _progress(progress) as bar:
-        task = bar.add_task("synth", total=len(jobs)) if bar else None
+    with progress_bar(progress, transient=False) as bar:
+        task = bar.add_task("synth", total=len(jobs)) if bar is not None else None
         if workers == 1 or len(jobs) <= 1:
             results = map(_run_subject, jobs)
         else:
@@ -409,8 +397,7 @@ def synthesize(out: Path, subjects: int, poses_per_subject: int, seed: int = 0, 
         try:
             for res in results:
                 summaries[res["subject"]] = res
-                if bar:
-                    bar.advance(task)
+                advance(bar, task)
         finally:
             if workers > 1 and len(jobs) > 1:
                 pool.shutdown(wait=True, cancel_futures=True)
@@ -420,20 +407,3 @@ def synthesize(out: Path, subjects: int, poses_per_subject: int, seed: int = 0, 
     write_dataset_json(out, subjects, poses_per_subject, seed, config, summaries)
     return {"done": len(todo), "skipped": subjects - len(todo), "seconds": elapsed,
             "seconds_per_subject": elapsed / max(len(todo), 1)}
-
-
-class _NullProgress:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *exc):
-        return False
-
-
-def _progress(enabled: bool):
-    if not enabled:
-        return _NullProgress()
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("ETA"), TimeRemainingColumn())

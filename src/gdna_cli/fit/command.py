@@ -235,7 +235,7 @@ def register_folder(folder: Path, *, units: str = "auto", up: str = "auto", fron
     skipped with a line: its params cannot describe it in its own frame (the contract is metres).
     Per-scan metrics go to ``<id>.fit.json``. Returns counts.
     """
-    from gdna_cli.progress import progress_bar
+    from gdna_cli.progress import advance, progress_bar
     from gdna_cli.formats.params import ScanParams, write_params
     from gdna_cli.body import RIG
 
@@ -266,8 +266,7 @@ def register_folder(folder: Path, *, units: str = "auto", up: str = "auto", fron
                 except GdnaError as exc:
                     skipped += 1
                     messages.append(str(exc))
-            if bar is not None:
-                bar.advance(task)
+            advance(bar, task)
     for m in messages:
         notice(f"skipped: {m}")
     return {"registered": done, "already": kept, "skipped": skipped, "total": len(scans)}

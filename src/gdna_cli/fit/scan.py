@@ -16,6 +16,7 @@ import numpy as np
 
 from gdna_cli.errors import GdnaError
 from gdna_cli.fit.config import AXES, UNITS, FitConfig
+from gdna_cli.geometry import sample_surface
 
 SCAN_EXTENSIONS = ("ply", "obj", "glb", "gltf", "off", "stl", "xyz")
 
@@ -118,15 +119,10 @@ def surface_samples(scan: RawScan, count: int, rng: np.random.Generator) -> np.n
     if scan.faces is None:
         pts = scan.vertices
         return pts[rng.choice(len(pts), count, replace=len(pts) < count)]
-    tri = scan.vertices[scan.faces]  # (F, 3, 3)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if not area.sum() > 0:
-        raise ScanError(f"{scan.path}: the mesh has zero surface area")
-    face = rng.choice(len(area), count, p=area / area.sum())
-    r1, r2 = rng.random(count), rng.random(count)
-    s = np.sqrt(r1)
-    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
-    return (tri[face] * bary[:, :, None]).sum(1)
+    try:
+        return sample_surface(scan.vertices, scan.faces, count, rng)[0]
+    except ValueError:
+        raise ScanError(f"{scan.path}: the mesh has zero surface area") from None
 
 
 def inlier_mask(points: np.ndarray, neighbours: int, factor: float) -> np.ndarray:

@@ -29,6 +29,7 @@ from gdna_cli import __version__
 from gdna_cli.formats.avatar import Avatar, pose_transforms
 from gdna_cli.fileio import atomic_output
 from gdna_cli.formats.conventions import TO_GLTF
+from gdna_cli.geometry import top_k_weights
 
 __all__ = ["TO_GLTF", "write_glb", "read_glb", "glb_document", "top_weights"]
 
@@ -45,14 +46,13 @@ _TRIANGLES = 4
 
 
 def top_weights(weights: np.ndarray, k: int = MAX_INFLUENCES) -> tuple[np.ndarray, np.ndarray]:
-    """The k largest weights per vertex, renormalised to sum to 1 in float32.
+    """The k largest weights per vertex (:func:`gdna_cli.geometry.top_k_weights`) as glTF stores them.
 
-    weights: (V, J) -> joint indices (V, k) int64, weights (V, k) float32 (descending). Slots
-    with zero weight get joint 0 (glTF's convention for unused influences).
+    weights: (V, J) -> joint indices (V, k) int64, weights (V, k) float32 (descending) that sum
+    to exactly 1 in float32. Slots with zero weight get joint 0 (glTF's convention for unused
+    influences).
     """
-    idx = np.argsort(-weights, axis=1, kind="stable")[:, :k]
-    w = np.take_along_axis(weights, idx, axis=1).astype(np.float64)
-    w = w / w.sum(1, keepdims=True)
+    idx, w = top_k_weights(weights, k)
     w32 = w.astype(np.float32)
     w32[:, 0] = np.float32(1.0) - w32[:, 1:].sum(1, dtype=np.float32)  # exact float32 unit sums
     idx = np.where(w32 > 0, idx, 0)

@@ -274,7 +274,7 @@ def load_checkpoint(path: Path) -> dict:
 
 def posed_iou(core, dataset, targets: BodyTargets, config: Config, seed: int) -> float:
     """IoU of posed occupancy on the training scans at fresh (held-out) query points."""
-    from gdna_cli.data.cache import sample_surface
+    from gdna_cli.geometry import sample_surface
     from gdna_cli.data.scans import load_scan_mesh
     from gdna_cli.geometry import inside
 
@@ -345,10 +345,11 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     """Stage one. Writes RUN/checkpoint.pt, log.jsonl, loss.png, model.pt and metrics.json."""
     from gdna_cli.body import RIG, load_body_model
     from gdna_cli.data.dataset import ScanDataset, make_loader
+    from gdna_cli.devices import choose_device
     from gdna_cli.model.fields import GDNAModel
     from gdna_cli.train.plots import write_loss_plot
 
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dev = choose_device(device)
     # Softplus(beta=100) underflows into denormal floats, which run 10-100x slower on x86 CPUs.
     torch.set_flush_denormal(True)
     dist = setup_distributed(dev)
@@ -483,10 +484,9 @@ class _progress:
         return super().__new__(cls)
 
     def __init__(self, enabled: bool, total: int, start: int):
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+        from gdna_cli.progress import progress_bar
 
-        self.progress = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                                 TextColumn("ETA"), TimeRemainingColumn())
+        self.progress = progress_bar(transient=False, info=True)
         self.task = self.progress.add_task("train", total=total, completed=start, info="")
         self.progress.start()
 
