@@ -103,7 +103,9 @@ def load_model(path: str | Path | None = None, device: str | torch.device | None
         path = default_model_path()
         if path is None:
             raise GdnaError("give a model file: this install ships no default model (train one with gdna train)")
-    dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    from gdna_cli.devices import choose_device
+
+    dev = choose_device(None if device is None else str(device))
     modelfile = load_model_file(path, dev)
     body = load_body_model()
     check_model_rig(modelfile, body)

@@ -172,9 +172,8 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     obj, avatar_<k>.obj (canonical). Unless rendering is off: avatar_<k>.png (front, back) and, for an unsharded
     run, contact_sheet.png.
     """
-    import torch
-
     from gdna_cli.api import inference_config, iter_samples, load_model, render_strip
+    from gdna_cli.devices import choose_device
     from gdna_cli.formats.avatar import write_avatar
     from gdna_cli.formats.meshes import write_mesh
     from gdna_cli.fileio import ensure_output_dir
@@ -188,7 +187,7 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
         raise GdnaError(f"--count {req.count}: must be at least 1")
     if req.truncation is not None and not req.truncation > 0:
         raise GdnaError(f"--truncation {req.truncation:g}: must be positive (a bound on |eps| of the latent draw)")
-    device = torch.device(req.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = choose_device(req.device)
     config = inference_config(req.resolution, req.bf16, device)
     shard = parse_shard(req.shard)
     model_path = req.model if req.model is not None else default_model_path()
