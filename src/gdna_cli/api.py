@@ -93,7 +93,6 @@ def load_model(path: str | Path | None = None, device: str | torch.device | None
         model = gdna_cli.load_model()                      # the default model
         mine = gdna_cli.load_model("runs/first/model.pt", device="cpu")
     """
-    import torch
 
     from gdna_cli.body import load_body_model
     from gdna_cli.formats.modelfile import default_model_path, load_model_file
