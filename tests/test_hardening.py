@@ -122,3 +122,68 @@ def test_an_avatar_of_another_rig_is_blamed_not_the_valid_pose(tmp_path, body):
     code, out = run("repose", path, "--pose", "walk", "--out", tmp_path / "out")
     assert_one_line_error(code, out, "smpl_avatar.ply: made for rig 'smpl'")
     assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------------------------------------
+# Options a user gets wrong: one line, exit 2, nothing created
+# --------------------------------------------------------------------------------------
+
+
+def test_typer_range_errors_are_one_line(tmp_path):
+    code, out = run("synth", "--out", tmp_path / "d", "--subjects", 0)
+    assert_one_line_error(code, out, "--subjects")
+    code, out = run("sample", "--count", 2)  # a missing required option
+    assert_one_line_error(code, out, "--out")
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("device", ["tpu", "cuda:7"])
+def test_an_unusable_device_is_one_line(tmp_path, device):
+    import torch
+
+    if device.startswith("cuda") and torch.cuda.device_count() > 7:
+        pytest.skip("this machine has that GPU")
+    code, out = run("sample", "--count", 1, "--out", tmp_path / "s", "--device", device)
+    assert_one_line_error(code, out, f"--device {device}")
+    assert not (tmp_path / "s").exists()
+    code, out = run("train", tmp_path, "--out", tmp_path / "r", "--device", device)
+    assert_one_line_error(code, out, f"--device {device}")
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_negative_seed_is_one_line_and_synth_creates_nothing(tmp_path):
+    code, out = run("sample", "--count", 1, "--out", tmp_path / "s", "--seed", -5)
+    assert_one_line_error(code, out, "--seed")
+    code, out = run("synth", "--out", tmp_path / "d", "--seed", -5)
+    assert_one_line_error(code, out, "--seed")
+    assert not (tmp_path / "d").exists() and not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("value", ["inf", "nan", "-1"])
+def test_a_non_finite_truncation_is_one_line(tmp_path, value):
+    code, out = run("sample", "--count", 1, "--out", tmp_path / "s", "--truncation", value)
+    assert_one_line_error(code, out, "--truncation")
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("args,needle", [(("--size", 100000), "--size"), (("--views", 100000), "--views"),
+                                         (("--size", 0), "--size")])
+def test_render_bounds_its_size_and_views(tmp_path, args, needle):
+    from gdna_cli.formats.meshes import write_mesh
+
+    mesh = write_mesh(tmp_path / "tri.ply", np.eye(3), np.array([[0, 1, 2]]))
+    code, out = run("render", mesh, "--out", tmp_path / "r", *args)
+    assert_one_line_error(code, out, needle)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_render_refuses_a_mesh_with_a_non_finite_vertex(tmp_path, bad):
+    from gdna_cli.formats.meshes import write_mesh
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    v[2, 1] = bad
+    mesh = write_mesh(tmp_path / "nan.ply", v, np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]]))
+    code, out = run("render", mesh, "--out", tmp_path / "r")
+    assert_one_line_error(code, out, "nan.ply")
+    assert not (tmp_path / "r").exists()

@@ -19,8 +19,44 @@ from gdna_cli.errors import GdnaError
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 
+def _parser_exceptions() -> tuple[tuple[type, ...], tuple[type, ...]]:
+    """The command-line parser's usage-error and abort types: Typer's own (it vendors click) and click's."""
+    usage = [t for t in (getattr(typer, "TyperException", None),) if t is not None]
+    aborts = [typer.Abort]
+    try:
+        import click
+
+        usage.append(click.exceptions.ClickException)
+        aborts.append(click.exceptions.Abort)
+    except ImportError:
+        pass
+    return tuple(usage), tuple(aborts)
+
+
+class OneLineErrors(typer.core.TyperGroup):
+    """Usage errors (a missing option, a value out of range) as one line and exit code 2, like every other error."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        usage_errors, aborts = _parser_exceptions()
+        try:
+            code = super().main(args=args, prog_name=prog_name, complete_var=complete_var, standalone_mode=False,
+                                **extra)
+        except usage_errors as exc:
+            ctx = getattr(exc, "ctx", None)
+            where = f"{ctx.command_path}: " if ctx is not None else ""
+            typer.echo(f"gdna: error: {where}{exc.format_message()}", err=True)
+            code = EXIT_USER_ERROR
+        except aborts:
+            typer.echo("gdna: interrupted", err=True)
+            code = EXIT_INTERRUPTED
+        if not standalone_mode:
+            return code
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = typer.Typer(
     name="gdna",
+    cls=OneLineErrors,
     help="Generative detailed neural avatars (gDNA) on the free Anny body model: "
     "make training scans, train, sample avatars, repose, fit scans and render normal maps.",
     no_args_is_help=True,
@@ -71,7 +107,7 @@ def synth(
     out: Path = typer.Option(..., "--out", "-o", help="Dataset folder to create (or resume)."),
     subjects: int = typer.Option(8, "--subjects", "-n", min=1, help="Number of people."),
     poses_per_subject: int = typer.Option(2, "--poses-per-subject", "-k", min=1, help="Posed scans per person."),
-    seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same bytes."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Random seed (>= 0): the same seed gives the same bytes."),
     workers: int = typer.Option(2, "--workers", "-w", min=1, help="Worker processes."),
 ) -> None:
     """Make clothed, posed, watertight synthetic training scans with body parameters and GT.
@@ -101,6 +137,11 @@ def train(
     """Train the model on a dataset folder (stage one: coarse shape, skinning and body-size warp)."""
     from gdna_cli.config import load_config
 
+    if device is not None:
+        from gdna_cli.devices import choose_device
+
+        choose_device(device)
+
     if stage not in ("coarse", "detail", "all"):
         fail(f"--stage {stage!r}: choose coarse, detail or all")
     if stage != "coarse":
@@ -124,7 +165,7 @@ def sample(
         "shipped with gdna-cli, when this install has one (see gdna_cli/assets/models/README.md)."),
     count: int = typer.Option(..., "--count", "-n", help="Number of avatars (at least 1)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for avatar_000.ply, renders and extras."),
-    seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same avatars."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Random seed (>= 0): the same seed gives the same avatars."),
     resolution: int = typer.Option(256, "--resolution", help="Mesh resolution along the canonical box's longest side "
                                    "(32 x a power of two; MISE from 32)."),
     pose: Optional[str] = typer.Option(None, "--pose", help="Also pose every avatar: a pose file, BVH or library name."),

@@ -8,6 +8,7 @@ writes every file atomically, and returns the list of paths it wrote.
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Sequence
 
@@ -23,6 +24,11 @@ FRONT_BACK = (0.0, 180.0)
 TURNTABLE_VIEWS = 36
 # Seconds per turntable frame.
 TURNTABLE_FRAME_S = 0.08
+# Render image sides: below 16 px nothing is recognisable; 4096 px is a 48 MB float image per view.
+MIN_RENDER_SIZE = 16
+MAX_RENDER_SIZE = 4096
+# Views per mesh: one a degree is more than any turntable needs.
+MAX_VIEWS = 360
 
 
 def check_format(fmt: str) -> str:
@@ -114,23 +120,22 @@ def run_render(meshes: Sequence[Path], out: Path, *, views: int | None = None, s
     n_views = views if views is not None else (TURNTABLE_VIEWS if turntable else 2)
     if n_views < 1:
         raise GdnaError(f"--views {n_views}: must be at least 1")
-    if size < 16:
-        raise GdnaError(f"--size {size}: must be at least 16 pixels")
+    if size < MIN_RENDER_SIZE or size > MAX_RENDER_SIZE:
+        raise GdnaError(f"--size {size}: must be {MIN_RENDER_SIZE} to {MAX_RENDER_SIZE} pixels")
+    if n_views > MAX_VIEWS:
+        raise GdnaError(f"--views {n_views}: at most {MAX_VIEWS}")
     stems = [Path(m).stem for m in meshes]
     dup = next((s for s in stems if stems.count(s) > 1), None)
     if dup is not None:
         raise GdnaError(f"two meshes are named {dup!r}: their renders would overwrite each other")
-    for m in meshes:
-        if not Path(m).is_file():
-            raise GdnaError(f"{m}: no such mesh file")
+    loaded = [read_mesh(m) for m in meshes]  # every input checked before the output folder exists
     ensure_output_dir(out)
     select_platform()  # fail early, with the package names, when no offscreen OpenGL works
     yaws = view_yaws(n_views)
     written = []
     with progress_bar(show_progress) as bar:
         task = bar.add_task("render", total=len(meshes)) if bar is not None else None
-        for mesh_path, stem in zip(meshes, stems):
-            v, f, n = read_mesh(mesh_path)
+        for (v, f, n), stem in zip(loaded, stems):
             maps = render_strip(v, f, n, yaws, size)
             if turntable:
                 written.append(write_gif(out / f"{stem}.gif", maps, TURNTABLE_FRAME_S))
@@ -185,8 +190,8 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     fmt = check_format(req.fmt)
     if req.count < 1:
         raise GdnaError(f"--count {req.count}: must be at least 1")
-    if req.truncation is not None and not req.truncation > 0:
-        raise GdnaError(f"--truncation {req.truncation:g}: must be positive (a bound on |eps| of the latent draw)")
+    if req.truncation is not None and not 0 < req.truncation < math.inf:
+        raise GdnaError(f"--truncation {req.truncation:g}: must be a positive number (a bound on |eps| of the latent draw)")
     device = choose_device(req.device)
     config = inference_config(req.resolution, req.bf16, device)
     shard = parse_shard(req.shard)

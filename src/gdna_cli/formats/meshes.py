@@ -78,6 +78,8 @@ def read_mesh(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray | No
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise GdnaError(f"{path}: no triangles in this mesh file")
     vertices = np.asarray(mesh.vertices, np.float64)
+    if not np.isfinite(vertices).all():
+        raise GdnaError(f"{path}: {int((~np.isfinite(vertices).all(1)).sum())} vertices are NaN or infinite")
     if path.suffix.lower() in (".glb", ".gltf"):  # glTF is Y up, front +Z: back to Z up, front -Y (bind pose)
         vertices = vertices @ TO_GLTF
     return vertices.astype(np.float32), np.asarray(mesh.faces, np.int64), None
