@@ -187,3 +187,17 @@ def test_render_refuses_a_mesh_with_a_non_finite_vertex(tmp_path, bad):
     code, out = run("render", mesh, "--out", tmp_path / "r")
     assert_one_line_error(code, out, "nan.ply")
     assert not (tmp_path / "r").exists()
+
+
+def test_library_warnings_do_not_print_before_a_clean_error(tmp_path, monkeypatch):
+    import warnings
+
+    import gdna_cli.commands as commands
+
+    def warn_then_fail(*args, **kwargs):
+        warnings.warn("a numpy-style warning", RuntimeWarning)
+        raise GdnaError("the real problem")
+
+    monkeypatch.setattr(commands, "run_render", warn_then_fail)
+    code, out = run("render", tmp_path / "x.ply", "--out", tmp_path / "r")
+    assert_one_line_error(code, out, "the real problem")

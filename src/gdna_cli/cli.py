@@ -78,12 +78,23 @@ def fail(message: str) -> None:
 
 
 def user_errors(func: Callable) -> Callable:
-    """Turn GdnaError into one line and exit code 2; Ctrl-C into a short message."""
+    """Turn GdnaError into one line and exit code 2; Ctrl-C into a short message.
+
+    Library warnings raised on the way are held back: a command that ends in a user error prints
+    only its one line; one that succeeds shows them after it is done.
+    """
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
+        import warnings
+
         try:
-            return func(*args, **kwargs)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("default")
+                result = func(*args, **kwargs)
+            for w in caught:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+            return result
         except GdnaError as exc:
             fail(str(exc))
         except KeyboardInterrupt:
