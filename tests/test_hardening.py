@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import numpy as np
@@ -198,6 +199,12 @@ def test_library_warnings_do_not_print_before_a_clean_error(tmp_path, monkeypatc
         warnings.warn("a numpy-style warning", RuntimeWarning)
         raise GdnaError("the real problem")
 
+    def to_stderr(message, category, filename, lineno, file=None, line=None):
+        sys.stderr.write(f"{filename}:{lineno}: {category.__name__}: {message}\n")
+
     monkeypatch.setattr(commands, "run_render", warn_then_fail)
-    code, out = run("render", tmp_path / "x.ply", "--out", tmp_path / "r")
+    monkeypatch.setattr(warnings, "showwarning", to_stderr)  # as outside pytest, which records warnings itself
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        code, out = run("render", tmp_path / "x.ply", "--out", tmp_path / "r")
     assert_one_line_error(code, out, "the real problem")
