@@ -32,7 +32,7 @@ def run_steps(core, targets, config, batches, steps: int, warmup: int, optimizer
     """
     import torch
 
-    from gdna_cli.train.loop import StageOneLoss, make_optimizer, set_learning_rates
+    from gdna_cli.train.coarse import StageOneLoss, make_optimizer, set_learning_rates
 
     noise = torch.Generator().manual_seed(1)
     runner = StageOneLoss(core, targets, config, noise)
@@ -71,7 +71,8 @@ def main() -> None:
     from gdna_cli.model.fields import GDNAModel
     from gdna_cli.model.targets import body_targets
     from gdna_cli.config import Config
-    from gdna_cli.train.loop import load_checkpoint, warm_up_occupancy, warm_up_skinning
+    from gdna_cli.train.checkpoints import load_checkpoint
+    from gdna_cli.train.coarse import warm_up_occupancy, warm_up_skinning
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)

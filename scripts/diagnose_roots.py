@@ -20,7 +20,9 @@ from gdna_cli.body import load_body_model
 from gdna_cli.config import CPU_SMALL, Config
 from gdna_cli.data.dataset import ScanDataset
 from gdna_cli.model.fields import GDNAModel
-from gdna_cli.train.loop import body_targets, load_checkpoint, warm_up_skinning
+from gdna_cli.model.targets import body_targets
+from gdna_cli.train.checkpoints import load_checkpoint
+from gdna_cli.train.coarse import warm_up_skinning
 
 
 def main() -> None:

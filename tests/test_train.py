@@ -12,7 +12,8 @@ from gdna_cli.data.cache import SamplingConfig
 from gdna_cli.data.synth import SynthConfig, synthesize
 from gdna_cli.errors import GdnaError
 from gdna_cli.model.targets import PriorSampling
-from gdna_cli.train.loop import load_checkpoint, train
+from gdna_cli.train.checkpoints import load_checkpoint
+from gdna_cli.train.loop import train
 
 TINY = dataclasses.replace(
     CPU_SMALL,
@@ -161,7 +162,7 @@ def test_bad_resume_and_config(data, tmp_path):
 def test_warm_ups_fit_the_body_weights_and_occupancy(body):
     from gdna_cli.model.fields import GDNAModel
     from gdna_cli.model.targets import PriorSampling, body_targets
-    from gdna_cli.train.loop import warm_up_occupancy, warm_up_skinning
+    from gdna_cli.train.coarse import warm_up_occupancy, warm_up_skinning
 
     betas = torch.tensor([[0.5] * 6, [0.2, 0.6, 0.3, 0.8, 0.9, 0.4]])
     targets = body_targets(body, betas, 2, PriorSampling(count=3000, occupancy_count=3000), seed=0)
@@ -285,7 +286,7 @@ def test_config_files(tmp_path):
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path, monkeypatch):
-    from gdna_cli.train import loop as train_module
+    from gdna_cli.train import coarse as train_module
 
     real = train_module.step_losses
     calls = {"n": 0}
@@ -311,7 +312,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path
 def test_latent_codes_and_style_layers_learn_from_the_zero_start():
     """Zero-initialised codes must still get gradients (a zero style weight would be a saddle point)."""
     from gdna_cli.model.fields import GDNAModel
-    from gdna_cli.train.loop import learning_rate, make_optimizer
+    from gdna_cli.train.coarse import learning_rate, make_optimizer
 
     torch.manual_seed(0)
     cfg = CPU_SMALL
@@ -338,7 +339,7 @@ def test_shared_grid_is_one_learned_field_for_all_subjects():
     """The shared feature grid starts at zero, learns from a zero start, and a batch of subjects
     sees the same grid values as each subject alone."""
     from gdna_cli.model.fields import GDNAModel
-    from gdna_cli.train.loop import make_optimizer
+    from gdna_cli.train.coarse import make_optimizer
 
     torch.manual_seed(0)
     cfg = CPU_SMALL

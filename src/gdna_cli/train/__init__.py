@@ -1,1 +1,1 @@
-"""Training: the loop with checkpoints, resume and DDP, stage one's losses and warm-ups, weight averaging, plots."""
+"""Training (no heavy imports here): loop (the loop), coarse (stage one's losses, warm-ups, schedule), checkpoints, ddp, averaging, plots."""

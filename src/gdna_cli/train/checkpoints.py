@@ -1,0 +1,116 @@
+"""Checkpoints of a training run: what they hold, writing them atomically, reading and validating them, resuming.
+
+``RUN/checkpoint.pt`` is written atomically every few minutes and at the end; ``--resume``
+continues bit-exactly: sample randomness derives from (seed, epoch, index) and the checkpoint
+keeps the position within the epoch, the RNG states and the weight average.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+
+from gdna_cli.config import Config
+from gdna_cli.errors import GdnaError
+from gdna_cli.fileio import atomic_output
+
+CHECKPOINT_VERSION = 3  # 2: two optimizer groups (networks, latent codes); 3: the shared feature grid
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+def checkpoint_state(config: Config, model: torch.nn.Module, optimizer: torch.optim.Optimizer, *, step: int, epoch: int,
+                     position: int, seconds: float, ids: list, noise: torch.Generator, average=None) -> dict:
+    """Everything a resume needs: config, weights, optimiser, counters, scan ids, RNG states and the weight average."""
+    return {
+        "kind": "gdna-checkpoint", "version": CHECKPOINT_VERSION, "config": config.to_dict(),
+        "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "epoch": epoch,
+        "position": position, "seconds": seconds, "ids": ids,
+        "rng": {"torch": torch.get_rng_state(), "warp": noise.get_state()},
+        **({"average": average.state_dict()} if average is not None else {}),
+    }
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write a checkpoint atomically (a kill leaves the previous one whole)."""
+    with atomic_output(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """Read a checkpoint safely; one-line GdnaError if it is missing, corrupt or foreign."""
+    if not path.exists():
+        raise GdnaError(f"{path}: no checkpoint to resume from")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, pickle with objects, not a torch file
+        raise GdnaError(f"{path}: not a readable gdna checkpoint ({type(exc).__name__})") from None
+    if not isinstance(state, dict) or state.get("kind") != "gdna-checkpoint" or state.get("version") != CHECKPOINT_VERSION:
+        raise GdnaError(f"{path}: not a gdna-cli checkpoint (or from another version)")
+    return state
+
+
+def open_run(out_dir: Path, config: Config, resume: bool) -> dict | None:
+    """The checkpoint to resume (None for a fresh run), checked against the config.
+
+    One-line GdnaError when resuming with another config, or when a fresh run would overwrite a run.
+    """
+    path = out_dir / CHECKPOINT_NAME
+    state = load_checkpoint(path) if resume else None
+    if state is not None and state["config"] != config.to_dict():
+        raise GdnaError(f"{path}: was trained with another config; resume with the same --config")
+    if not resume and path.exists():
+        raise GdnaError(f"{out_dir}: holds a run already; pass --resume to continue it or choose another --out")
+    return state
+
+
+def check_scans(state: dict | None, ids: list, path: Path, data_dir: Path) -> None:
+    """One-line GdnaError when the checkpoint at ``path`` was trained on other scans than ``ids``."""
+    if state is not None and state["ids"] != ids:
+        raise GdnaError(f"{path}: was trained on other scans than {data_dir}")
+
+
+def restore(state: dict, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[int, int, int, float]:
+    """Load the weights, the optimiser and the global torch RNG; returns (step, epoch, position, seconds)."""
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    counters = state["step"], state["epoch"], state["position"], state["seconds"]
+    torch.set_rng_state(state["rng"]["torch"])
+    return counters
+
+
+def tidy_resumed_run(out_dir: Path, log_path: Path, step: int) -> None:
+    """Before resuming at ``step``: drop the log lines after it and the temp files of writes a kill interrupted."""
+    truncate_log(log_path, step)
+    for stale in out_dir.glob(".*.tmp"):
+        stale.unlink(missing_ok=True)
+
+
+def truncate_log(path: Path, step: int) -> None:
+    """Drop the log lines of steps after ``step`` (the resumed checkpoint's): a killed run logged them, a resumed one redoes them.
+
+    A last line cut short by the kill is dropped too.
+    """
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(record, dict) and record.get("step", 0) <= step:
+            kept.append(line)
+    with atomic_output(path) as tmp:
+        tmp.write_text("".join(line + "\n" for line in kept))
+
+
+def weights_digest(module: torch.nn.Module) -> str:
+    """SHA-256 of every parameter and buffer, in state-dict order (ranks of a DDP run must agree)."""
+    h = hashlib.sha256()
+    for name, value in module.state_dict().items():
+        h.update(name.encode())
+        h.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
