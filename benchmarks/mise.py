@@ -1,12 +1,16 @@
 """Benchmark MISE against dense evaluation of the same network on the same 257^3 grid.
 
-Usage: python benchmarks/mise.py [--model RUN/model.pt] [--resolution 256] [--fit-steps 300]
+Usage: python benchmarks/mise.py [--model RUN/model.pt] [--resolution 256] [--fit-steps 300] [--samples 4]
 Without --model the network is cpu-small's, its occupancy fitted to the neutral canonical Anny
 body first (a few minutes; not timed). The grid is a cube around the model's canonical box, so
-dense evaluation at --resolution 256 is exactly 257^3 queries. Prints a table measured side by
-side in this run, then one JSON line of the figures.
-Targets (the inference issue): at least 50x fewer queries, at least 40x less time, and meshes
-that agree (exact point-to-triangle Chamfer at most 0.1 mm) after keeping the largest component.
+dense evaluation at --resolution 256 is exactly 257^3 queries. The first case is the model's
+first training code; --samples N adds N avatars drawn as ``gdna sample --seed SEED`` draws its
+samples 0..N-1 (latents and betas from inference.py's draws). Prints a table measured side by side
+in this run (every case), then one JSON line of the figures: the top-level fields are the first
+case's, ``samples`` holds each drawn avatar's, ``worst`` the worst over all cases.
+Targets (the core issue): at least 60x fewer queries and meshes that agree after keeping the
+largest component (exact point-to-triangle Chamfer at most 0.1 mm, max vertex distance at most
+2 mm), on every case. The time ratio is reported (the inference issue's 40x) but not a target here.
 """
 
 from __future__ import annotations
@@ -21,9 +25,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-TARGET_QUERY_RATIO = 50.0
-TARGET_TIME_RATIO = 40.0
+TARGET_QUERY_RATIO = 60.0
 TARGET_CHAMFER_M = 1e-4
+TARGET_MAX_VERTEX_M = 2e-3
 
 
 def main() -> None:
@@ -32,12 +36,14 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=256)
     ap.add_argument("--fit-steps", type=int, default=300)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--samples", type=int, default=0, help="also mesh this many sampled avatars (0..N-1 of --seed)")
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     import numpy as np
     import torch
 
     from _models import ensure_model
-    from gdna_cli.inference import InferenceConfig, extract_canonical_mesh
+    from gdna_cli.inference import InferenceConfig, draw_betas, draw_latent, extract_canonical_mesh, sample_rng
     from gdna_cli.evaluate.chamfer import chamfer_distances
     from gdna_cli.formats.modelfile import load_model_file
 
@@ -46,7 +52,6 @@ def main() -> None:
         path, what = ensure_model(args.model, Path(tmp), args.fit_steps)
         mf = load_model_file(path)
     m = mf.model
-    betas, z = mf.train_betas[:1], mf.train_latents["z_shape"][:1]
     lo, hi = m.box_min.numpy().astype(np.float64), m.box_max.numpy().astype(np.float64)
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2
     cube = (centre - half, centre + half)
@@ -54,35 +59,66 @@ def main() -> None:
     # floaters far from the body that dense evaluation finds and MISE's 32^3 start may skip.
     config = InferenceConfig(resolution=args.resolution)
     dense_config = dataclasses.replace(config, base_resolution=args.resolution)
-    rows = {}
-    meshes = {}
-    extract_canonical_mesh(m, betas, z, config, bounds=cube)  # warm-up (imports, allocator), not timed
-    for name, cfg in (("MISE", config), ("dense", dense_config)):
-        start = time.perf_counter()
-        v, f, stats = extract_canonical_mesh(m, betas, z, cfg, bounds=cube)
-        rows[name] = (stats.queries, time.perf_counter() - start)
-        meshes[name] = (v, f)
-    a, b = chamfer_distances(*meshes["MISE"], *meshes["dense"])
-    chamfer = 0.5 * (a.mean() + b.mean())
-    grid = stats.shape
-    q_ratio = rows["dense"][0] / rows["MISE"][0]
-    t_ratio = rows["dense"][1] / rows["MISE"][1]
+    cases = [("train code 0", mf.train_betas[:1].float(), mf.train_latents["z_shape"][:1].float())]
+    for k in range(args.samples):  # the draws of sample_avatar(index=k, seed=args.seed), no truncation
+        rng = sample_rng(args.seed, k)
+        z_shape = draw_latent(mf.latent_gaussian["z_shape"], rng, None)
+        draw_latent(mf.latent_gaussian["z_detail"], rng, None)
+        betas = draw_betas(mf.train_betas.numpy(), rng, config)
+        cases.append((f"sample {k}", torch.from_numpy(betas)[None], torch.from_numpy(z_shape)[None]))
+
+    results = []
+    warm = False
+    for label, betas, z in cases:
+        if not warm:  # warm-up (imports, allocator), not timed
+            extract_canonical_mesh(m, betas, z, config, bounds=cube)
+            warm = True
+        rows, meshes = {}, {}
+        for name, cfg in (("MISE", config), ("dense", dense_config)):
+            start = time.perf_counter()
+            v, f, stats = extract_canonical_mesh(m, betas, z, cfg, bounds=cube)  # generator included, as before
+            rows[name] = (stats.queries, time.perf_counter() - start)
+            meshes[name] = (v, f)
+        a, b = chamfer_distances(*meshes["MISE"], *meshes["dense"])
+        results.append({"case": label, "rows": rows, "faces": {k: len(f) for k, (_, f) in meshes.items()},
+                        "grid": list(stats.shape), "q_ratio": rows["dense"][0] / rows["MISE"][0],
+                        "t_ratio": rows["dense"][1] / rows["MISE"][1], "chamfer": 0.5 * (a.mean() + b.mean()),
+                        "max_dist": float(max(a.max(), b.max()))})
+
+    grid = results[0]["grid"]
     print(f"MISE vs dense, {what}; grid {grid[0]}x{grid[1]}x{grid[2]}, MISE from {config.base_resolution}^3 in "
           f"{round(np.log2(args.resolution / config.base_resolution))} steps, float32, {args.threads} thread(s)")
-    print(f"{'method':>6} {'queries':>10} {'% dense':>8} {'seconds':>8} {'faces':>8}")
-    for name, (q, s) in rows.items():
-        print(f"{name:>6} {q:>10} {100 * q / rows['dense'][0]:>8.2f} {s:>8.2f} {len(meshes[name][1]):>8}")
-    print(f"ratios dense/MISE: queries {q_ratio:.1f}x (target {TARGET_QUERY_RATIO:g}x), time {t_ratio:.1f}x "
-          f"(target {TARGET_TIME_RATIO:g}x)")
-    print(f"Chamfer (exact point-to-triangle, symmetric mean): {chamfer * 1e3:.4f} mm; max vertex distance "
-          f"{max(a.max(), b.max()) * 1e3:.3f} mm (target mean <= {TARGET_CHAMFER_M * 1e3:g} mm)")
-    print(json.dumps({"benchmark": "mise", "network": what, "grid": list(grid), "mise_queries": rows["MISE"][0],
-                      "dense_queries": rows["dense"][0], "mise_seconds": round(rows["MISE"][1], 3),
-                      "dense_seconds": round(rows["dense"][1], 3), "query_ratio": round(q_ratio, 2),
-                      "time_ratio": round(t_ratio, 2), "chamfer_mm": round(chamfer * 1e3, 5),
-                      "max_vertex_distance_mm": round(max(a.max(), b.max()) * 1e3, 4),
-                      "meets_targets": bool(q_ratio >= TARGET_QUERY_RATIO and t_ratio >= TARGET_TIME_RATIO
-                                            and chamfer <= TARGET_CHAMFER_M)}))
+    print(f"{'case':>12} {'method':>6} {'queries':>10} {'% dense':>8} {'seconds':>8} {'faces':>8} {'q ratio':>8} "
+          f"{'t ratio':>8} {'Chamfer mm':>10} {'max mm':>8}")
+    for r in results:
+        for name, (q, s) in r["rows"].items():
+            extra = (f"{r['q_ratio']:>8.1f} {r['t_ratio']:>8.1f} {r['chamfer'] * 1e3:>10.4f} {r['max_dist'] * 1e3:>8.3f}"
+                     if name == "MISE" else "")
+            print(f"{r['case']:>12} {name:>6} {q:>10} {100 * q / r['rows']['dense'][0]:>8.2f} {s:>8.2f} "
+                  f"{r['faces'][name]:>8} {extra}")
+    first = results[0]
+    print(f"ratios dense/MISE ({first['case']}): queries {first['q_ratio']:.1f}x (target {TARGET_QUERY_RATIO:g}x), "
+          f"time {first['t_ratio']:.1f}x")
+    print(f"Chamfer (exact point-to-triangle, symmetric mean): {first['chamfer'] * 1e3:.4f} mm; max vertex distance "
+          f"{first['max_dist'] * 1e3:.3f} mm (targets: mean <= {TARGET_CHAMFER_M * 1e3:g} mm, "
+          f"max <= {TARGET_MAX_VERTEX_M * 1e3:g} mm, on every case)")
+
+    def meets(r):
+        return bool(r["q_ratio"] >= TARGET_QUERY_RATIO and r["chamfer"] <= TARGET_CHAMFER_M
+                    and r["max_dist"] <= TARGET_MAX_VERTEX_M)
+
+    def figures(r):
+        return {"mise_queries": r["rows"]["MISE"][0], "dense_queries": r["rows"]["dense"][0],
+                "mise_seconds": round(r["rows"]["MISE"][1], 3), "dense_seconds": round(r["rows"]["dense"][1], 3),
+                "query_ratio": round(r["q_ratio"], 2), "time_ratio": round(r["t_ratio"], 2),
+                "chamfer_mm": round(r["chamfer"] * 1e3, 5), "max_vertex_distance_mm": round(r["max_dist"] * 1e3, 4)}
+
+    worst = {"query_ratio": round(min(r["q_ratio"] for r in results), 2),
+             "chamfer_mm": round(max(r["chamfer"] for r in results) * 1e3, 5),
+             "max_vertex_distance_mm": round(max(r["max_dist"] for r in results) * 1e3, 4)}
+    print(json.dumps({"benchmark": "mise", "network": what, "grid": grid, **figures(first),
+                      "samples": [{"case": r["case"], **figures(r)} for r in results[1:]], "worst": worst,
+                      "meets_targets": all(meets(r) for r in results)}))
 
 
 if __name__ == "__main__":
