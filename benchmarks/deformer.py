@@ -107,6 +107,12 @@ def main() -> None:
     agree = float((gap < AGREEMENT_TOL).float().mean()) if both.any() else 0.0
     gap_raw = (fast.x - slow.x).norm(dim=-1)[fast.valid & slow.valid]
     k = bones.numel()
+    # Points with a valid SNARF-style root that ours also solves (a valid root for at least one candidate),
+    # and the SNARF-style roots that ours also finds (a valid root of ours within 1 mm, any candidate).
+    snarf_solved = slow.valid.any(-1)
+    solved_by_ours = float(refined.valid.any(-1)[snarf_solved].float().mean()) if snarf_solved.any() else 0.0
+    nearest = torch.where(refined.valid[:, :, None, :], torch.cdist(slow.x[0], refined.x[0])[None], torch.inf).min(-1).values
+    roots_found = float((nearest[slow.valid] < AGREEMENT_TOL).float().mean()) if slow.valid.any() else 0.0
     print(f"correspondence search, {args.points} posed points x {k} init bones, pose {args.pose}[{frame}], "
           f"{args.threads} threads; model: {description}")
     print(f"{'search':>34} {'seconds':>8} {'points/s':>10} {'speed-up':>9} {'converged':>10}")
@@ -115,11 +121,13 @@ def main() -> None:
         print(f"{name:>34} {sec:>8.2f} {args.points / sec:>10.0f} {t_snarf / sec:>9.2f} {float(roots.valid.float().mean()):>10.3f}")
     print(f"roots converged in both: {int(both.sum())}; within 1 mm after refinement: {agree:.4f} "
           f"(grid roots before refinement: {float((gap_raw < AGREEMENT_TOL).float().mean()):.4f}); median gap {float(gap.median()):.2e} m")
+    print(f"points solved by (b) also solved by (a): {solved_by_ours:.5f}; (b)'s roots with a root of (a) within 1 mm: {roots_found:.4f}")
     print(f"peak RSS after (a): {mem_ours:.2f} GB; after (b): {peak_rss_gb():.2f} GB")
     figures = {"benchmark": "deformer", "points": args.points, "init_bones": k, "threads": args.threads,
                "seconds_ours": round(t_ours, 3), "seconds_snarf": round(t_snarf, 3), "speedup": round(t_snarf / t_ours, 2),
                "points_per_second_ours": round(args.points / t_ours), "points_per_second_snarf": round(args.points / t_snarf),
-               "roots_within_1mm": round(agree, 4), "peak_rss_gb_ours": round(mem_ours, 3),
+               "roots_within_1mm": round(agree, 4),
+               "snarf_solved_by_ours": round(solved_by_ours, 5), "snarf_roots_found_by_ours": round(roots_found, 4), "peak_rss_gb_ours": round(mem_ours, 3),
                "meets_targets": bool(t_ours <= TARGET_SECONDS and t_snarf / t_ours >= TARGET_SPEEDUP and agree > TARGET_AGREEMENT
                                      and mem_ours < TARGET_PEAK_GB)}
     print(json.dumps(figures))

@@ -56,3 +56,17 @@ def test_largest_component():
     v, f = largest_component(both.vertices, both.faces)
     assert len(f) == len(a.faces) and len(v) == len(a.vertices)
     assert np.linalg.norm(v, axis=1).max() < 1.01
+
+
+def test_lipschitz_band_finds_a_steep_thin_shell_the_fixed_band_misses():
+    def shell(p):  # a 12 mm shell of a steep logit field (1000 per m, as an occupancy net's near the surface)
+        return 1000.0 * (0.006 - np.abs(np.linalg.norm(p, axis=1) - 0.3))
+
+    lo, hi = [-0.45] * 3, [0.45] * 3
+    vd, fd, _, _ = extract_isosurface(shell, lo, hi, base_spacing=0.1 / 16, steps=0)
+    v0, f0, _, _ = extract_isosurface(shell, lo, hi, base_spacing=0.1, steps=4, distance_band=1.0)
+    v1, f1, _, stats = extract_isosurface(shell, lo, hi, base_spacing=0.1, steps=4, lipschitz_band=0.87)
+    assert len(f0) < 0.9 * len(fd)  # a band of 1 logit per m misses most of the shell
+    # The cell's edges underestimate the slope where a shell's crest falls between two corners: most, not all.
+    assert len(f1) > 0.97 * len(fd)
+    assert stats.queries < stats.dense_queries

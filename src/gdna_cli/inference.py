@@ -34,7 +34,11 @@ class InferenceConfig:
     # on every level but the last. Sign changes alone miss parts thinner than a coarse cell (6 cm at 32^3:
     # hands, fingers). On the shipped models (v0 and v1) 20 is the lowest band that gives the dense mesh
     # within 0.01 mm Chamfer (benchmarks/mise.py); each +10 costs about 5% more queries.
-    logit_band: float = 20.0
+    logit_band: float = 0.0
+    # Ours: also refine a cell while a corner's |logit| is below lipschitz_band x its largest edge difference,
+    # on every level (the cell's own Lipschitz bound; sqrt(3)/2 is exact for it). The fixed band of 20 missed
+    # thin cloth (95.7 mm max vertex distance to dense on the default model, benchmarks/mise.py, issue 21).
+    lipschitz_band: float = 0.87
     chunk: int = 32768  # points per network call (fits caches; larger is not faster on CPU)
     bf16: bool = False  # bf16 autocast for occupancy queries (CPU or CUDA); normals and weights stay float32
     keep_largest: bool = True  # keep the largest connected component (the issue)
@@ -206,7 +210,8 @@ def extract_canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, co
     steps = mise_steps(config)
     verts, faces, _, stats = extract_isosurface(occupancy_field(model, betas, volume, config), lo, hi,
                                                 base_spacing=base, steps=steps, level=config.level,
-                                                distance_band=config.logit_band or None, band_levels=steps - 1)
+                                                distance_band=config.logit_band or None, band_levels=steps - 1,
+                                                lipschitz_band=config.lipschitz_band or None)
     if config.keep_largest:
         verts, faces = largest_component(verts, faces)
     return verts, faces, stats

@@ -22,6 +22,8 @@ import torch.nn.functional as F
 
 # The 8 corners of a unit cell and the 27 points of its 2x2x2 subdivision, in index units.
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.int64)
+# The 12 edges of a cell as pairs of indices into _CORNERS (corners differing in one coordinate).
+_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if (_CORNERS[a] != _CORNERS[b]).sum() == 1], dtype=np.int64)
 _SUBPOINTS = np.array([[i, j, k] for i in (0, 1, 2) for j in (0, 1, 2) for k in (0, 1, 2)], dtype=np.int64)
 
 
@@ -42,6 +44,7 @@ def extract_isosurface(
     level: float = 0.0,
     distance_band: float | None = None,
     band_levels: int | None = None,
+    lipschitz_band: float | None = None,
     batch_size: int = 262144,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, IsosurfaceStats]:
     """Extract the level set {field > level is inside} of a field over a box.
@@ -50,6 +53,11 @@ def extract_isosurface(
     base_spacing: the coarse grid step; steps: subdivisions (final step = base / 2^steps).
     band_levels: apply the distance band only when splitting the first ``band_levels`` levels (None:
     every level). Once cells are finer than half the thinnest part, sign changes find every crossing.
+    lipschitz_band: also split a cell when a corner lies within ``lipschitz_band`` x L h of the level,
+    L the cell's own Lipschitz estimate (its largest |value difference| along an edge over the edge's
+    length h): every point of the cell is within sqrt(3)/2 h of a corner, so sqrt(3)/2 finds every
+    crossing of a field no steeper inside the cell than along its edges (on every level: the logits of an
+    occupancy net are steep, and cloth thinner than the last cells is missed by sign changes alone).
     Returns vertices (V, 3), faces (F, 3) oriented outward, the finest value grid, and stats.
     """
     bounds_min = np.asarray(bounds_min, np.float64)
@@ -79,6 +87,9 @@ def extract_isosurface(
         split = inside.any(1) != inside.all(1)
         if distance_band is not None and (band_levels is None or lvl < band_levels):
             split |= (np.abs(corner_vals - level) < distance_band * step * np.sqrt(3.0)).any(1)
+        if lipschitz_band is not None:
+            edge_diff = np.abs(corner_vals[:, _EDGES[:, 0]] - corner_vals[:, _EDGES[:, 1]]).max(1)  # L h
+            split |= np.abs(corner_vals - level).min(1) < lipschitz_band * edge_diff
         active = active[split]
         # Upsample to the next level; evaluated values overwrite the interpolation below.
         values = _upsample(values)
