@@ -15,7 +15,6 @@ def ensure_model(path: Path | None, scratch: Path, steps: int = FIT_STEPS) -> tu
     """The given model file, or a freshly fitted cpu-small body model in scratch. Returns (path, description)."""
     if path is not None:
         return Path(path), str(path)
-    import torch
 
     from gdna_cli.body import load_body_model
     from gdna_cli.config import CPU_SMALL

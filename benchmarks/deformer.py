@@ -52,12 +52,12 @@ def main() -> None:
     args = ap.parse_args()
 
     import torch
-
     from _models import ensure_model
-    from gdna_cli.model import deformer
+
     from gdna_cli.body import load_body_model
     from gdna_cli.formats.modelfile import load_model_file
     from gdna_cli.formats.poses import load_pose
+    from gdna_cli.model import deformer
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)

@@ -41,11 +41,11 @@ def main() -> None:
     args = ap.parse_args()
     import numpy as np
     import torch
-
     from _models import ensure_model
-    from gdna_cli.inference import InferenceConfig, draw_betas, draw_latent, extract_canonical_mesh, sample_rng
+
     from gdna_cli.evaluate.chamfer import chamfer_distances
     from gdna_cli.formats.modelfile import load_model_file
+    from gdna_cli.inference import InferenceConfig, draw_betas, draw_latent, extract_canonical_mesh, sample_rng
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:

@@ -19,8 +19,8 @@ TARGET_FPS = 100.0
 def big_avatar(vertices: int):
     import numpy as np
 
-    from gdna_cli.formats.avatar import body_avatar, make_avatar
     from gdna_cli.body import load_body_model
+    from gdna_cli.formats.avatar import body_avatar, make_avatar
     from gdna_cli.geometry import vertex_normals
 
     body = load_body_model()
@@ -54,8 +54,8 @@ def main() -> None:
     import numpy as np
     import torch
 
-    from gdna_cli.formats.avatar import iter_reposed, pose_transforms
     from gdna_cli.body import linear_blend_skinning
+    from gdna_cli.formats.avatar import iter_reposed, pose_transforms
     from gdna_cli.formats.poses import load_pose
 
     torch.set_num_threads(args.threads)

@@ -31,10 +31,10 @@ TARGET_BF16_CHAMFER_M = 1e-3
 def child(model: Path, count: int, resolution: int, bf16: bool, out: Path, threads: int) -> None:
     import torch
 
-    from gdna_cli.formats.avatar import write_avatar
     from gdna_cli.body import load_body_model
-    from gdna_cli.inference import InferenceConfig, sample_avatar
+    from gdna_cli.formats.avatar import write_avatar
     from gdna_cli.formats.modelfile import load_model_file
+    from gdna_cli.inference import InferenceConfig, sample_avatar
 
     torch.set_num_threads(threads)
     mf = load_model_file(model)
@@ -65,10 +65,10 @@ def main() -> None:
         child(args.model, args.count, args.resolution, args.child[0] == "bf16", Path(args.child[1]), args.threads)
         return
     import numpy as np
-
     from _models import ensure_model
-    from gdna_cli.formats.avatar import read_avatar
+
     from gdna_cli.evaluate.chamfer import chamfer_distances
+    from gdna_cli.formats.avatar import read_avatar
 
     with tempfile.TemporaryDirectory() as tmp:
         path, what = ensure_model(args.model, Path(tmp), args.fit_steps)

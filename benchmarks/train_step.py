@@ -65,12 +65,11 @@ def main() -> None:
     import torch
 
     from gdna_cli.body import load_body_model
-    from gdna_cli.config import CPU_SMALL
+    from gdna_cli.config import CPU_SMALL, Config
     from gdna_cli.data.dataset import ScanDataset, make_loader
     from gdna_cli.data.synth import synthesize
     from gdna_cli.model.fields import GDNAModel
     from gdna_cli.model.targets import body_targets
-    from gdna_cli.config import Config
     from gdna_cli.train.checkpoints import load_checkpoint
     from gdna_cli.train.coarse import warm_up_occupancy, warm_up_skinning
 

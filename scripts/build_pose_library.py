@@ -13,7 +13,6 @@ import argparse
 import math
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from gdna_cli.body import forward_kinematics, load_body_model, transform_points

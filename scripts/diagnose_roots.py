@@ -15,10 +15,10 @@ import numpy as np
 import torch
 import trimesh
 
-from gdna_cli.model import deformer
 from gdna_cli.body import load_body_model
 from gdna_cli.config import CPU_SMALL, Config
 from gdna_cli.data.dataset import ScanDataset
+from gdna_cli.model import deformer
 from gdna_cli.model.fields import GDNAModel
 from gdna_cli.model.targets import body_targets
 from gdna_cli.train.checkpoints import load_checkpoint

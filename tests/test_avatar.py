@@ -9,7 +9,14 @@ import pytest
 import torch
 
 from gdna_cli.formats.avatar import (
-    AVATAR_FORMAT_VERSION, META_TAG, AvatarError, body_avatar, iter_reposed, pose_transforms, read_avatar, repose,
+    AVATAR_FORMAT_VERSION,
+    META_TAG,
+    AvatarError,
+    body_avatar,
+    iter_reposed,
+    pose_transforms,
+    read_avatar,
+    repose,
     write_avatar,
 )
 from gdna_cli.formats.meshes import read_mesh, write_mesh

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from gdna_cli.formats.bvh import bvh_to_pose, parse_bvh, pose_to_bvh, read_bvh
 from gdna_cli.errors import PoseFormatError
+from gdna_cli.formats.bvh import bvh_to_pose, parse_bvh, pose_to_bvh, read_bvh
 from gdna_cli.formats.poses import PoseSequence, load_pose
 
 CMU_DIR = "/usr/share/assimp/models/BVH"

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from test_scans import _dataset, _pose, _posed
 
 from gdna_cli.data import cache
 from gdna_cli.data.cache import SamplingConfig, cache_path, compute_scan_cache, prepare_dataset
 from gdna_cli.errors import GdnaError
 from gdna_cli.geometry import sample_surface
-from test_scans import _dataset, _pose, _posed
 
 # Small caches keep the suite fast: 5k points per set, no normal maps unless a test asks.
 SMALL = SamplingConfig(scale=0.05, views=0)

@@ -8,8 +8,8 @@ import torch
 from cli_helpers import assert_one_line_error, run
 
 from gdna_cli.formats.avatar import body_avatar, read_avatar, write_avatar
-from gdna_cli.formats.meshes import write_mesh
 from gdna_cli.formats.gltf import read_glb
+from gdna_cli.formats.meshes import write_mesh
 
 
 @pytest.fixture(scope="module")
@@ -142,8 +142,8 @@ def test_render_bad_input(avatar_file, tmp_path):
 
 def test_sample_from_a_model_without_a_surface_says_so(body, tmp_path):
     from gdna_cli.devmodels import TINY
-    from gdna_cli.model.fields import GDNAModel
     from gdna_cli.formats.modelfile import write_model_file
+    from gdna_cli.model.fields import GDNAModel
 
     model = GDNAModel(TINY.model, body.num_bones, 6, 1, body.bone_names)
     with torch.no_grad():

@@ -7,14 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_cache import SMALL, small_data  # noqa: F401  (small_data: a module-scoped fixture)
+from test_scans import _dataset
 
 from gdna_cli.data.cache import SamplingConfig
 from gdna_cli.data.dataset import ScanDataset, make_loader, set_loader_epoch
 from gdna_cli.data.scans import load_scan_mesh
 from gdna_cli.errors import GdnaError
-from test_cache import SMALL, small_data  # noqa: F401  (small_data: a module-scoped fixture)
-from test_scans import _dataset
-
 
 # --------------------------------------------------------------------------- helpers
 

@@ -2,8 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from gdna_cli.geometry import (face_cross_products, inside, sample_surface, top_k_weights, vertex_normals,
-                              winding_numbers)
+from gdna_cli.geometry import face_cross_products, inside, sample_surface, top_k_weights, vertex_normals, winding_numbers
 
 
 def test_inside_sphere_and_robust_to_a_hole():

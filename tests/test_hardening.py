@@ -7,8 +7,8 @@ import warnings
 
 import numpy as np
 import pytest
-
 from cli_helpers import assert_one_line_error, run
+
 from gdna_cli.errors import GdnaError
 from gdna_cli.formats.bvh import parse_bvh
 from gdna_cli.formats.params import ScanParams, read_params, write_params

@@ -10,11 +10,18 @@ import torch
 import trimesh
 
 from gdna_cli.errors import GdnaError
+from gdna_cli.formats.modelfile import load_model_file
 from gdna_cli.inference import (
-    InferenceConfig, draw_betas, draw_latent, extract_canonical_mesh, mise_steps, parse_shard, sample_avatar, sample_rng,
+    InferenceConfig,
+    draw_betas,
+    draw_latent,
+    extract_canonical_mesh,
+    mise_steps,
+    parse_shard,
+    sample_avatar,
+    sample_rng,
     shard_indices,
 )
-from gdna_cli.formats.modelfile import load_model_file
 
 LOW = InferenceConfig(resolution=64)
 

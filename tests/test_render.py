@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from test_cache import KEY, _write_mesh
+from test_scans import _pose, _posed
 
 from gdna_cli import render
 from gdna_cli.data.cache import SamplingConfig, compute_scan_cache
@@ -19,8 +21,6 @@ from gdna_cli.render import (
     render_views,
     save_png,
 )
-from test_cache import KEY, _write_mesh
-from test_scans import _pose, _posed
 
 SIZE = 64  # small renders keep the suite fast
 TOL = 0.08  # normal-component tolerance (8-bit quantisation + interpolation)

@@ -15,10 +15,9 @@ import torch
 import trimesh
 
 from gdna_cli.data import scans
-from gdna_cli.formats.params import ScanParams, write_params
 from gdna_cli.data.scans import list_scans, load_scan_mesh, survey_scans
 from gdna_cli.errors import GdnaError
-
+from gdna_cli.formats.params import ScanParams, write_params
 
 # --------------------------------------------------------------------------- helpers
 

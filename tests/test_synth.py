@@ -1,6 +1,5 @@
 """Synthetic scans: determinism, resume, watertightness, GT consistency. Coarse voxels keep it fast."""
 
-import dataclasses
 import hashlib
 import json
 
@@ -10,9 +9,9 @@ import torch
 import trimesh
 
 from gdna_cli.data.garments import LABEL
-from gdna_cli.formats.params import read_params
 from gdna_cli.data.synth import SynthConfig, synthesize
 from gdna_cli.errors import GdnaError
+from gdna_cli.formats.params import read_params
 
 FAST = SynthConfig(voxel=0.007)
 

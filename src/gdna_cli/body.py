@@ -61,7 +61,7 @@ def anny_cache_dir() -> Path:
     return cache_dir() / "anny"
 
 
-def check_betas(betas: torch.Tensor | "np.ndarray" | list, *, name: str = "betas") -> torch.Tensor:
+def check_betas(betas: torch.Tensor | np.ndarray | list, *, name: str = "betas") -> torch.Tensor:
     """Validate body-shape parameters and return them as a float32 (B, 6) tensor.
 
     Accepts (6,) or (B, 6). Raises :class:`BetasError` with a one-line message otherwise.

@@ -13,10 +13,11 @@ types and values outside a field's choices (its ``Literal`` type) are refused wi
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 import typing
 from pathlib import Path
 from typing import Any, Literal
+
+import tomllib
 
 from gdna_cli.errors import GdnaError
 
@@ -218,7 +219,7 @@ class Config:
         return dataclasses.asdict(self)
 
     @staticmethod
-    def from_dict(data: dict) -> "Config":
+    def from_dict(data: dict) -> Config:
         return _build(Config, data, "config")
 
 

@@ -47,13 +47,16 @@ import subprocess
 import sys
 import tempfile
 import threading
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from gdna_cli.errors import GdnaError
-from gdna_cli.geometry import check_mesh as _check_mesh, unit_rows as _normalise, vertex_normals
+from gdna_cli.geometry import check_mesh as _check_mesh
+from gdna_cli.geometry import unit_rows as _normalise
+from gdna_cli.geometry import vertex_normals
 
 __all__ = [
     "RendererUnavailable",

@@ -41,11 +41,11 @@ from typing import Any
 
 import numpy as np
 
-from gdna_cli.formats.params import write_npz_deterministic
-from gdna_cli.data.scans import ScanEntry, ScanMeshError, SkippedScan, list_scans, load_scan_mesh, one_line
 from gdna_cli.config import SamplingConfig
+from gdna_cli.data.scans import ScanEntry, ScanMeshError, SkippedScan, list_scans, load_scan_mesh, one_line
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import ensure_output_dir, file_sha256
+from gdna_cli.formats.params import write_npz_deterministic
 from gdna_cli.geometry import face_cross_products, sample_surface, vertex_normals
 from gdna_cli.progress import advance, progress_bar
 

@@ -94,7 +94,7 @@ class BodyFrame:
     tails: dict[str, np.ndarray]
 
     @staticmethod
-    def from_arrays(vertices, faces, weights, bone_names, joints, tails) -> "BodyFrame":
+    def from_arrays(vertices, faces, weights, bone_names, joints, tails) -> BodyFrame:
         index = {n: i for i, n in enumerate(bone_names)}
         groups = np.stack([weights[:, [index[b] for b in bones]].sum(1) for bones in GROUPS.values()], 1)
         return BodyFrame(
@@ -134,7 +134,7 @@ class Query:
     limb_length: dict
 
     @staticmethod
-    def at(frame: BodyFrame, points: np.ndarray, faces_index: np.ndarray, bary: np.ndarray) -> "Query":
+    def at(frame: BodyFrame, points: np.ndarray, faces_index: np.ndarray, bary: np.ndarray) -> Query:
         """Interpolate the body attributes at points given by face index (N,) and barycentrics (N, 3)."""
         tri = frame.faces[faces_index]  # (N, 3)
         normals = (frame.normals[tri] * bary[..., None]).sum(1)
@@ -202,7 +202,7 @@ class FoldBank:
     direction: np.ndarray  # (K, 3) for planar drapes
 
     @staticmethod
-    def draw(rng: np.random.Generator, count: int, relief: float, wavelength: tuple[float, float]) -> "FoldBank":
+    def draw(rng: np.random.Generator, count: int, relief: float, wavelength: tuple[float, float]) -> FoldBank:
         """relief: total half-amplitude (m) shared among the count components."""
         share = rng.dirichlet(np.ones(count))
         d = rng.normal(size=(count, 3)) * np.array([1.0, 0.3, 1.0])
@@ -236,7 +236,7 @@ class ValueNoise:
     amp: float
 
     @staticmethod
-    def draw(rng: np.random.Generator, cell: float, amp: float, extent: float = 2.5, origin=(-1.25, -1.25, -1.25)) -> "ValueNoise":
+    def draw(rng: np.random.Generator, cell: float, amp: float, extent: float = 2.5, origin=(-1.25, -1.25, -1.25)) -> ValueNoise:
         n = int(math.ceil(extent / cell)) + 2
         return ValueNoise(rng.uniform(-1, 1, (n, n, n)), cell, np.asarray(origin, np.float64), amp)
 
@@ -259,7 +259,7 @@ class ValueNoise:
 # --------------------------------------------------------------------------------------
 
 
-def patchy(folds: np.ndarray, patches: "ValueNoise", points: np.ndarray) -> np.ndarray:
+def patchy(folds: np.ndarray, patches: ValueNoise, points: np.ndarray) -> np.ndarray:
     """Folds modulated by smooth noise so that they appear in patches, not uniform stripes."""
     p = smoothstep(0.5 + 0.5 * patches(points) / patches.amp, 0.3, 0.8)
     return folds * (FOLD_PATCH_FLOOR + (1.0 - FOLD_PATCH_FLOOR) * p)
@@ -306,7 +306,7 @@ class Top:
     fold_envelope: float  # elbow fold concentration width (in chain units)
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame, label: str) -> "Top":
+    def draw(rng: np.random.Generator, frame: BodyFrame, label: str) -> Top:
         hips_z = frame.joints["Hips"][2]
         neck_z = frame.joints["Neck"][2]
         if label == "tight-top":
@@ -394,7 +394,7 @@ class Bottom:
     fold_envelope: float
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame, label: str) -> "Bottom":
+    def draw(rng: np.random.Generator, frame: BodyFrame, label: str) -> Bottom:
         hips_z = frame.joints["Hips"][2]
         if label == "shorts":
             length, loose, flare = rng.uniform(0.2, 0.48), rng.uniform(4, 15) * MM, rng.uniform(3, 15) * MM
@@ -440,7 +440,7 @@ class Shoes:
     label: str = "shoes"
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame) -> "Shoes":
+    def draw(rng: np.random.Generator, frame: BodyFrame) -> Shoes:
         return Shoes(top=rng.uniform(0.95, 1.04), thickness=rng.uniform(5, 10) * MM)
 
     def offset(self, frame: BodyFrame, q: Query) -> np.ndarray:
@@ -462,7 +462,7 @@ class ShoeVolume:
     label: str = "shoes"
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame, side: str) -> "ShoeVolume":
+    def draw(rng: np.random.Generator, frame: BodyFrame, side: str) -> ShoeVolume:
         p = _SIDE_PREFIX[side]
         gi = frame.group_index
         foot = frame.vertices[frame.groups[:, gi[f"foot.{side}"]] > 0.5]
@@ -505,7 +505,7 @@ class HairCap:
     label: str = "hair-short"
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame, long: bool = False) -> "HairCap":
+    def draw(rng: np.random.Generator, frame: BodyFrame, long: bool = False) -> HairCap:
         return HairCap(
             front_cos=rng.uniform(0.45, 0.65),
             back_cos=rng.uniform(-0.45, 0.0) if long else rng.uniform(-0.3, 0.15),
@@ -548,7 +548,7 @@ class LongHair:
     label: str = "hair-long"
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame) -> "LongHair":
+    def draw(rng: np.random.Generator, frame: BodyFrame) -> LongHair:
         head = 0.5 * (frame.joints["Head"] + frame.tails["Head"])
         radius = 0.5 * np.linalg.norm(frame.tails["Head"] - frame.joints["Head"])
         top = head + np.array([0.0, rng.uniform(0.02, 0.035), -0.01])
@@ -595,7 +595,7 @@ class Skirt:
     label: str = "skirt"
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame) -> "Skirt":
+    def draw(rng: np.random.Generator, frame: BodyFrame) -> Skirt:
         hips = frame.joints["Hips"]
         top_z = hips[2] + rng.uniform(0.02, 0.08)
         knee_z = 0.5 * (frame.joints["LeftLeg"][2] + frame.joints["RightLeg"][2])
@@ -658,7 +658,7 @@ class Outfit:
     volumes: list  # free volumes with .signed_distance(x) and .label
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame, config: OutfitConfig | None = None) -> "Outfit":
+    def draw(rng: np.random.Generator, frame: BodyFrame, config: OutfitConfig | None = None) -> Outfit:
         config = config or OutfitConfig()
         top = TOPS[rng.choice(len(TOPS), p=config.top_probs)]
         bottom = BOTTOMS[rng.choice(len(BOTTOMS), p=config.bottom_probs)]

@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from gdna_cli.body import RIG
-from gdna_cli.formats.params import ScanParams, read_params
 from gdna_cli.errors import GdnaError
+from gdna_cli.formats.params import ScanParams, read_params
 from gdna_cli.geometry import face_cross_products
 
 __all__ = [

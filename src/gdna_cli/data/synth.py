@@ -24,10 +24,10 @@ import numpy as np
 import torch
 
 from gdna_cli.data.garments import LABEL, LABELS, BodyFrame, Outfit, OutfitConfig, Query
-from gdna_cli.formats.params import ScanParams, write_npz_deterministic, write_params
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir
 from gdna_cli.formats.meshes import write_mesh
+from gdna_cli.formats.params import ScanParams, write_npz_deterministic, write_params
 from gdna_cli.geometry import barycentric, signed_distance, top_k_weights
 from gdna_cli.model.mise import extract_isosurface, largest_component
 from gdna_cli.progress import advance, progress_bar

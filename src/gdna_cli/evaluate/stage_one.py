@@ -37,8 +37,7 @@ def held_out_points(verts: np.ndarray, faces: np.ndarray, config: Config, rng: n
 
     verts: (V, 3); faces: (F, 3) -> points (P, 3) and whether each is inside the scan (P,).
     """
-    from gdna_cli.geometry import sample_surface
-    from gdna_cli.geometry import inside
+    from gdna_cli.geometry import inside, sample_surface
 
     n = config.train.eval_points
     near, _, _ = sample_surface(verts, faces, n // 2, rng)

@@ -243,7 +243,7 @@ class RigSkeleton:
     floor: float
 
     @staticmethod
-    def from_body(betas=None) -> "RigSkeleton":
+    def from_body(betas=None) -> RigSkeleton:
         from gdna_cli.body import load_body_model
 
         body = load_body_model()

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 
 from gdna_cli import __version__
-from gdna_cli.formats.avatar import Avatar, pose_transforms
 from gdna_cli.fileio import atomic_output
+from gdna_cli.formats.avatar import Avatar, pose_transforms
 from gdna_cli.formats.conventions import TO_GLTF
 from gdna_cli.geometry import top_k_weights
 

@@ -15,7 +15,6 @@ from gdna_cli.formats.avatar import META_TAG, read_avatar
 from gdna_cli.formats.conventions import TO_GLTF
 from gdna_cli.formats.ply import BASE_PROPS, face_block, ply_header
 
-
 MESH_FORMATS = ("ply", "obj")
 
 

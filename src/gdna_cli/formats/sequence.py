@@ -28,7 +28,7 @@ class PoseSequence:
     def num_frames(self) -> int:
         return int(self.rotvec.shape[0])
 
-    def frames(self, spec: str | None) -> "PoseSequence":
+    def frames(self, spec: str | None) -> PoseSequence:
         """A slice of frames, ``a:b:step`` in Python's slice syntax (``None`` or ``""`` keeps all)."""
         if not spec:
             return self

@@ -15,7 +15,7 @@ Shapes: B subjects, N points, K candidates per point, J bones, G = D*H*W grid vo
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F

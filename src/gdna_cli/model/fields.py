@@ -14,8 +14,8 @@ import dataclasses
 import torch
 import torch.nn as nn
 
-from gdna_cli.model import deformer
 from gdna_cli.config import ModelConfig
+from gdna_cli.model import deformer
 from gdna_cli.model.grids import sample_volume, smoothstep_in_cells
 from gdna_cli.model.nets.generator import StyleGenerator3D
 from gdna_cli.model.nets.mlp import ImplicitMLP, SizeWarp, SkinningField, encoded_size, positional_encoding

@@ -14,7 +14,7 @@ than the grid spacing that fall between samples.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch

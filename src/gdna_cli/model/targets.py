@@ -16,9 +16,8 @@ import dataclasses
 import numpy as np
 import torch
 
-from gdna_cli.geometry import barycentric, inside, signed_distance
 from gdna_cli.config import PriorSampling
-from gdna_cli.geometry import vertex_normals
+from gdna_cli.geometry import barycentric, inside, signed_distance, vertex_normals
 
 
 @dataclasses.dataclass
@@ -40,7 +39,7 @@ class BodyTargets:
     occupancy_points: torch.Tensor  # (S, R, 3) around the canonical body
     occupancy_labels: torch.Tensor  # (S, R) 1 inside the naked canonical body
 
-    def to(self, device: torch.device | str) -> "BodyTargets":
+    def to(self, device: torch.device | str) -> BodyTargets:
         return BodyTargets(**{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)})
 
 

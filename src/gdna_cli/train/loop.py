@@ -18,8 +18,16 @@ from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir
 from gdna_cli.model.targets import body_targets
 from gdna_cli.train.averaging import WeightAverage
-from gdna_cli.train.checkpoints import (CHECKPOINT_NAME, check_scans, checkpoint_state, open_run, restore, save_checkpoint,
-                                        tidy_resumed_run, weights_digest)
+from gdna_cli.train.checkpoints import (
+    CHECKPOINT_NAME,
+    check_scans,
+    checkpoint_state,
+    open_run,
+    restore,
+    save_checkpoint,
+    tidy_resumed_run,
+    weights_digest,
+)
 from gdna_cli.train.coarse import StageOneLoss, learning_rate, make_optimizer, set_learning_rates, warm_up
 from gdna_cli.train.ddp import Distributed, main_first, setup_distributed, wrap_module
 
