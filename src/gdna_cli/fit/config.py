@@ -91,6 +91,7 @@ class FitConfig:
     # facing to one of four directions (the depth axis is not always the thinnest when posed),
     # but a posed body's principal axes can be ~45 deg off its facing: with four yaws benchmark
     # scan s0008_p01 ended at v2v 264 mm, with these eight (45 deg apart) at 27 mm.
+    second_up_ratio: float = 0.8  # +-pc2 are up hypotheses too when its robust extent is >= this x pc1's: a T-pose's arm span is ~1.0-1.08 x its height (tests/upright_cases.py), an A-pose's width ~0.6 x
     yaws_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
     # Start poses: library names (a-pose is the rig's rest pose) or start_bends names. The four bends took the benchmark's mean from 50.5 to 45.3 mm (s0001_p00 78 -> 17,
     # s0002_p01 121 -> 54 mm; s0006_p00 121 -> 159, s0008_p00 41 -> 61 mm) at 1.5x the time.
@@ -176,6 +177,8 @@ class FitConfig:
     # samples are ~1 cm apart).
     tip_neighbours: int = 8
     tip_max_edge: float = 0.05
+    tip_bridge_gap: float = 0.15  # separate parts (>= tip_min_part of the samples) joined across gaps up to this (m): tests/upright_cases.py's decimated parts lie 3-6 cm apart
+    tip_min_part: float = 0.005  # a hand of a 1k-face character is ~2% of the samples; stray debris clusters stay apart
     # Geman-McClure scale of the distances (metres) between the scan's tips and the body tips
     # matched to them one to one. A scan's hand touching the hip or thigh is not an extremity (on
     # the 40 scans of two benchmark sets 18 of 200 tips were missed, 4 spurious), so body tips

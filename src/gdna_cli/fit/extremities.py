@@ -25,6 +25,50 @@ def knn_graph(points: np.ndarray, neighbours: int, max_edge: float):
     return g.maximum(g.T)
 
 
+def bridge_parts(points: np.ndarray, graph, max_gap: float, min_size: int):
+    """The graph (N, N) with its connected components of at least min_size points joined where
+    they come nearest (a minimum spanning tree over the components, each edge the closest pair
+    of points between two components, edges longer than max_gap left out).
+
+    A character mesh made of separate parts (head, limbs, torso), or decimated so that the
+    parts' seams open wider than the graph's edges, falls apart into components; geodesics
+    then stop at the largest one (the torso) and its corners pass for the tips. Bridged, the
+    distances run from the torso into every part, as across the seams of one surface.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
+    from scipy.spatial import cKDTree
+
+    _, label = connected_components(graph, directed=False)
+    sizes = np.bincount(label)
+    big = np.flatnonzero(sizes >= min_size)
+    if len(big) < 2:
+        return graph
+    members = [np.flatnonzero(label == c) for c in big]
+    k = len(big)
+    gap = np.full((k, k), np.inf)
+    pair = {}
+    for i in range(k - 1):
+        tree = cKDTree(points[members[i]])
+        for j in range(i + 1, k):
+            d, idx = tree.query(points[members[j]], k=1, workers=1)
+            m = int(np.argmin(d))
+            gap[i, j] = d[m]
+            pair[i, j] = (int(members[i][idx[m]]), int(members[j][m]))
+    weights = np.where(np.isfinite(gap) & (gap <= max_gap), np.maximum(gap, 1e-9), 0.0)
+    tree = minimum_spanning_tree(coo_matrix(np.triu(weights, 1))).tocoo()
+    if tree.nnz == 0:
+        return graph
+    rows, cols, w = [], [], []
+    for i, j, length in zip(tree.row, tree.col, tree.data):
+        a, b = pair[min(i, j), max(i, j)]
+        rows += [a, b]
+        cols += [b, a]
+        w += [length, length]
+    bridges = coo_matrix((w, (rows, cols)), shape=graph.shape).tocsr()
+    return (graph + bridges).tocsr()
+
+
 def mesh_graph(vertices: np.ndarray, faces: np.ndarray):
     """Symmetric sparse graph (V, V) of a triangle mesh's edges weighted by their lengths."""
     from scipy.sparse import coo_matrix

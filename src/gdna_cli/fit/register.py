@@ -105,8 +105,7 @@ def prepare(scan: RawScan, body: BodyModel, config: FitConfig, *, units: str = "
     inliers = samples[keep]
     if len(inliers) < config.min_points:
         raise ScanError(f"{scan.path}: fewer than {config.min_points} points left after removing stray points")
-    axes = principal_axes(inliers)
-    up_dirs = [axis_vector(up)] if up != "auto" else [axes[0], -axes[0]]
+    up_dirs, up_names = up_hypotheses(inliers, up, config)
     height = robust_extent(inliers, up_dirs[0], config.extent_quantile)
     if units == "auto":
         unit_name, scale = infer_units(height, config)
@@ -121,7 +120,7 @@ def prepare(scan: RawScan, body: BodyModel, config: FitConfig, *, units: str = "
     lo, hi = np.quantile(inliers, [config.extent_quantile, 1 - config.extent_quantile], axis=0)
     centre = (lo + hi) / 2
     work = (inliers - centre) * scale
-    rots, labels = start_orientations(up_dirs, work, front, config.yaws_deg)
+    rots, labels = start_orientations(up_dirs, work, front, config.yaws_deg, up_names)
     poses = start_poses or {"a-pose": np.zeros((body.num_bones, 3), np.float32)}
     hyp_rot = torch.tensor(np.repeat(rots, len(poses), 0), dtype=torch.float32)
     hyp_pose = torch.tensor(np.stack([p for _ in rots for p in poses.values()]), dtype=torch.float32)
@@ -138,11 +137,31 @@ def prepare(scan: RawScan, body: BodyModel, config: FitConfig, *, units: str = "
                    tips=torch.tensor(scan_tips(work, config), dtype=torch.float32))
 
 
+def up_hypotheses(points: np.ndarray, up: str, config: FitConfig) -> tuple[list[np.ndarray], list[str]]:
+    """The up directions to try (unit (3,) each) and their names ("+pc1", ...) for samples (N, 3).
+
+    Given --up, that axis alone. Otherwise both signs of the longest principal axis, and both
+    signs of the second when its robust extent is at least config.second_up_ratio x the first's
+    (a T-pose: the arm span is about the height, and which of the two is the longer principal
+    axis is a matter of sleeves, hands and hair).
+    """
+    if up != "auto":
+        return [axis_vector(up)], [up]
+    axes = principal_axes(points)
+    dirs, names = [axes[0], -axes[0]], ["+pc1", "-pc1"]
+    first, second = (robust_extent(points, a, config.extent_quantile) for a in axes[:2])
+    if second >= config.second_up_ratio * first:
+        dirs += [axes[1], -axes[1]]
+        names += ["+pc2", "-pc2"]
+    return dirs, names
+
+
 def scan_tips(points: np.ndarray, config: FitConfig) -> np.ndarray:
     """(E, 3) geodesic extremities of working-frame samples (N, 3), farthest first."""
-    from gdna_cli.fit.extremities import geodesic_extremities, knn_graph
+    from gdna_cli.fit.extremities import bridge_parts, geodesic_extremities, knn_graph
 
     graph = knn_graph(points, config.tip_neighbours, config.tip_max_edge)
+    graph = bridge_parts(points, graph, config.tip_bridge_gap, max(1, int(config.tip_min_part * len(points))))
     index, _ = geodesic_extremities(points, graph, config.tip_count, config.tip_radius)
     return points[index]
 
@@ -163,14 +182,16 @@ def body_tips(body: BodyModel, config: FitConfig) -> torch.Tensor:
     return _BODY_TIPS[key]
 
 
-def start_orientations(up_dirs: list[np.ndarray], points: np.ndarray, front: str, yaws_deg) -> tuple[np.ndarray, list[str]]:
-    """(H, 3, 3) body -> working rotations and labels: each up direction x each facing.
+def start_orientations(up_dirs: list[np.ndarray], points: np.ndarray, front: str, yaws_deg,
+                       up_names: list[str] | None = None) -> tuple[np.ndarray, list[str]]:
+    """(H, 3, 3) body -> working rotations and labels: each up direction (named by up_names) x each facing.
 
     The facing starts along the thinnest horizontal principal direction of points (N, 3) and
     turns by every yaw (or is the --front axis).
     """
     rots, labels = [], []
-    for up in up_dirs:
+    up_names = up_names or [f"{'+' if u[np.argmax(np.abs(u))] > 0 else '-'}pc1" for u in up_dirs]
+    for up, up_name in zip(up_dirs, up_names):
         up = up / np.linalg.norm(up)
         if front != "auto":
             f = axis_vector(front)
@@ -189,7 +210,7 @@ def start_orientations(up_dirs: list[np.ndarray], points: np.ndarray, front: str
             r[:, 1] = -f  # the body faces -Y
             r[:, 0] = np.cross(r[:, 1], r[:, 2])
             rots.append(r)
-            labels.append(f"up {nearest_axis(up)} ({'+' if up[np.argmax(np.abs(up))] > 0 else '-'}pc1), {lab}")
+            labels.append(f"up {nearest_axis(up)} ({up_name}), {lab}")
     return np.stack(rots), labels
 
 
