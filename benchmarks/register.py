@@ -1,7 +1,7 @@
 """Benchmark body registration (`gdna fit --body-only`) on synthetic scans with GT bodies.
 
 Usage: python benchmarks/register.py DATA [--count 20] [--seed 0] [--threads 1] [--library-starts N]
-[--keep DIR]
+[--keep DIR] [--only ID ...]
 DATA is a `gdna synth` folder (e.g. `gdna synth --subjects 10 --poses-per-subject 2 --seed 7
 --out /tmp/reg20`). Each scan gets a random rotation (one of the 24 axis-aligned frames times a
 random turn about the body's up), a unit change (m, cm, mm in turn) and 1% outliers (debris
@@ -78,6 +78,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--library-starts", type=int, default=None,
                     help="start poses from the pose library (FitConfig.library_starts; default: the config's)")
+    ap.add_argument("--only", action="append", default=[], metavar="ID",
+                    help="register only this scan of the first --count (repeatable); the others' frames are "
+                    "still drawn, so it gets the frame, unit and debris of a full run")
     ap.add_argument("--keep", type=Path, default=None, help="write each scan's outputs (overlay.png, ...) to KEEP/<id>")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a number field of FitConfig (--set weight_pose=0.001) or of one of its "
@@ -122,6 +125,8 @@ def main() -> None:
         for k, sid in enumerate(ids):
             mesh = trimesh.load(args.data / "scans" / f"{sid}.ply", process=False)
             v, f, rot, factor, unit, up = perturb(np.asarray(mesh.vertices), np.asarray(mesh.faces), rng, k)
+            if args.only and sid not in args.only:
+                continue
             path = Path(tmp) / f"{sid}.ply"
             trimesh.Trimesh(v, f, process=False).export(path)
             start = time.perf_counter()
