@@ -13,8 +13,7 @@ from typer.testing import CliRunner
 
 from gdna_cli.cli import app
 from gdna_cli.fit.config import DEFAULT_STAGES, RegistrationConfig
-from gdna_cli.fit.scan import (RawScan, ScanError, infer_units, inlier_mask, load_scan, nearest_axis,
-                               principal_axes, robust_extent)
+from gdna_cli.fit.scan import RawScan, ScanError, infer_units, inlier_mask, load_scan, nearest_axis, principal_axes, robust_extent
 
 runner = CliRunner()
 
@@ -101,7 +100,8 @@ def test_principal_axis_of_a_standing_body_is_its_up_axis(naked, up):
     moved = v @ p  # rows: P^T x
     axis = principal_axes(moved)[0]
     assert nearest_axis(axis).lstrip("-") == up.lstrip("-")
-    assert robust_extent(moved, axis, 0.0) == pytest.approx(v[:, 2].max() - v[:, 2].min(), rel=0.02)  # the axis tilts with the posed leg
+    # the axis tilts with the posed leg
+    assert robust_extent(moved, axis, 0.0) == pytest.approx(v[:, 2].max() - v[:, 2].min(), rel=0.02)
 
 
 def test_normalising_rotation_is_a_proper_signed_permutation():
@@ -311,8 +311,8 @@ def test_params_reproduce_the_body_in_the_normalised_frame(fitted, body):
 
 
 def test_outputs_are_written_and_readable(fitted, tmp_path, body):
-    from gdna_cli.formats.params import read_params
     from gdna_cli.fit.command import write_registration
+    from gdna_cli.formats.params import read_params
 
     reg, *_ = fitted
     written = write_registration(reg, tmp_path / "out", overlay=False)

@@ -6,8 +6,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -184,9 +184,9 @@ def params_arrays(reg: Registration) -> dict:
 
 def write_registration(reg: Registration, out: Path, *, overlay: bool = True) -> list[Path]:
     """Write body.ply, body.npz, metrics.json and overlay.png to out; all or none."""
+    from gdna_cli.fileio import atomic_output, ensure_output_dir
     from gdna_cli.formats.meshes import write_mesh
     from gdna_cli.formats.params import write_npz_deterministic
-    from gdna_cli.fileio import atomic_output, ensure_output_dir
     from gdna_cli.render import save_png
 
     image = None
@@ -252,9 +252,9 @@ def register_folder(folder: Path, *, units: str = "auto", up: str = "auto", fron
     skipped with a line: its params cannot describe it in its own frame (the contract is metres).
     Per-scan metrics go to ``<id>.fit.json``. Returns counts.
     """
-    from gdna_cli.progress import advance, progress_bar
-    from gdna_cli.formats.params import ScanParams, write_params
     from gdna_cli.body import RIG
+    from gdna_cli.formats.params import ScanParams, write_params
+    from gdna_cli.progress import advance, progress_bar
 
     scans = folder_scans(folder)
     if not scans:

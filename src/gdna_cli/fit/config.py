@@ -64,6 +64,9 @@ class RegistrationConfig:
     min_height_m: float = 0.5
     max_height_m: float = 2.5
     typical_height_m: float = 1.7
+    # ours: +-pc2 are up hypotheses too when its robust extent is >= this x pc1's (a T-pose's arm span
+    # is ~1.0-1.08 x its height, an A-pose's width ~0.6 x; tests/upright_cases.py).
+    second_up_ratio: float = 0.8
     # ours: benchmark set, 4 -> 8 yaws took s0008_p01 264 -> 27 mm (docs/registration.md).
     yaws_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
     # ours: library names or start_bends names; benchmark set 50.5 -> 45.3 mm with the bends (docs/registration.md).
@@ -98,6 +101,11 @@ class RegistrationConfig:
     # ours: the samples' surface graph: nearest neighbours, edges up to this long (m; samples ~1 cm apart).
     tip_neighbours: int = 8
     tip_max_edge: float = 0.05
+    # ours: separate parts (>= tip_min_part of the samples) joined across gaps up to this (m) before the
+    # tips are found (tests/upright_cases.py: decimated parts lie 3-6 cm apart).
+    tip_bridge_gap: float = 0.15
+    # ours: a hand of a 1k-face character is ~2% of the samples; stray debris clusters stay apart
+    tip_min_part: float = 0.005
     # ours: Geman-McClure scale (m) of matched tips; benchmark set 27.7 -> 26.0 mm at 0.3 (from 0.2).
     tip_sigma: float = 0.3
     # ours: matched tips this close (m) cost nothing; objective floor 18.7 -> 16.2 mm (docs/registration.md).
