@@ -118,16 +118,20 @@ def main() -> None:
     print(f"{'search':>34} {'seconds':>8} {'points/s':>10} {'speed-up':>9} {'converged':>10}")
     rows = [("(a) ours: grid, then MLP refinement", t_ours, refined), ("(b) SNARF-style: MLP every iteration", t_snarf, slow)]
     for name, sec, roots in rows:
-        print(f"{name:>34} {sec:>8.2f} {args.points / sec:>10.0f} {t_snarf / sec:>9.2f} {float(roots.valid.float().mean()):>10.3f}")
+        print(f"{name:>34} {sec:>8.2f} {args.points / sec:>10.0f} {t_snarf / sec:>9.2f} "
+              f"{float(roots.valid.float().mean()):>10.3f}")
     print(f"roots converged in both: {int(both.sum())}; within 1 mm after refinement: {agree:.4f} "
-          f"(grid roots before refinement: {float((gap_raw < AGREEMENT_TOL).float().mean()):.4f}); median gap {float(gap.median()):.2e} m")
-    print(f"points solved by (b) also solved by (a): {solved_by_ours:.5f}; (b)'s roots with a root of (a) within 1 mm: {roots_found:.4f}")
+          f"(grid roots before refinement: {float((gap_raw < AGREEMENT_TOL).float().mean()):.4f}); "
+          f"median gap {float(gap.median()):.2e} m")
+    print(f"points solved by (b) also solved by (a): {solved_by_ours:.5f}; "
+          f"(b)'s roots with a root of (a) within 1 mm: {roots_found:.4f}")
     print(f"peak RSS after (a): {mem_ours:.2f} GB; after (b): {peak_rss_gb():.2f} GB")
     figures = {"benchmark": "deformer", "points": args.points, "init_bones": k, "threads": args.threads,
                "seconds_ours": round(t_ours, 3), "seconds_snarf": round(t_snarf, 3), "speedup": round(t_snarf / t_ours, 2),
                "points_per_second_ours": round(args.points / t_ours), "points_per_second_snarf": round(args.points / t_snarf),
                "roots_within_1mm": round(agree, 4),
-               "snarf_solved_by_ours": round(solved_by_ours, 5), "snarf_roots_found_by_ours": round(roots_found, 4), "peak_rss_gb_ours": round(mem_ours, 3),
+               "snarf_solved_by_ours": round(solved_by_ours, 5), "snarf_roots_found_by_ours": round(roots_found, 4),
+               "peak_rss_gb_ours": round(mem_ours, 3),
                "meets_targets": bool(t_ours <= TARGET_SECONDS and t_snarf / t_ours >= TARGET_SPEEDUP and agree > TARGET_AGREEMENT
                                      and mem_ours < TARGET_PEAK_GB)}
     print(json.dumps(figures))

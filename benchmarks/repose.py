@@ -67,7 +67,7 @@ def main() -> None:
         pass
     start = time.perf_counter()
     checksum = 0.0
-    for v, n in iter_reposed(avatar, rotvec, transl):
+    for v, _n in iter_reposed(avatar, rotvec, transl):
         checksum += float(v[0, 0])
     ours = args.frames / (time.perf_counter() - start)
     start = time.perf_counter()

@@ -89,7 +89,8 @@ def main() -> None:
     chamfer_mm = max(d[0] for d in dists) * 1e3
     max_mm = max(d[1] for d in dists) * 1e3
     print(f"gdna sample at {args.resolution}^3, {what}; {args.count} avatars after a warm-up, {args.threads} thread(s)")
-    print(f"{'precision':>9} {'s/avatar':>9} {'vertices':>9} {'peak RSS GB':>12} {'target/actual s':>16} {'target/actual GB':>17}")
+    print(f"{'precision':>9} {'s/avatar':>9} {'vertices':>9} {'peak RSS GB':>12} {'target/actual s':>16} "
+          f"{'target/actual GB':>17}")
     for name, r in rows.items():
         sec = float(np.mean(r["seconds"]))
         print(f"{name:>9} {sec:>9.2f} {int(np.mean(r['vertices'])):>9} {r['peak_rss_gb']:>12.2f} "

@@ -7,7 +7,8 @@ root search, implicit correction, occupancy, auxiliaries, warp loss, backward, c
 Adam. Both precisions start from the same warmed-up weights and see the same batches; their
 losses are printed side by side. Without DATA, 8 synthetic subjects are made in a temporary
 folder first. With --checkpoint (a cpu-small run on DATA), the steps start from its trained
-weights instead of the warm-ups (minutes faster, and the state a long run spends its time in). Target (the core issue): at most 1.5 s per step on the 2-core machine.
+weights instead of the warm-ups (minutes faster, and the state a long run spends its time in).
+Target (the core issue): at most 1.5 s per step on the 2-core machine.
 """
 
 from __future__ import annotations
@@ -116,7 +117,8 @@ def main() -> None:
             rows[name] = run_steps(copy.deepcopy(base), targets, cfg, batches, args.steps, args.warmup, optimizer_state,
                                    first_step)
     fp, bf = rows["float32"], rows["bf16 autocast"]
-    print(f"stage-one training step, cpu-small, batch {batch} x {config.sampling.near_per_step + config.sampling.uniform_per_step} "
+    print(f"stage-one training step, cpu-small, batch {batch} x "
+          f"{config.sampling.near_per_step + config.sampling.uniform_per_step} "
           f"points, {args.threads} threads, {args.steps} timed steps after {args.warmup}, from {start}")
     print(f"{'precision':>14} {'s/step':>8} {'speed-up':>9} {'target/actual':>14} {'occ loss first':>15} {'occ loss last':>14}")
     for name, (sec, occ) in rows.items():

@@ -27,7 +27,8 @@ CMU_CLIPS = {
     "cmu-01-03": ("01_03.bvh", 0, None, "CMU subject 01, trial 03 (playground)"),
 }
 CMU_SUBSAMPLE = 4
-CMU_CREDIT = "CMU Graphics Lab Motion Capture Database, mocap.cs.cmu.edu (BVH conversion by B. Hahne, via Debian assimp-testmodels)"
+CMU_CREDIT = ("CMU Graphics Lab Motion Capture Database, mocap.cs.cmu.edu "
+              "(BVH conversion by B. Hahne, via Debian assimp-testmodels)")
 
 
 class Rig:

@@ -31,10 +31,12 @@ def main() -> None:
         for name in library_names():
             seq = load_pose(name, bone_names=body.bone_names)
             t = seq.num_frames // 2
-            verts = body.posed_vertices(betas, torch.from_numpy(seq.rotvec[t : t + 1]), torch.from_numpy(seq.transl[t : t + 1]))[0].numpy()
+            verts = body.posed_vertices(betas, torch.from_numpy(seq.rotvec[t : t + 1]),
+                                        torch.from_numpy(seq.transl[t : t + 1]))[0].numpy()
             frame = fit_frame(verts, yaws_deg=(0.0, SIDE_YAW_DEG))
             for yaw, view in ((0.0, "front"), (SIDE_YAW_DEG, "side")):
-                images.append(render_normal_map(verts, faces, yaw_deg=yaw, size=args.size, frame=frame, background=(255, 255, 255)))
+                images.append(render_normal_map(verts, faces, yaw_deg=yaw, size=args.size, frame=frame,
+                                                background=(255, 255, 255)))
                 labels.append(f"{name} [{t}/{seq.num_frames}] {view}")
     sheet = contact_sheet(images, labels, columns=6)
     save_png(args.out, sheet)

@@ -12,7 +12,8 @@ CMU_DIR = "/usr/share/assimp/models/BVH"
 def posed_joints(body, seq):
     with torch.no_grad():
         rest = body.rest(body.neutral_betas())
-        a = body.bone_transforms(rest.joints.expand(seq.num_frames, -1, -1), torch.from_numpy(seq.rotvec), torch.from_numpy(seq.transl))
+        a = body.bone_transforms(rest.joints.expand(seq.num_frames, -1, -1), torch.from_numpy(seq.rotvec),
+                                 torch.from_numpy(seq.transl))
         return body.posed_joints(rest.joints, a)
 
 
@@ -88,9 +89,12 @@ def test_cmu_import_units_and_grounding(body, cmu_clip):
     ("garbage", "expected 'HIERARCHY'"),
     ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 x\n", "expected a number"),
     ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Xrotation Yrotation Wrotation\n}\n", "unknown channel"),
-    ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n}\nMOTION\nFrames: 2\nFrame Time: 0.1\n1 2 3\n", "promises 2 frames"),
-    ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n}\nMOTION\nFrames: 1\nFrame Time: 0\n1 2 3\n", "bad frame time"),
-    ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n}\nMOTION\nFrames: 1\nFrame Time: 0.1\n1 nan 3\n", "NaN"),
+    ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n}\n"
+     "MOTION\nFrames: 2\nFrame Time: 0.1\n1 2 3\n", "promises 2 frames"),
+    ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n}\n"
+     "MOTION\nFrames: 1\nFrame Time: 0\n1 2 3\n", "bad frame time"),
+    ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n}\n"
+     "MOTION\nFrames: 1\nFrame Time: 0.1\n1 nan 3\n", "NaN"),
     ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n", "unexpected end of file"),
 ])
 def test_parse_errors(text, msg):
@@ -99,7 +103,8 @@ def test_parse_errors(text, msg):
 
 
 def test_extra_frames_are_ignored():
-    text = "HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n}\nMOTION\nFrames: 1\nFrame Time: 0.1\n1 2 3\n4 5 6\n"
+    text = ("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n}\n"
+            "MOTION\nFrames: 1\nFrame Time: 0.1\n1 2 3\n4 5 6\n")
     assert parse_bvh(text).frames.shape == (1, 3)
 
 

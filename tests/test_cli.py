@@ -83,7 +83,8 @@ def test_synth_bad_output_folders(tmp_path):
 
 def test_train_bad_input(tmp_path):
     assert_one_line_error(*run("train", str(tmp_path / "nope"), "--out", str(tmp_path / "r")), "no such dataset folder")
-    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "fine"), "choose coarse, detail or all")
+    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "fine"),
+                          "choose coarse, detail or all")
     assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "detail"), "not built yet",
                           prefix="gdna train --stage detail:")
     bad = tmp_path / "bad.toml"

@@ -47,7 +47,7 @@ def test_fine_stage_sample(tmp_path: Path, body) -> None:
 
 
 @pytest.fixture(scope="module")
-def small_ds(small_data: Path, body) -> ScanDataset:
+def small_ds(small_data: Path, body) -> ScanDataset:  # noqa: F811  (small_data: the fixture imported above)
     return ScanDataset(small_data, config=SMALL, body=body, seed=7, repeats=2, prepare=False)
 
 
@@ -107,7 +107,7 @@ def test_ranks_see_the_same_samples(small_ds: ScanDataset) -> None:
     small_ds.set_epoch(0)
 
 
-def test_bone_transforms_reproduce_scan(small_ds: ScanDataset, small_data: Path, body) -> None:
+def test_bone_transforms_reproduce_scan(small_ds: ScanDataset, small_data: Path, body) -> None:  # noqa: F811
     from gdna_cli.body import linear_blend_skinning
 
     rest = body.rest(small_ds.betas).vertices  # (N, V, 3)

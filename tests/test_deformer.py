@@ -72,7 +72,8 @@ def test_roots_reproduce_the_posed_points(use_grid):
     posed = forward(canon, weights_fn, transforms)
     bones = torch.tensor([0, 1])
     if use_grid:
-        grid = build_skinning_grid(weights_fn, transforms, torch.tensor([-1.2, -1.2, -0.3]), torch.tensor([1.2, 1.2, 0.3]), (16, 96, 96))
+        grid = build_skinning_grid(weights_fn, transforms, torch.tensor([-1.2, -1.2, -0.3]), torch.tensor([1.2, 1.2, 0.3]),
+                                   (16, 96, 96))
         blended_fn = grid_blended_fn(grid)
         config = BroydenConfig()  # Fast-SNARF settings
     else:
@@ -80,7 +81,8 @@ def test_roots_reproduce_the_posed_points(use_grid):
         config = BroydenConfig(max_iter=50, tol=1e-5, diverge=1.0)
     roots = search_roots(posed[None], transforms, bones, blended_fn, config)
     subject = torch.zeros(roots.x[0].reshape(-1, 3).shape[0], dtype=torch.long)
-    d = (blended_fn(roots.x[0].reshape(-1, 3), subject)[..., :3] @ roots.x[0].reshape(-1, 3, 1))[..., 0] + blended_fn(roots.x[0].reshape(-1, 3), subject)[..., 3]
+    d = ((blended_fn(roots.x[0].reshape(-1, 3), subject)[..., :3] @ roots.x[0].reshape(-1, 3, 1))[..., 0]
+         + blended_fn(roots.x[0].reshape(-1, 3), subject)[..., 3])
     err = (d.reshape(-1, 2, 3) - posed[:, None]).norm(dim=-1)
     found = (roots.valid[0] & (err < 1e-4)).any(-1)
     assert found.float().mean() > 0.99
@@ -178,7 +180,8 @@ def test_multi_subject_batch_matches_single_subjects():
         one = search_roots(posed[i : i + 1], transforms[i : i + 1], torch.tensor([0, 1]),
                            field_blended_fn(weights_fn, transforms[i : i + 1]), TIGHT)
         assert torch.equal(one.valid[0], both.valid[i])
-        assert torch.allclose(torch.where(one.valid[0, ..., None], one.x[0], 0), torch.where(both.valid[i, ..., None], both.x[i], 0), atol=1e-8)
+        assert torch.allclose(torch.where(one.valid[0, ..., None], one.x[0], 0),
+                              torch.where(both.valid[i, ..., None], both.x[i], 0), atol=1e-8)
 
 
 def test_posed_normals_match_finite_differences_of_a_posed_surface():
@@ -221,7 +224,8 @@ def test_refined_grid_roots_match_the_field_roots():
     transforms = two_bone_transforms(torch.tensor(math.radians(70)))
     canon = arm_points(3000, seed=1)
     posed = forward(canon, weights_fn, transforms)[None]
-    grid = build_skinning_grid(weights_fn, transforms, torch.tensor([-1.2, -1.2, -0.3]), torch.tensor([1.2, 1.2, 0.3]), (4, 12, 12))
+    grid = build_skinning_grid(weights_fn, transforms, torch.tensor([-1.2, -1.2, -0.3]), torch.tensor([1.2, 1.2, 0.3]),
+                               (4, 12, 12))
     roots = search_roots(posed, transforms, torch.tensor([0, 1]), grid_blended_fn(grid), BroydenConfig())
 
     def field_error(r):

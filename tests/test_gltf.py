@@ -104,7 +104,8 @@ def test_gltf_skinning_of_the_file_reproduces_our_lbs(canon, tmp_path):
     anim = doc["animations"][0]
     values = {}
     for ch in anim["channels"]:
-        values[(ch["target"]["node"], ch["target"]["path"])] = accessor_array(doc, binary, anim["samplers"][ch["sampler"]]["output"])
+        values[(ch["target"]["node"], ch["target"]["path"])] = accessor_array(doc, binary,
+                                                                              anim["samplers"][ch["sampler"]]["output"])
     # The same top-4 weights through our LBS give the reference.
     idx, w4 = top_weights(canon.weights)
     dense = np.zeros_like(canon.weights)

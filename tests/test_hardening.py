@@ -19,7 +19,8 @@ J = 31
 
 def nested_bvh(depth: int) -> str:
     """A chain of ``depth`` joints, each the child of the one before, one frame of zeros."""
-    lines = ["HIERARCHY", "ROOT j0", "{", "OFFSET 0 0 0", "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+    lines = ["HIERARCHY", "ROOT j0", "{", "OFFSET 0 0 0",
+             "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
     for i in range(1, depth):
         lines += [f"JOINT j{i}", "{", "OFFSET 0 1 0", "CHANNELS 3 Zrotation Xrotation Yrotation"]
     lines += ["End Site", "{", "OFFSET 0 1 0", "}"] + ["}"] * depth
@@ -196,7 +197,7 @@ def test_library_warnings_do_not_print_before_a_clean_error(tmp_path, monkeypatc
     import gdna_cli.commands as commands
 
     def warn_then_fail(*args, **kwargs):
-        warnings.warn("a numpy-style warning", RuntimeWarning)
+        warnings.warn("a numpy-style warning", RuntimeWarning, stacklevel=2)
         raise GdnaError("the real problem")
 
     def to_stderr(message, category, filename, lineno, file=None, line=None):

@@ -104,7 +104,8 @@ def test_mise_gives_the_dense_mesh(modelfile):
     betas, z = modelfile.train_betas[:1], modelfile.train_latents["z_shape"][:1]
     v_mise, f_mise, stats = extract_canonical_mesh(m, betas, z, LOW)
     v_dense, f_dense, dense = extract_canonical_mesh(m, betas, z, dataclasses.replace(LOW, base_resolution=64))
-    # One step from 32^3: the Lipschitz band (issue 21) leaves 2.85x fewer queries here (over 3x with the fixed band, which missed thin parts).
+    # One step from 32^3: the Lipschitz band (issue 21) leaves 2.85x fewer queries here
+    # (over 3x with the fixed band, which missed thin parts).
     assert dense.queries == dense.dense_queries and stats.queries < dense.queries / 2.5
     # Values MISE never evaluated are interpolated; where the level crosses them the vertex moves a little.
     from gdna_cli.evaluate.chamfer import chamfer

@@ -158,8 +158,8 @@ def test_library_files_ship_in_the_wheel(tmp_path):
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(root)],
-                         capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path),
+                          str(root)], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     (wheel,) = tmp_path.glob("gdna_cli-*.whl")
     names = zipfile.ZipFile(wheel).namelist()

@@ -43,7 +43,8 @@ def test_quaternion_has_nonnegative_w_and_unit_norm():
 
 def test_euler_zyx_round_trip_and_order():
     g = torch.Generator().manual_seed(2)
-    angles = (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) * torch.tensor([2 * math.pi, math.pi * 0.98, 2 * math.pi])
+    angles = ((torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5)
+              * torch.tensor([2 * math.pi, math.pi * 0.98, 2 * math.pi]))
     r = euler_to_matrix(angles, "ZYX")
     assert torch.allclose(matrix_to_euler_zyx(r), angles, atol=1e-9)
     # Channel order means R = Rz @ Ry @ Rx.

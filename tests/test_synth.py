@@ -37,7 +37,7 @@ def test_layout_and_splits(dataset):
     splits = doc["splits"]
     assert sorted(sum(splits.values(), [])) == sorted(doc["ids"])
     # Split by subject: both poses of a subject are in the same split.
-    for name, ids in splits.items():
+    for _name, ids in splits.items():
         for sid in ids:
             assert all(other in ids for other in doc["ids"] if doc["subjects"][other] == doc["subjects"][sid])
     assert all(len(splits[s]) > 0 for s in ("train", "val", "test"))

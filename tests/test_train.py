@@ -25,7 +25,8 @@ TINY = dataclasses.replace(
                               lr_decay_steps=40, aux_steps=10, skinning_warmup_steps=20,
                               occupancy_warmup_steps=20, skinning_prior=PriorSampling(count=2000, occupancy_count=2000),
                               log_every=1, eval_points=2000, checkpoint_seconds=1e9),
-    sampling=SamplingConfig(near_count=4000, uniform_count=2000, surface_count=500, views=0, near_per_step=500, uniform_per_step=100),
+    sampling=SamplingConfig(near_count=4000, uniform_count=2000, surface_count=500, views=0, near_per_step=500,
+                            uniform_per_step=100),
 )
 
 
@@ -200,7 +201,8 @@ def test_two_process_ddp_run_ends_with_identical_weights(data, tmp_path):
     )
     script = tmp_path / "worker.py"
     script.write_text(
-        "import json, os, sys\nfrom pathlib import Path\nfrom gdna_cli.config import load_config\nfrom gdna_cli.train.loop import train\n"
+        "import json, os, sys\nfrom pathlib import Path\nfrom gdna_cli.config import load_config\n"
+        "from gdna_cli.train.loop import train\n"
         "if __name__ == '__main__':  # the cache workers are spawned and import this script again\n"
         "    out = train(Path(sys.argv[1]), Path(sys.argv[2]), load_config(sys.argv[3]), progress=False)\n"
         "    Path(sys.argv[4], f\"rank{os.environ['RANK']}.json\").write_text(json.dumps(out))\n"
@@ -332,7 +334,8 @@ def test_latent_codes_and_style_layers_learn_from_the_zero_start():
     assert float(core.generator.norm0.style.weight.grad.abs().sum()) > 0  # ... then the style layers
     rates = sorted(g["lr"] for g in opt.param_groups)
     assert rates == sorted([cfg.train.lr, cfg.train.lr_latent, cfg.train.lr_grid])
-    assert learning_rate(cfg.train.lr_decay_steps, cfg, cfg.train.lr_latent) == pytest.approx(cfg.train.lr_latent * cfg.train.lr_min_ratio)
+    assert (learning_rate(cfg.train.lr_decay_steps, cfg, cfg.train.lr_latent)
+            == pytest.approx(cfg.train.lr_latent * cfg.train.lr_min_ratio))
 
 
 def test_shared_grid_is_one_learned_field_for_all_subjects():

@@ -6,8 +6,9 @@ Presets:
 - ``cpu-small`` (default): sized so that stage one trains on a 2-core CPU in about two hours.
 
 Every field notes its origin. ``load_config`` reads a preset name or a TOML file whose tables
-(``[model]``, ``[train]``, ``[sampling]``) override a preset (``preset = "cpu-small"`` at the top picks the base); unknown keys, wrong
-types and values outside a field's choices (its ``Literal`` type) are refused with one line.
+(``[model]``, ``[train]``, ``[sampling]``) override a preset (``preset = "cpu-small"`` at the top
+picks the base); unknown keys, wrong types and values outside a field's choices (its ``Literal``
+type) are refused with one line.
 """
 
 from __future__ import annotations
@@ -176,8 +177,8 @@ class ModelConfig:
 class TrainConfig:
     batch_size: int = 16  # reference: 16 per GPU
     lr: float = 1e-3  # reference: Adam 1e-3
-    lr_grid: float = 1e-2  # ours: the shared feature grid (a grid cell sees few points per step: feature grids take ~10x the MLP rate)
-    lr_latent: float = 1e-2  # ours: the auto-decoder codes (reference: lr); each code sees a gradient only when its scan is in the batch
+    lr_grid: float = 1e-2  # ours: the shared feature grid (a cell sees few points per step: feature grids take ~10x the MLP rate)
+    lr_latent: float = 1e-2  # ours: auto-decoder codes (reference: lr); a code sees a gradient only when its scan is in the batch
     lr_decay_steps: int = 100_000  # ours: cosine decay to lr_min over this many steps
     lr_min_ratio: float = 0.1
     grad_clip: float = 0.1  # reference
@@ -185,7 +186,7 @@ class TrainConfig:
     w_bone_occupancy: float = 1.0  # reference, first epoch only
     w_joint_skinning: float = 10.0  # reference, first epoch only
     w_body_skinning: float = 10.0  # ours: the skinning prior (body weights around the body) (0 = the reference)
-    body_skinning_steps: int = 1_000_000  # ours: ... for this many steps (the whole run; the reference's auxiliaries stop after aux_steps)
+    body_skinning_steps: int = 1_000_000  # ours: ... for this many steps (whole run; reference auxiliaries stop after aux_steps)
     skinning_warmup_steps: int = 300  # ours: fit the skinning field to the body model's weights before step 1 (0 = the reference)
     skinning_prior: PriorSampling = dataclasses.field(default_factory=PriorSampling)  # ours: where those weights are sampled
     skinning_warmup_lr: float = 1e-2
@@ -244,7 +245,7 @@ CPU_SMALL = Config(
         occupancy_activation="relu",  # Softplus(100) costs ~3x ReLU on this CPU (reference.md)
         skinning_width=64,
         skinning_depth=3,
-        skinning_encoding_frequencies=3,  # ours: a 64x3 net on raw xyz is too smooth (skinning L1 vs GT 0.46 -> 0.17 after warm-up)
+        skinning_encoding_frequencies=3,  # ours: a 64x3 net on raw xyz is too smooth (warmed-up skinning L1 vs GT 0.46 -> 0.17)
         warp_width=64,
         warp_depth=3,
         skinning_grid=(48, 12, 48),

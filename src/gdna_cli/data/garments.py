@@ -310,15 +310,18 @@ class Top:
         hips_z = frame.joints["Hips"][2]
         neck_z = frame.joints["Neck"][2]
         if label == "tight-top":
-            sleeve, thick, loose, flare = rng.uniform(0.85, 1.0), rng.uniform(2, 3.5) * MM, rng.uniform(0.5, 3) * MM, rng.uniform(0, 4) * MM
+            sleeve, thick, loose, flare = (rng.uniform(0.85, 1.0), rng.uniform(2, 3.5) * MM, rng.uniform(0.5, 3) * MM,
+                                           rng.uniform(0, 4) * MM)
             hem = hips_z - rng.uniform(0.0, 0.08)
             relief = rng.uniform(1.0, 2.5) * MM
         elif label == "t-shirt":
-            sleeve, thick, loose, flare = rng.uniform(0.18, 0.42), rng.uniform(2.5, 4) * MM, rng.uniform(4, 14) * MM, rng.uniform(4, 15) * MM
+            sleeve, thick, loose, flare = (rng.uniform(0.18, 0.42), rng.uniform(2.5, 4) * MM, rng.uniform(4, 14) * MM,
+                                           rng.uniform(4, 15) * MM)
             hem = hips_z - rng.uniform(0.02, 0.14)
             relief = rng.uniform(2.0, 4.5) * MM
         else:  # jacket / hoodie: thick, long sleeves, longer hem, higher collar
-            sleeve, thick, loose, flare = rng.uniform(0.93, 1.04), rng.uniform(8, 16) * MM, rng.uniform(8, 22) * MM, rng.uniform(5, 20) * MM
+            sleeve, thick, loose, flare = (rng.uniform(0.93, 1.04), rng.uniform(8, 16) * MM, rng.uniform(8, 22) * MM,
+                                           rng.uniform(5, 20) * MM)
             hem = hips_z - rng.uniform(0.08, 0.22)
             relief = rng.uniform(3.0, 5.0) * MM
         collar = rng.uniform(0.0, 0.03) if label != "jacket" else rng.uniform(0.03, 0.07)

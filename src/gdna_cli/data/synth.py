@@ -254,7 +254,8 @@ def pose_subject(subj: CanonicalSubject, body, rotvec: np.ndarray, transl: np.nd
         lift = -float(posed[:, 2].min())  # the scan stands on z = 0
         transl = transl + np.array([0.0, 0.0, lift], np.float32)
         posed[:, 2] += lift
-        naked = body.posed_vertices(torch.from_numpy(subj.betas)[None], torch.from_numpy(rotvec)[None], torch.from_numpy(transl)[None])[0]
+        naked = body.posed_vertices(torch.from_numpy(subj.betas)[None], torch.from_numpy(rotvec)[None],
+                                    torch.from_numpy(transl)[None])[0]
     return posed.numpy(), naked.numpy(), transl
 
 
@@ -371,8 +372,10 @@ def synthesize(out: Path, subjects: int, poses_per_subject: int, seed: int = 0, 
             prev = json.loads(existing.read_text())
         except (OSError, ValueError):
             raise GdnaError(f"{existing}: exists but is not a readable dataset.json; choose another --out") from None
-        if prev.get("seed") != seed or prev.get("generator") != GENERATOR_VERSION or prev.get("poses_per_subject") != poses_per_subject:
-            raise GdnaError(f"{out}: holds a dataset made with other settings (seed, poses per subject or generator); choose another --out")
+        if (prev.get("seed") != seed or prev.get("generator") != GENERATOR_VERSION
+                or prev.get("poses_per_subject") != poses_per_subject):
+            raise GdnaError(f"{out}: holds a dataset made with other settings (seed, poses per subject or generator); "
+                            "choose another --out")
     for sub in ("scans", "gt", PROGRESS_DIR):
         ensure_output_dir(out / sub)
     from gdna_cli.body import load_body_model

@@ -25,7 +25,8 @@ def posed_iou(core, dataset, targets: BodyTargets, config: Config, seed: int) ->
     ious = []
     for i, entry in enumerate(dataset.entries):
         verts, faces = load_scan_mesh(entry.mesh_path)
-        pts, gt = held_out_points(verts, faces, config, np.random.default_rng([seed, 7919, i]))  # distinct from every training draw
+        # the generator [seed, 7919, i] is distinct from every training draw
+        pts, gt = held_out_points(verts, faces, config, np.random.default_rng([seed, 7919, i]))
         pred = posed_inside(core, dataset, targets, i, pts)
         ious.append((pred & gt).sum() / max((pred | gt).sum(), 1))
     return float(np.mean(ious))

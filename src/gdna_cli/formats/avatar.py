@@ -214,7 +214,8 @@ def read_avatar(path: Path | str) -> Avatar:
     except json.JSONDecodeError:
         raise AvatarError(f"{name}: damaged avatar metadata (not valid JSON)") from None
     if not isinstance(meta, dict) or meta.get("kind") != AVATAR_KIND:
-        raise AvatarError(f"{name}: not a gdna avatar file (metadata kind {meta.get('kind') if isinstance(meta, dict) else None!r})")
+        raise AvatarError(f"{name}: not a gdna avatar file "
+                          f"(metadata kind {meta.get('kind') if isinstance(meta, dict) else None!r})")
     if meta.get("format_version") != AVATAR_FORMAT_VERSION:
         raise AvatarError(f"{name}: avatar format version {meta.get('format_version')!r}; this gdna-cli reads version "
                           f"{AVATAR_FORMAT_VERSION}")
@@ -246,7 +247,8 @@ def read_avatar(path: Path | str) -> Avatar:
             provenance=meta.get("provenance") or {}, name=name,
         )
     except (KeyError, TypeError, ValueError) as exc:
-        raise AvatarError(f"{name}: damaged avatar metadata ({type(exc).__name__}: {str(exc).splitlines()[0][:80] if str(exc) else ''})") from None
+        raise AvatarError(f"{name}: damaged avatar metadata "
+                          f"({type(exc).__name__}: {str(exc).splitlines()[0][:80] if str(exc) else ''})") from None
 
 
 def _split_header(data: bytes, name: str) -> tuple[str, bytes]:
@@ -394,5 +396,6 @@ def body_avatar(body, betas=None, *, canonical: bool = False) -> Avatar:
     return make_avatar(
         v, f, vertex_normals(v, f), body.skinning_weights.numpy(), bone_names=body.bone_names, parents=body.parents,
         rest_joints=joints[0].numpy(), canonical_transforms=a_c[0].numpy(), betas=betas[0].numpy(),
-        model_id=f"body-model anny {anny_version()}", provenance={"source": "body model", "pose": "canonical" if canonical else "rest"},
+        model_id=f"body-model anny {anny_version()}",
+        provenance={"source": "body model", "pose": "canonical" if canonical else "rest"},
     )

@@ -183,7 +183,8 @@ def parse_bvh(text: str, name: str = "BVH") -> BvhMotion:
     frames = np.asarray(values, dtype=np.float64).reshape(int(num_frames), width)
     if not np.isfinite(frames).all():
         raise PoseFormatError(f"{name}: motion data contains NaN or infinite values")
-    skeleton = BvhSkeleton(names, parents, np.asarray(offsets, dtype=np.float64), channels, np.asarray(end_sites, dtype=np.float64))
+    skeleton = BvhSkeleton(names, parents, np.asarray(offsets, dtype=np.float64), channels,
+                           np.asarray(end_sites, dtype=np.float64))
     return BvhMotion(skeleton, frames, float(frame_time))
 
 

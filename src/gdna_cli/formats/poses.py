@@ -72,7 +72,8 @@ def read_pose_npz(path: Path) -> PoseSequence:
                 raise PoseFormatError(f"{name}: not a pose file, missing keys {', '.join(missing)}")
             version = int(data["format_version"]) if "format_version" in data.files else POSE_FORMAT_VERSION
             if version > POSE_FORMAT_VERSION:
-                raise PoseFormatError(f"{name}: pose format version {version} is newer than this gdna-cli supports ({POSE_FORMAT_VERSION})")
+                raise PoseFormatError(f"{name}: pose format version {version} is newer than this gdna-cli supports "
+                                      f"({POSE_FORMAT_VERSION})")
             rotvec = real_array(data["rotvec"], "rotvec", name, PoseFormatError)
             transl = real_array(data["transl"], "transl", name, PoseFormatError)
             if rotvec.ndim == 2:  # one frame stored without its frame axis

@@ -308,7 +308,8 @@ def refine_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, tra
     out_x, out_j, valid = out_x.reshape(b, n, k, 3), out_j.reshape(b, n, k, 3, 3), valid.reshape(b, n, k)
     if rep is not None:  # repeats take their representative's result
         out_x = torch.where(roots.valid[..., None], torch.gather(out_x, 2, rep[..., None].expand(b, n, k, 3)), out_x)
-        out_j = torch.where(roots.valid[..., None, None], torch.gather(out_j, 2, rep[..., None, None].expand(b, n, k, 3, 3)), out_j)
+        out_j = torch.where(roots.valid[..., None, None],
+                            torch.gather(out_j, 2, rep[..., None, None].expand(b, n, k, 3, 3)), out_j)
         valid = roots.valid & torch.gather(valid, 2, rep)
     return Roots(out_x, valid, out_j, iters)
 

@@ -39,7 +39,8 @@ class GDNAModel(nn.Module):
         c = config
         self.generator = StyleGenerator3D(c.z_shape_dim, c.generator_channels, c.generator_base)
         feat = c.generator_channels[-1] + c.shared_grid_channels
-        self.shared_grid = nn.Parameter(torch.zeros(1, c.shared_grid_channels, *c.shared_grid_shape)) if c.shared_grid_channels else None
+        self.shared_grid = (nn.Parameter(torch.zeros(1, c.shared_grid_channels, *c.shared_grid_shape))
+                            if c.shared_grid_channels else None)
         self.occupancy = ImplicitMLP(
             encoded_size(c.encoding_frequencies) + feat, 1, c.occupancy_width, c.occupancy_depth, c.occupancy_skip,
             activation=c.occupancy_activation, softplus_beta=c.softplus_beta, weight_norm=c.weight_norm,
@@ -119,8 +120,12 @@ class GDNAModel(nn.Module):
         return PosedQuery(candidates.max(dim=-1).values, roots, candidates)
 
     def _logits_rows(self, x: torch.Tensor, subject: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
-        """Occupancy logits of canonical points given by rows, in x's dtype (also under autocast). x: (M, 3), subject: (M,) -> (M,)."""
+        """Occupancy logits of canonical points given by rows, in x's dtype (also under autocast).
+
+        x: (M, 3), subject: (M,) -> (M,).
+        """
         out = x.new_empty(len(x))
         for s, rows in deformer.per_subject(subject):
-            out = out.index_put((rows,), self.occupancy_logits(x[rows][None], betas[s : s + 1], volume[s : s + 1])[0][0].to(out.dtype))
+            out = out.index_put((rows,),
+                                self.occupancy_logits(x[rows][None], betas[s : s + 1], volume[s : s + 1])[0][0].to(out.dtype))
         return out

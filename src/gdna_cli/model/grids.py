@@ -29,7 +29,8 @@ def sample_volume(volume: torch.Tensor, x: torch.Tensor, box_min: torch.Tensor, 
     return out[:, :, :, 0, 0].transpose(1, 2)
 
 
-def smoothstep_in_cells(x: torch.Tensor, box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+def smoothstep_in_cells(x: torch.Tensor, box_min: torch.Tensor, box_max: torch.Tensor,
+                        shape: tuple[int, int, int]) -> torch.Tensor:
     """Points moved inside their grid cell so that a trilinear lookup at them blends the cell's corners
     with smoothstep weights 3t^2 - 2t^3 instead of t: values C1 across cell faces (no facets in normals).
 

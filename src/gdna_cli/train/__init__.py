@@ -1,1 +1,3 @@
-"""Training (no heavy imports here): loop (the loop), coarse (stage one's losses, warm-ups, schedule), checkpoints, ddp, averaging, plots."""
+"""Training (no heavy imports here): loop (the loop), coarse (stage one's losses, warm-ups, schedule),
+checkpoints, ddp, averaging, plots.
+"""

@@ -2,8 +2,8 @@
 
 One step over a batch of scans:
   posed occupancy BCE at 2000 near-surface + 250 uniform points per scan
-  + (first aux_steps steps, the reference's first epoch) bone occupancy (points on bones are inside) and joint skinning (half on each
-    adjacent bone at joints)
+  + (first aux_steps steps, the reference's first epoch) bone occupancy (points on bones are inside)
+    and joint skinning (half on each adjacent bone at joints)
   + (ours, first body_skinning_steps steps) the skinning prior around the body
   + warp loss (shaped canonical body vertices -> the neutral body's) + latent L2,
 weighted as in the reference (config.TrainConfig). Adam, gradient clipping, cosine schedule.
