@@ -209,3 +209,65 @@ def test_library_warnings_do_not_print_before_a_clean_error(tmp_path, monkeypatc
         warnings.simplefilter("always")
         code, out = run("render", tmp_path / "x.ply", "--out", tmp_path / "r")
     assert_one_line_error(code, out, "the real problem")
+
+
+# --------------------------------------------------------------------------------------
+# Checkpoints: every field checked before anything of the run is touched
+# --------------------------------------------------------------------------------------
+
+
+def _checkpoint(tmp_path, **changes):
+    import torch
+
+    from gdna_cli.config import CPU_SMALL
+    from gdna_cli.train.checkpoints import CHECKPOINT_VERSION
+
+    net = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(net.parameters())
+    state = {"kind": "gdna-checkpoint", "version": CHECKPOINT_VERSION, "config": CPU_SMALL.to_dict(),
+             "model": net.state_dict(), "optimizer": opt.state_dict(), "step": 4, "epoch": 1, "position": 2,
+             "seconds": 1.5, "ids": ["a", "b"], "rng": {"torch": torch.get_rng_state(), "warp": torch.get_rng_state()}}
+    for key, value in changes.items():
+        if value is None:
+            del state[key]
+        else:
+            state[key] = value
+    path = tmp_path / "checkpoint.pt"
+    torch.save(state, path)
+    return path, net, opt
+
+
+@pytest.mark.parametrize("changes,needle", [
+    ({"step": -5}, "step"), ({"epoch": -1}, "epoch"), ({"position": "x"}, "position"), ({"seconds": float("nan")}, "seconds"),
+    ({"ids": [1, 2]}, "ids"), ({"optimizer": None}, "optimizer"), ({"model": {"weight": "no tensor"}}, "model"),
+    ({"rng": {"torch": 3}}, "rng"), ({"config": None}, "config"),
+])
+def test_a_tampered_checkpoint_is_refused_by_field(tmp_path, changes, needle):
+    from gdna_cli.train.checkpoints import load_checkpoint
+
+    path, _, _ = _checkpoint(tmp_path, **changes)
+    with pytest.raises(GdnaError, match=needle):
+        load_checkpoint(path)
+
+
+def test_a_valid_checkpoint_loads(tmp_path):
+    from gdna_cli.train.checkpoints import load_checkpoint
+
+    path, _, _ = _checkpoint(tmp_path)
+    assert load_checkpoint(path)["step"] == 4
+
+
+@pytest.mark.parametrize("what", ["shape", "optimizer"])
+def test_a_checkpoint_of_another_model_is_one_line_on_restore(tmp_path, what):
+    import torch
+
+    from gdna_cli.train.checkpoints import load_checkpoint, restore
+
+    other = torch.nn.Linear(3, 2)
+    if what == "shape":
+        path, _, _ = _checkpoint(tmp_path, model=torch.nn.Linear(4, 2).state_dict())
+    else:
+        path, _, _ = _checkpoint(tmp_path, optimizer=torch.optim.Adam(torch.nn.Linear(3, 2).parameters()).state_dict()
+                                 | {"param_groups": []})
+    with pytest.raises(GdnaError, match="checkpoint.pt"):
+        restore(load_checkpoint(path), other, torch.optim.Adam(other.parameters()))

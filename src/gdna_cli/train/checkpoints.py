@@ -7,6 +7,7 @@ keeps the position within the epoch, the RNG states and the weight average.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from pathlib import Path
@@ -49,7 +50,48 @@ def load_checkpoint(path: Path) -> dict:
         raise GdnaError(f"{path}: not a readable gdna checkpoint ({type(exc).__name__})") from None
     if not isinstance(state, dict) or state.get("kind") != "gdna-checkpoint" or state.get("version") != CHECKPOINT_VERSION:
         raise GdnaError(f"{path}: not a gdna-cli checkpoint (or from another version)")
+    problem = checkpoint_problem(state)
+    if problem:
+        raise GdnaError(f"{path}: damaged checkpoint ({problem}); nothing of the run was changed")
     return state
+
+
+def _is_count(value, least: int = 0) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
+
+
+def _tensor_dict(value) -> bool:
+    return isinstance(value, dict) and all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in value.items())
+
+
+def checkpoint_problem(state: dict) -> str | None:
+    """What is wrong with a checkpoint's fields (types, ranges), or None. Shapes are checked on restore."""
+    import math
+
+    for key in ("step", "epoch"):
+        if not _is_count(state.get(key)):
+            return f"{key} must be a count >= 0, got {state.get(key)!r}"
+    if not _is_count(state.get("position"), least=-1):
+        return f"position must be an index >= -1, got {state.get('position')!r}"
+    seconds = state.get("seconds")
+    if not isinstance(seconds, (int, float)) or not math.isfinite(seconds) or seconds < 0:
+        return f"seconds must be a finite time >= 0, got {seconds!r}"
+    ids = state.get("ids")
+    if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+        return "ids must be a list of scan ids"
+    if not isinstance(state.get("config"), dict):
+        return "config is missing"
+    if not _tensor_dict(state.get("model")):
+        return "model must be a state dict of tensors"
+    optimizer = state.get("optimizer")
+    if not isinstance(optimizer, dict) or not {"state", "param_groups"} <= optimizer.keys():
+        return "optimizer state is missing"
+    rng = state.get("rng")
+    if not isinstance(rng, dict) or not all(isinstance(rng.get(k), torch.Tensor) for k in ("torch", "warp")):
+        return "rng must hold the torch and warp generator states"
+    if "average" in state and not _tensor_dict(state["average"]):
+        return "average must be a state dict of tensors"
+    return None
 
 
 def open_run(out_dir: Path, config: Config, resume: bool) -> dict | None:
@@ -72,13 +114,29 @@ def check_scans(state: dict | None, ids: list, path: Path, data_dir: Path) -> No
         raise GdnaError(f"{path}: was trained on other scans than {data_dir}")
 
 
-def restore(state: dict, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[int, int, int, float]:
-    """Load the weights, the optimiser and the global torch RNG; returns (step, epoch, position, seconds)."""
-    model.load_state_dict(state["model"])
-    optimizer.load_state_dict(state["optimizer"])
-    counters = state["step"], state["epoch"], state["position"], state["seconds"]
-    torch.set_rng_state(state["rng"]["torch"])
-    return counters
+def restore(state: dict, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+            path: Path | str = CHECKPOINT_NAME) -> tuple[int, int, int, float]:
+    """Load the weights, the optimiser and the global torch RNG; returns (step, epoch, position, seconds).
+
+    A checkpoint whose tensors or optimiser do not fit the model is a one-line GdnaError naming ``path``;
+    nothing else of the run is touched before this.
+    """
+    with fitting(path):
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"]["torch"])
+    return state["step"], state["epoch"], state["position"], state["seconds"]
+
+
+@contextlib.contextmanager
+def fitting(path: Path | str):
+    """Loading a checkpoint's states into the run's objects: a misfit is a one-line GdnaError naming ``path``."""
+    try:
+        yield
+    except (RuntimeError, ValueError, KeyError, TypeError) as exc:
+        text = str(exc).strip()
+        first = text.splitlines()[0][:120] if text else type(exc).__name__
+        raise GdnaError(f"{path}: checkpoint does not fit this model and data ({first})") from None
 
 
 def tidy_resumed_run(out_dir: Path, log_path: Path, step: int) -> None:

@@ -22,6 +22,7 @@ from gdna_cli.train.checkpoints import (
     CHECKPOINT_NAME,
     check_scans,
     checkpoint_state,
+    fitting,
     open_run,
     restore,
     save_checkpoint,
@@ -68,15 +69,17 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     optimizer = make_optimizer(model, config)
     step, epoch, position, seconds = 0, 0, 0, 0.0
     if state is not None:
-        step, epoch, position, seconds = restore(state, model, optimizer)
+        step, epoch, position, seconds = restore(state, model, optimizer, ckpt_path)
     else:
         warm_up(model, targets, dataset.betas.to(dev), config)
     noise = torch.Generator().manual_seed(t.seed + 1)
     if state is not None:
-        noise.set_state(state["rng"]["warp"])
+        with fitting(ckpt_path):
+            noise.set_state(state["rng"]["warp"])
     runner = wrap_module(StageOneLoss(model, targets, config, noise), dist)
     # after DDP's broadcast of rank 0's weights, so every rank averages the same weights
-    average = _weight_average(model, t.weight_average_decay, state)
+    with fitting(ckpt_path):
+        average = _weight_average(model, t.weight_average_decay, state)
 
     def checkpoint() -> None:
         if dist.main:
