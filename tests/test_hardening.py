@@ -271,3 +271,23 @@ def test_a_checkpoint_of_another_model_is_one_line_on_restore(tmp_path, what):
                                  | {"param_groups": []})
     with pytest.raises(GdnaError, match="checkpoint.pt"):
         restore(load_checkpoint(path), other, torch.optim.Adam(other.parameters()))
+
+
+def test_a_scan_with_one_absurd_vertex_drops_it_with_a_notice(body):
+    from gdna_cli.fit.scan import scan_from_arrays
+
+    v = body.rest(body.neutral_betas()).vertices[0].numpy().astype(np.float64)
+    f = body.faces.numpy()
+    v[10] = 1e30
+    scan = scan_from_arrays(v, f, name="far.ply")
+    assert len(scan.vertices) == len(v) - 1 and np.abs(scan.vertices).max() < 10
+    assert scan.faces.max() < len(scan.vertices) and len(scan.faces) < len(f)
+    assert any("1 vertex" in n and "far" in n for n in scan.notices)
+
+
+def test_a_scan_that_is_all_far_points_is_still_refused_clearly():
+    from gdna_cli.fit.scan import scan_from_arrays
+
+    rng = np.random.default_rng(0)
+    with pytest.raises(GdnaError, match="line"):
+        scan_from_arrays(np.outer(rng.random(500), [1.0, 2.0, 3.0]))

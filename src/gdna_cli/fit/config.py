@@ -54,6 +54,9 @@ class RegistrationConfig:
     max_faces: int = 2_000_000  # the issue: "> 2M faces" are subsampled with a notice
     # ours: 2nd (3rd) principal extent below this fraction of the 1st is a line (a plane).
     degenerate_ratio: float = 1e-3
+    # ours: vertices farther from the median point than this x the median distance are dropped with a notice
+    # (a person's median radius is ~0.5 m: 50 m out is no part of a scan; issue 20's vertex at 1e30).
+    far_outlier_factor: float = 100.0
     # ours: drop a sample whose k-th neighbour distance exceeds factor x the median (scale-free).
     outlier_neighbours: int = 8
     outlier_factor: float = 4.0

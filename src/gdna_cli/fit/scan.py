@@ -60,7 +60,11 @@ def scan_from_arrays(vertices, faces=None, config: RegistrationConfig = Registra
 
 
 def _checked(scan: RawScan, config: RegistrationConfig) -> RawScan:
-    """Check a scan, and keep a random ``config.max_faces`` of its faces when it has more (with a notice)."""
+    """Check a scan, and keep a random ``config.max_faces`` of its faces when it has more (with a notice).
+
+    Vertices absurdly far from the rest (``config.far_outlier_factor``) are dropped first, with a notice.
+    """
+    scan = drop_far_vertices(scan, config.far_outlier_factor)
     check_scan(scan, config)
     faces = scan.faces
     if faces is not None and len(faces) > config.max_faces:
@@ -102,6 +106,33 @@ def _read_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     if isinstance(loaded, trimesh.PointCloud):
         return np.asarray(loaded.vertices, np.float64), None
     raise ScanError(f"{path}: not a mesh or point cloud ({type(loaded).__name__})")
+
+
+def drop_far_vertices(scan: RawScan, factor: float) -> RawScan:
+    """The scan without vertices farther than ``factor`` x the median distance from the median point.
+
+    Faces touching a dropped vertex go with it; the other faces are re-indexed. Non-finite or empty
+    scans are left to :func:`check_scan`.
+    """
+    v = scan.vertices
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or not np.isfinite(v).all():
+        return scan
+    dist = np.linalg.norm(v - np.median(v, 0), axis=1)
+    scale = np.median(dist)
+    far = dist > factor * scale if scale > 0 else np.zeros(len(v), bool)
+    if not far.any() or far.all():
+        return scan
+    keep = np.flatnonzero(~far)
+    faces = scan.faces
+    if faces is not None:
+        remap = np.full(len(v), -1, np.int64)
+        remap[keep] = np.arange(len(keep))
+        faces = remap[faces[(~far[faces]).all(1)]]
+        faces = faces if len(faces) else None
+    n = int(far.sum())
+    notice = (f"{scan.path.name}: dropped {n} vertex{'es' * (n > 1)} far from the rest "
+              f"(up to {dist.max():.3g} from the median point, {factor:g} x the median distance)")
+    return dataclasses.replace(scan, vertices=v[keep], faces=faces, notices=[*scan.notices, notice])
 
 
 def check_scan(scan: RawScan, config: RegistrationConfig) -> None:
