@@ -195,6 +195,8 @@ def sample(
                                         "Default: on where the hardware has native bf16 (CPUs with AMX or AVX512-BF16, "
                                         "CUDA GPUs that support it): 1.2x faster here, meshes within 0.3 mm "
                                         "(benchmarks/sample.py). --no-bf16 for float32 everywhere."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the outputs of another run (other settings) "
+                                   "in --out as a whole; without it such a folder is refused."),
 ) -> None:
     """Sample new avatars from a trained model: rigged canonical avatar files, renders, posed meshes."""
     from gdna_cli.commands import SampleRequest, run_sample
@@ -202,7 +204,7 @@ def sample(
     parsed = parse_betas(betas)[0].numpy() if betas is not None else None
     written = run_sample(SampleRequest(model=model, count=count, out=out, seed=seed, resolution=resolution, pose=pose,
                                        fmt=fmt, truncation=truncation, render=not no_render, shard=shard, betas=parsed,
-                                       device=device, bf16=bf16))
+                                       device=device, bf16=bf16, overwrite=overwrite))
     avatars = [p for p in written if p.suffix == ".ply" and p.parent == out]
     names = "" if not avatars else f" ({avatars[0].name})" if len(avatars) == 1 else f" ({avatars[0].name} ... {avatars[-1].name})"
     typer.echo(f"wrote {len(written)} file{'s' * (len(written) != 1)} to {out}: {len(avatars)} "
@@ -218,11 +220,13 @@ def repose(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for frame_0000.ply ... or the .glb."),
     frames: Optional[str] = typer.Option(None, "--frames", help="Frames to use, a:b:step (Python slice)."),
     fmt: str = typer.Option("ply", "--format", help="ply|obj: one mesh per frame; glb: one rigged, animated file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the outputs of another run (other settings) "
+                                   "in --out as a whole; without it such a folder is refused."),
 ) -> None:
     """Repose an avatar file to a pose, a BVH clip or a library motion (linear blend skinning; no network)."""
     from gdna_cli.commands import run_repose
 
-    written, seq = run_repose(avatar, pose, out, frames=frames, fmt=fmt)
+    written, seq = run_repose(avatar, pose, out, frames=frames, fmt=fmt, overwrite=overwrite)
     if len(written) == 1:
         typer.echo(f"wrote {written[0]} ({seq.num_frames} frames at {seq.fps:g} fps)")
     else:
@@ -281,11 +285,13 @@ def render(
                                         "the default), 4 or any N; a turntable's frames (default 36)."),
     size: int = typer.Option(512, "--size", help="Image side in pixels."),
     turntable: bool = typer.Option(False, "--turntable", help="Write an animated GIF turning around the mesh."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the outputs of another run (other settings) "
+                                   "in --out as a whole; without it such a folder is refused."),
 ) -> None:
     """Render meshes as camera-space normal maps (orthographic, framed on the body; gDNA's colours)."""
     from gdna_cli.commands import run_render
 
-    written = run_render(meshes, out, views=views, size=size, turntable=turntable)
+    written = run_render(meshes, out, views=views, size=size, turntable=turntable, overwrite=overwrite)
     typer.echo(f"wrote {len(written)} renders to {out}: " + ", ".join(p.name for p in written[:8])
                + (" ..." if len(written) > 8 else ""))
 

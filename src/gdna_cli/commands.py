@@ -2,7 +2,8 @@
 
 The computation is the Python API's (:mod:`gdna_cli.api`); this module adds the files and progress bars.
 Each ``run_*`` function validates everything it can before any expensive work or any write,
-writes every file atomically, and returns the list of paths it wrote.
+writes its files as one output set (:class:`gdna_cli.fileio.output_set`: locked, staged, moved into place
+whole, with a manifest), and returns the list of paths it wrote.
 """
 
 from __future__ import annotations
@@ -67,20 +68,26 @@ def pose_label(pose: str) -> str:
 
 
 def run_repose(avatar_path: Path, pose: str, out: Path, *, frames: str | None = None, fmt: str = "ply",
-               show_progress: bool = True) -> tuple[list[Path], object]:
+               show_progress: bool = True, overwrite: bool = False) -> tuple[list[Path], object]:
     """Repose an avatar file; returns (written paths, the pose sequence used)."""
     from gdna_cli.api import resolve_pose
     from gdna_cli.formats.avatar import read_avatar
-    from gdna_cli.fileio import ensure_output_dir
+    from gdna_cli.fileio import file_sha256, output_set
     from gdna_cli.formats.gltf import write_glb
 
     fmt = check_format(fmt)
     avatar = read_avatar(avatar_path)
     seq = resolve_pose(avatar, pose, frames, avatar_name=str(avatar_path))
-    ensure_output_dir(out)
-    if fmt == "glb":
-        return [write_glb(out / f"{Path(avatar_path).stem}_{pose_label(pose)}.glb", avatar, seq.rotvec, seq.transl, seq.fps)], seq
-    return write_posed_frames(avatar, seq, out, fmt, show_progress=show_progress), seq
+    glb_name = f"{Path(avatar_path).stem}_{pose_label(pose)}.glb"
+    planned = [glb_name] if fmt == "glb" else [f"frame_{t:04d}.{fmt}" for t in range(seq.num_frames)]
+    settings = {"avatar": Path(avatar_path).name, "avatar_sha256": file_sha256(avatar_path), "pose": pose,
+                "frames": frames, "format": fmt}
+    with output_set(out, "repose", settings, overwrite=overwrite, planned=planned) as outs:
+        if fmt == "glb":
+            written = [write_glb(outs.dir / glb_name, avatar, seq.rotvec, seq.transl, seq.fps)]
+        else:
+            written = write_posed_frames(avatar, seq, outs.dir, fmt, show_progress=show_progress)
+    return outs.final(written), seq
 
 
 # --------------------------------------------------------------------------------------
@@ -108,11 +115,11 @@ def write_gif(path: Path, frames: np.ndarray, seconds_per_frame: float) -> Path:
 
 
 def run_render(meshes: Sequence[Path], out: Path, *, views: int | None = None, size: int = 512, turntable: bool = False,
-               show_progress: bool = True) -> list[Path]:
+               show_progress: bool = True, overwrite: bool = False) -> list[Path]:
     """Normal-map renders of mesh files: <stem>.png (the views side by side), or <stem>.gif with turntable."""
     from gdna_cli.api import render_strip
     from gdna_cli.formats.meshes import read_mesh
-    from gdna_cli.fileio import ensure_output_dir
+    from gdna_cli.fileio import file_sha256, output_set
     from gdna_cli.render import save_png, select_platform, view_yaws
 
     if not meshes:
@@ -129,21 +136,24 @@ def run_render(meshes: Sequence[Path], out: Path, *, views: int | None = None, s
     if dup is not None:
         raise GdnaError(f"two meshes are named {dup!r}: their renders would overwrite each other")
     loaded = [read_mesh(m) for m in meshes]  # every input checked before the output folder exists
-    ensure_output_dir(out)
     select_platform()  # fail early, with the package names, when no offscreen OpenGL works
     yaws = view_yaws(n_views)
+    ext = "gif" if turntable else "png"
+    settings = {"meshes": [Path(m).name for m in meshes], "meshes_sha256": [file_sha256(m) for m in meshes],
+                "views": n_views, "size": size, "turntable": turntable}
     written = []
-    with progress_bar(show_progress) as bar:
+    with output_set(out, "render", settings, overwrite=overwrite, planned=[f"{s}.{ext}" for s in stems]) as outs, \
+            progress_bar(show_progress) as bar:
         task = bar.add_task("render", total=len(meshes)) if bar is not None else None
         for (v, f, n), stem in zip(loaded, stems):
             maps = render_strip(v, f, n, yaws, size)
             if turntable:
-                written.append(write_gif(out / f"{stem}.gif", maps, TURNTABLE_FRAME_S))
+                written.append(write_gif(outs.dir / f"{stem}.gif", maps, TURNTABLE_FRAME_S))
             else:
                 labels = [f"{y:g} deg" for y in yaws] if n_views > 1 else None
-                written.append(save_png(out / f"{stem}.png", side_by_side(maps, labels) if n_views > 1 else maps[0]))
+                written.append(save_png(outs.dir / f"{stem}.png", side_by_side(maps, labels) if n_views > 1 else maps[0]))
             _advance(bar, task)
-    return written
+    return outs.final(written)
 
 
 # --------------------------------------------------------------------------------------
@@ -167,6 +177,7 @@ class SampleRequest:
     device: str | None = None
     bf16: bool | None = None  # None: where the hardware has native bf16 (inference.native_bf16)
     size: int = 512
+    overwrite: bool = False  # replace another run's outputs in out (see fileio.output_set)
 
 
 def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
@@ -181,7 +192,7 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     from gdna_cli.devices import choose_device
     from gdna_cli.formats.avatar import write_avatar
     from gdna_cli.formats.meshes import write_mesh
-    from gdna_cli.fileio import ensure_output_dir
+    from gdna_cli.fileio import ensure_output_dir, output_set
     from gdna_cli.formats.gltf import write_glb
     from gdna_cli.inference import parse_shard, shard_indices
     from gdna_cli.formats.modelfile import default_model_path
@@ -204,32 +215,43 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
         from gdna_cli.formats.poses import load_pose
 
         seq = load_pose(req.pose, rig=model.rig, bone_names=model.bone_names)
-    ensure_output_dir(req.out)
     if req.render:
         select_platform()
     written: list[Path] = []
     renders: list[tuple[str, np.ndarray]] = []
     todo = shard_indices(req.count, shard)
-    with progress_bar(show_progress) as bar:
-        task = bar.add_task("sample", total=len(todo)) if bar is not None else None
-        for k, avatar in iter_samples(model, todo, req.seed, config=config, truncation=req.truncation, betas=req.betas):
-            stem = f"avatar_{k:03d}"
-            written.append(write_avatar(req.out / f"{stem}.ply", avatar))
-            if fmt == "glb":
-                pose_args = (seq.rotvec, seq.transl, seq.fps) if seq is not None else (None, None, 30.0)
-                written.append(write_glb(req.out / f"{stem}.glb", avatar, *pose_args))
-            elif seq is not None:
-                folder = ensure_output_dir(req.out / f"{stem}_{pose_label(req.pose)}")
-                written += write_posed_frames(avatar, seq, folder, fmt, show_progress=False)
-            elif fmt == "obj":
-                written.append(write_mesh(req.out / f"{stem}.obj", avatar.vertices, avatar.faces, avatar.normals))
-            if req.render:
-                strip = side_by_side(render_strip(avatar.vertices, avatar.faces, avatar.normals, FRONT_BACK, req.size))
-                written.append(save_png(req.out / f"{stem}.png", strip))
-                renders.append((stem, strip))
-            _advance(bar, task)
-    if req.render and shard[1] == 1 and renders:
-        from gdna_cli.render import contact_sheet
+    extra = ".glb" if fmt == "glb" else f"_{pose_label(req.pose)}" if seq is not None else ".obj" if fmt == "obj" else None
+    planned = [f"avatar_{k:03d}{e}" for k in todo for e in (".ply", extra, ".png" if req.render else None) if e]
+    planned += ["contact_sheet.png"] if req.render and shard[1] == 1 else []
+    settings = {"seed": req.seed, "count": req.count, "model_id": model.model_id, "resolution": req.resolution,
+                "pose": req.pose, "format": fmt, "truncation": req.truncation, "render": req.render,
+                "size": req.size if req.render else None,
+                "betas": None if req.betas is None else [float(b) for b in np.asarray(req.betas).ravel()],
+                "bf16": config.bf16, "device": device.type}
+    with output_set(req.out, "sample", settings, overwrite=req.overwrite, planned=planned,
+                    shard=f"{shard[0]}/{shard[1]}" if shard[1] > 1 else None,
+                    info={"model_path": str(Path(model_path).resolve())}) as outs:
+        with progress_bar(show_progress) as bar:
+            task = bar.add_task("sample", total=len(todo)) if bar is not None else None
+            for k, avatar in iter_samples(model, todo, req.seed, config=config, truncation=req.truncation, betas=req.betas):
+                stem = f"avatar_{k:03d}"
+                written.append(write_avatar(outs.dir / f"{stem}.ply", avatar))
+                if fmt == "glb":
+                    pose_args = (seq.rotvec, seq.transl, seq.fps) if seq is not None else (None, None, 30.0)
+                    written.append(write_glb(outs.dir / f"{stem}.glb", avatar, *pose_args))
+                elif seq is not None:
+                    folder = ensure_output_dir(outs.dir / f"{stem}_{pose_label(req.pose)}")
+                    written += write_posed_frames(avatar, seq, folder, fmt, show_progress=False)
+                elif fmt == "obj":
+                    written.append(write_mesh(outs.dir / f"{stem}.obj", avatar.vertices, avatar.faces, avatar.normals))
+                if req.render:
+                    strip = side_by_side(render_strip(avatar.vertices, avatar.faces, avatar.normals, FRONT_BACK, req.size))
+                    written.append(save_png(outs.dir / f"{stem}.png", strip))
+                    renders.append((stem, strip))
+                _advance(bar, task)
+        if req.render and shard[1] == 1 and renders:
+            from gdna_cli.render import contact_sheet
 
-        written.append(save_png(req.out / "contact_sheet.png", contact_sheet([r for _, r in renders], [s for s, _ in renders])))
-    return written
+            written.append(save_png(outs.dir / "contact_sheet.png",
+                                    contact_sheet([r for _, r in renders], [s for s, _ in renders])))
+    return outs.final(written)
