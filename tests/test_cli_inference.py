@@ -29,7 +29,7 @@ def avatar_file(body, tmp_path_factory):
 
 def test_sample_writes_avatars_renders_and_rigged_glbs(samples):
     names = sorted(p.name for p in samples.iterdir())
-    assert names == sorted([f"avatar_{k:03d}.{e}" for k in range(3) for e in ("ply", "png", "glb")] + ["contact_sheet.png"])
+    assert names == sorted([f"avatar_{k:03d}.{e}" for k in range(3) for e in ("ply", "png", "glb")] + ["contact_sheet.png", "gdna-run.json"])
     avatars = [read_avatar(samples / f"avatar_{k:03d}.ply") for k in range(3)]
     assert len({a.vertices.shape[0] for a in avatars}) == 3  # distinct people
     assert all(a.provenance["seed"] == 5 and a.provenance["index"] == k for k, a in enumerate(avatars))
@@ -47,7 +47,7 @@ def test_sample_is_reproducible_and_shards_partition_the_run(dev_model_file, sam
         code, text = run("sample", "--model", dev_model_file, "--count", 3, "--out", tmp_path, "--seed", 5,
                          "--resolution", 64, "--no-render", "--shard", shard)
         assert code == 0, text
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"avatar_{k:03d}.ply" for k in range(3)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"avatar_{k:03d}.ply" for k in range(3)] + ["gdna-run.json"]
     for k in range(3):
         assert (tmp_path / f"avatar_{k:03d}.ply").read_bytes() == (samples / f"avatar_{k:03d}.ply").read_bytes()
 
@@ -123,9 +123,9 @@ def test_render_views_and_turntable(avatar_file, tmp_path):
     assert code == 0, text
     im = Image.open(tmp_path / "body.png")
     assert im.size[0] > 4 * 64 and im.size[1] >= 64
-    code, text = run("render", avatar_file, "--out", tmp_path, "--turntable", "--views", 6, "--size", 48)
-    assert code == 0, text
-    gif = Image.open(tmp_path / "body.gif")
+    code, text = run("render", avatar_file, "--out", tmp_path / "gif", "--turntable", "--views", 6, "--size", 48)
+    assert code == 0, text  # its own folder: tmp_path holds the outputs of another render (test_outputs.py)
+    gif = Image.open(tmp_path / "gif" / "body.gif")
     assert gif.n_frames == 6
     code, _ = run("render", avatar_file, "--out", tmp_path / "one", "--views", 1, "--size", 32)
     assert code == 0 and Image.open(tmp_path / "one" / "body.png").size == (32, 32)
@@ -152,7 +152,7 @@ def test_sample_from_a_model_without_a_surface_says_so(body, tmp_path):
     write_model_file(path, model, TINY, body.bone_names, body.neutral_betas(), ["a"])
     out = tmp_path / "out"
     assert_one_line_error(*run("sample", "--model", path, "--count", 2, "--out", out, "--resolution", 32), "no surface")
-    assert not any(out.glob("*.ply"))
+    assert not out.exists()  # the folder this run created goes too
 
 
 def test_the_shipped_default_model_loads_and_is_the_sample_default():

@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 from cli_helpers import assert_one_line_error, run
 
-from gdna_cli.fileio import LOCK_NAME, MANIFEST_NAME
+LOCK_NAME = ".gdna.lock"  # fileio.LOCK_NAME, fileio.MANIFEST_NAME
+MANIFEST_NAME = "gdna-run.json"
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def dead_pid() -> int:
 
 def full_disk_on(monkeypatch, nth: int) -> None:
     """The nth atomic file write (and every later one) fails as on a full disk."""
-    import gdna_cli.fileio as fileio
+    from gdna_cli import fileio
 
     enter = fileio.atomic_output.__enter__
     calls = {"n": 0}
@@ -162,6 +163,21 @@ def test_shards_of_one_run_share_a_folder_and_merge_the_manifest(dev_model_file,
     assert doc["files"] == ["avatar_000.ply", "avatar_001.ply", "avatar_002.ply"] and doc["shards"] == ["0/2", "1/2"]
     code, text = run(*sample_args(dev_model_file, out, "--count", 3, "--seed", 5, "--shard", "1/2"))
     assert_one_line_error(code, text, "another run")  # a shard of another run is another run
+
+
+def test_a_render_with_other_settings_needs_overwrite(avatar_file, tmp_path):
+    from gdna_cli import render
+
+    try:
+        render.select_platform()
+    except render.RendererUnavailable as exc:
+        pytest.skip(str(exc))
+    out = tmp_path / "r"
+    assert run("render", avatar_file, "--out", out, "--size", 32)[0] == 0
+    assert_one_line_error(*run("render", avatar_file, "--out", out, "--size", 48), "--overwrite")
+    code, text = run("render", avatar_file, "--out", out, "--size", 48, "--turntable", "--views", 2, "--overwrite")
+    assert code == 0, text
+    assert visible(out) == ["body.gif", MANIFEST_NAME]  # the old body.png went with its run
 
 
 # --------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Atomic file output (nothing half-written is ever left behind), output folders and file digests."""
+"""Atomic file output, output folders, output sets (one run's files, all or none) and file digests."""
 
 from __future__ import annotations
 
@@ -165,6 +165,7 @@ class output_set:
         self.files: list[str] = []
         self._created: Path | None = None
         self._locked = False
+        self._moved: list[Path] = []
 
     # ----- the lock
 
@@ -191,7 +192,8 @@ class output_set:
                     continue
                 here = holder.get("host") == _host()
                 if here and isinstance(holder["pid"], int) and not _pid_alive(holder["pid"]):
-                    self.lock.unlink(missing_ok=True)  # stale: its run was killed
+                    if _read_lock(self.lock) == holder:  # still the dead run's (not a new taker's)
+                        self.lock.unlink(missing_ok=True)  # stale: its run was killed
                     continue
                 if (self.shard is not None and holder.get("run") == self._key_digest()
                         and holder.get("shard") is not None and time.monotonic() < deadline):
@@ -227,8 +229,8 @@ class output_set:
                 pid = int(parts[0]) if parts[0].isdigit() else None
                 if len(parts) == 3 and parts[2] == _host() and pid is not None and not _pid_alive(pid):
                     shutil.rmtree(entry, ignore_errors=True)
-        for root, dirs, names in os.walk(self.out):
-            dirs[:] = [d for d in dirs if not d.startswith(".")]
+        for root, dirs, names in os.walk(self.out):  # OUT and its folders one level down (avatar_000_walk/)
+            dirs[:] = [d for d in dirs if not d.startswith(".")] if Path(root) == self.out else []
             for name in names:
                 if name.startswith(".") and name.endswith(".tmp"):
                     Path(root, name).unlink(missing_ok=True)
@@ -268,7 +270,7 @@ class output_set:
 
     # ----- the context manager
 
-    def __enter__(self) -> "output_set":
+    def __enter__(self) -> output_set:
         import secrets
 
         missing = self.out
@@ -282,7 +284,7 @@ class output_set:
             self._check(self.planned)
             self.dir = self.out / f"{STAGING_PREFIX}{os.getpid()}.{secrets.token_hex(4)}.{_host()}"
             self.dir.mkdir()
-        except BaseException as exc:
+        except BaseException as exc:  # noqa: BLE001 - cleaned up, then re-raised
             self._abort(exc)
         if self.shard is not None:
             self._release()  # other shards may start; taken again to move the files in
@@ -293,7 +295,7 @@ class output_set:
             self._abort(exc)
         try:
             self._commit()
-        except BaseException as err:
+        except BaseException as err:  # noqa: BLE001 - cleaned up, then re-raised
             self._abort(err)
         return False
 
@@ -327,6 +329,8 @@ class output_set:
             dest.parent.mkdir(parents=True, exist_ok=True)
             if dest.is_dir() and not dest.is_symlink():
                 shutil.rmtree(dest)  # --overwrite of a folder where a file goes
+            if not dest.exists():
+                self._moved.append(dest)
             os.replace(self.dir / name, dest)
         self.files = staged
         shutil.rmtree(self.dir, ignore_errors=True)
@@ -337,6 +341,8 @@ class output_set:
 
         if self.dir is not None:
             shutil.rmtree(self.dir, ignore_errors=True)
+        for path in self._moved:  # moved in before a failure: new files of this run
+            path.unlink(missing_ok=True)
         self._release()
         if self._created is not None:
             for folder in [self.out, *self.out.parents]:
@@ -366,5 +372,5 @@ class output_set:
 
 def _describe(doc: dict) -> str:
     settings = doc.get("settings") or {}
-    shown = ", ".join(f"{k} {v}" for k, v in settings.items() if k in ("seed", "count", "pose", "format", "resolution"))
+    shown = ", ".join(f"{k} {v}" for k, v in settings.items() if k in ("seed", "count", "pose", "format", "resolution", "views", "size"))
     return f"gdna {doc.get('command', '?')}" + (f", {shown}" if shown else "")
