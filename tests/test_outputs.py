@@ -218,16 +218,18 @@ def test_a_killed_repose_leaves_no_visible_frame_and_the_next_run_cleans_up(avat
     proc = subprocess.Popen([sys.executable, "-c", "from gdna_cli.cli import main; main()", "repose",
                              str(avatar_file), "--pose", "walk", "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120
     try:
-        while time.monotonic() < deadline and not list(out.glob(".gdna-staging.*/frame_0002.ply")):
+        while time.monotonic() < deadline and proc.poll() is None and not list(out.rglob("frame_0002.ply")):
             time.sleep(0.01)
+        ended = proc.poll() is not None
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    if not list(out.glob(".gdna-staging.*")):
+    if ended:
         pytest.skip("the run ended before it could be killed")
     assert visible(out) == []  # only the hidden staging folder and the stale lock
+    assert (out / LOCK_NAME).exists() and list(out.glob(".gdna-staging.*"))
     code, text = run("repose", avatar_file, "--pose", "walk", "--out", out, "--frames", "0:2")
     assert code == 0, text
     assert sorted(p.name for p in out.iterdir()) == ["frame_0000.ply", "frame_0001.ply", MANIFEST_NAME]
