@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import functools
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import typer
 
@@ -141,9 +141,9 @@ def train(
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: checkpoint, logs, loss plot, model.pt, metrics.json."),
     config: str = typer.Option("cpu-small", "--config", "-c", help="Preset (cpu-small, paper) or a TOML file."),
     stage: str = typer.Option("coarse", "--stage", help="coarse (shape, skinning, warp), detail or all."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="Stop after this many steps (default: the config's)."),
+    max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Stop after this many steps (default: the config's)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its checkpoint."),
-    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
+    device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
 ) -> None:
     """Train the model on a dataset folder (stage one: coarse shape, skinning and body-size warp)."""
     from gdna_cli.config import load_config
@@ -171,7 +171,7 @@ def train(
 @app.command()
 @user_errors
 def sample(
-    model: Optional[Path] = typer.Option(
+    model: Path | None = typer.Option(
         None, "--model", "-m", help="Model file written by gdna train (RUN/model.pt). Default: the model "
         "shipped with gdna-cli, when this install has one (see gdna_cli/assets/models/README.md)."),
     count: int = typer.Option(..., "--count", "-n", help="Number of avatars (at least 1)."),
@@ -179,22 +179,24 @@ def sample(
     seed: int = typer.Option(0, "--seed", min=0, help="Random seed (>= 0): the same seed gives the same avatars."),
     resolution: int = typer.Option(256, "--resolution", help="Mesh resolution along the canonical box's longest side "
                                    "(32 x a power of two; MISE from 32)."),
-    pose: Optional[str] = typer.Option(None, "--pose", help="Also pose every avatar: a pose file, BVH or library name."),
+    pose: str | None = typer.Option(None, "--pose", help="Also pose every avatar: a pose file, BVH or library name."),
     fmt: str = typer.Option("ply", "--format", help="ply|obj|glb: posed meshes with --pose (one per frame); glb "
                             "writes avatar_000.glb, rigged (animated with --pose)."),
-    truncation: Optional[float] = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
+    truncation: float | None = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
                                                "standard deviations (e.g. 1.5: less variety, fewer failures)."),
     no_render: bool = typer.Option(False, "--no-render", help="Write no normal-map renders (avatar PNGs, contact sheet)."),
-    shard: Optional[str] = typer.Option(None, "--shard", help="i/n: write only samples k with k mod n = i, so n "
+    shard: str | None = typer.Option(None, "--shard", help="i/n: write only samples k with k mod n = i, so n "
                                         "machines together write one run's output."),
-    betas: Optional[str] = typer.Option(
+    betas: str | None = typer.Option(
         None, "--betas", help="Body shape of every avatar, 6 comma-separated values in [0, 1] (gender, age, muscle, "
         "weight, height, proportions). Default: drawn from the training subjects' distribution."),
-    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
-    bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast for the occupancy queries. "
+    device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
+    bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast for the occupancy queries. "
                                         "Default: on where the hardware has native bf16 (CPUs with AMX or AVX512-BF16, "
                                         "CUDA GPUs that support it): 1.2x faster here, meshes within 0.3 mm "
                                         "(benchmarks/sample.py). --no-bf16 for float32 everywhere."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the outputs of another run (other settings) "
+                                   "in --out as a whole; without it such a folder is refused."),
 ) -> None:
     """Sample new avatars from a trained model: rigged canonical avatar files, renders, posed meshes."""
     from gdna_cli.commands import SampleRequest, run_sample
@@ -202,9 +204,10 @@ def sample(
     parsed = parse_betas(betas)[0].numpy() if betas is not None else None
     written = run_sample(SampleRequest(model=model, count=count, out=out, seed=seed, resolution=resolution, pose=pose,
                                        fmt=fmt, truncation=truncation, render=not no_render, shard=shard, betas=parsed,
-                                       device=device, bf16=bf16))
+                                       device=device, bf16=bf16, overwrite=overwrite))
     avatars = [p for p in written if p.suffix == ".ply" and p.parent == out]
-    names = "" if not avatars else f" ({avatars[0].name})" if len(avatars) == 1 else f" ({avatars[0].name} ... {avatars[-1].name})"
+    names = ("" if not avatars else f" ({avatars[0].name})" if len(avatars) == 1
+             else f" ({avatars[0].name} ... {avatars[-1].name})")
     typer.echo(f"wrote {len(written)} file{'s' * (len(written) != 1)} to {out}: {len(avatars)} "
                f"avatar{'s' * (len(avatars) != 1)}{names}"
                + (", renders and contact_sheet.png" if any(p.name == "contact_sheet.png" for p in written) else ""))
@@ -216,13 +219,15 @@ def repose(
     avatar: Path = typer.Argument(..., help="An avatar file (.ply) written by gdna sample or gdna fit."),
     pose: str = typer.Option(..., "--pose", "-p", help="A pose file (.npz), a CMU BVH file or a library name (gdna poses)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for frame_0000.ply ... or the .glb."),
-    frames: Optional[str] = typer.Option(None, "--frames", help="Frames to use, a:b:step (Python slice)."),
+    frames: str | None = typer.Option(None, "--frames", help="Frames to use, a:b:step (Python slice)."),
     fmt: str = typer.Option("ply", "--format", help="ply|obj: one mesh per frame; glb: one rigged, animated file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the outputs of another run (other settings) "
+                                   "in --out as a whole; without it such a folder is refused."),
 ) -> None:
     """Repose an avatar file to a pose, a BVH clip or a library motion (linear blend skinning; no network)."""
     from gdna_cli.commands import run_repose
 
-    written, seq = run_repose(avatar, pose, out, frames=frames, fmt=fmt)
+    written, seq = run_repose(avatar, pose, out, frames=frames, fmt=fmt, overwrite=overwrite)
     if len(written) == 1:
         typer.echo(f"wrote {written[0]} ({seq.num_frames} frames at {seq.fps:g} fps)")
     else:
@@ -236,7 +241,7 @@ def fit(
                                 "orientation), or a folder of scans (FOLDER/scans/* or FOLDER/*)."),
     body_only: bool = typer.Option(False, "--body-only", help="Register the body model only (betas, pose, "
                                    "orientation, units). Fitting the generative model is not built yet."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for body.ply, body.npz, metrics.json, "
+    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for body.ply, body.npz, metrics.json, "
                                        "overlay.png (one scan). A folder of scans gets <id>.npz next to each scan."),
     units: str = typer.Option("auto", "--units", help="auto|m|cm|mm|in|free: scan units (auto: from the extent, "
                               "a person 0.5-2.5 m tall; free: a fitted scale)."),
@@ -277,15 +282,17 @@ def fit(
 def render(
     meshes: list[Path] = typer.Argument(..., help="Mesh files: avatar .ply (stored normals) or any mesh trimesh reads."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for <name>.png (or <name>.gif with --turntable)."),
-    views: Optional[int] = typer.Option(None, "--views", help="Evenly spaced views from the front: 1, 2 (front, back; "
+    views: int | None = typer.Option(None, "--views", help="Evenly spaced views from the front: 1, 2 (front, back; "
                                         "the default), 4 or any N; a turntable's frames (default 36)."),
     size: int = typer.Option(512, "--size", help="Image side in pixels."),
     turntable: bool = typer.Option(False, "--turntable", help="Write an animated GIF turning around the mesh."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the outputs of another run (other settings) "
+                                   "in --out as a whole; without it such a folder is refused."),
 ) -> None:
     """Render meshes as camera-space normal maps (orthographic, framed on the body; gDNA's colours)."""
     from gdna_cli.commands import run_render
 
-    written = run_render(meshes, out, views=views, size=size, turntable=turntable)
+    written = run_render(meshes, out, views=views, size=size, turntable=turntable, overwrite=overwrite)
     typer.echo(f"wrote {len(written)} renders to {out}: " + ", ".join(p.name for p in written[:8])
                + (" ..." if len(written) > 8 else ""))
 
@@ -339,17 +346,16 @@ def pose_info(pose: str = typer.Argument(..., help="A pose file (.npz or .bvh) o
 def convert_pose(
     src: str = typer.Argument(..., help="Input: a pose .npz, a CMU-skeleton .bvh, or a library name."),
     out: Path = typer.Argument(..., help="Output file: .npz (pose file) or .bvh (skeleton-only motion)."),
-    frames: Optional[str] = typer.Option(None, "--frames", help="Frames to keep, a:b:step (Python slice)."),
+    frames: str | None = typer.Option(None, "--frames", help="Frames to keep, a:b:step (Python slice)."),
     center: bool = typer.Option(False, "--center/--no-center", help="BVH input: start the clip over the origin."),
     ground: bool = typer.Option(True, "--ground/--no-ground", help="BVH input: put the feet on the floor."),
-    betas: Optional[str] = typer.Option(
+    betas: str | None = typer.Option(
         None, "--betas", help="Body shape of the skeleton, 6 comma-separated values in [0, 1] "
         "(gender, age, muscle, weight, height, proportions). Default: the neutral body."
     ),
 ) -> None:
     """Convert between pose files and BVH (import retargets CMU motion onto the rig)."""
-    from gdna_cli.formats.bvh import RigSkeleton
-    from gdna_cli.formats.bvh import bvh_to_pose, pose_to_bvh
+    from gdna_cli.formats.bvh import RigSkeleton, bvh_to_pose, pose_to_bvh
     from gdna_cli.formats.poses import load_pose, resolve_pose_path, write_pose_npz
 
     suffix = out.suffix.lower()

@@ -10,16 +10,16 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 
 from gdna_cli import __version__
-from gdna_cli.formats.avatar import Avatar, make_avatar
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import file_sha256
+from gdna_cli.formats.avatar import Avatar, make_avatar
 from gdna_cli.model.mise import IsosurfaceStats, extract_isosurface, largest_component
 
 

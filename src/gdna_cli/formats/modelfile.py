@@ -25,8 +25,8 @@ MODEL_FORMAT_VERSION = 1
 class ModelFile:
     """A loaded model file: the network (eval mode) and its metadata."""
 
-    model: "torch.nn.Module"
-    config: "object"
+    model: torch.nn.Module
+    config: object
     latent_gaussian: dict
     train_latents: dict
     train_betas: torch.Tensor
