@@ -34,6 +34,12 @@ poses_app = typer.Typer(
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 app.add_typer(poses_app, name="poses")
+eval_app = typer.Typer(
+    help="Evaluate a model: generation (samples against held-out people).",
+    no_args_is_help=True,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+app.add_typer(eval_app, name="eval")
 
 
 def fail(message: str) -> None:
@@ -315,6 +321,45 @@ def convert_pose(
     else:
         pose_to_bvh(seq, out, rig=rig)
     typer.echo(f"wrote {out} ({seq.num_frames} frames at {seq.fps:g} fps)")
+
+
+# --------------------------------------------------------------------------------------
+# gdna eval
+# --------------------------------------------------------------------------------------
+
+
+@eval_app.command("generation")
+@user_errors
+def eval_generation(
+    heldout: Path = typer.Argument(..., help="Held-out dataset folder with GT canonical meshes (gt/*.npz, as gdna synth "
+                                   "writes), never trained on."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model file (RUN/model.pt). Default: the shipped model."),
+    count: int = typer.Option(..., "--count", "-n", help="Number of samples (at least 2)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for generation.json and contact_sheet.png."),
+    train_data: Optional[Path] = typer.Option(None, "--train-data", help="The training dataset folder (gt/*.npz): its "
+                                              "people against the held-out set are the real-vs-real reference row."),
+    seed: int = typer.Option(0, "--seed", help="Random seed of the samples (as gdna sample) and of their surface points."),
+    resolution: int = typer.Option(256, "--resolution", help="Mesh resolution of the samples (32 x a power of two)."),
+    truncation: Optional[float] = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
+                                               "standard deviations, as gdna sample."),
+    prior: str = typer.Option("pca", "--prior", help="pca: the Gaussian in the span of the training codes (what gdna "
+                              "sample draws from); diagonal: the per-dimension Gaussian it drew from before model files version 2."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
+    bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast for the occupancy queries "
+                                        "(default: where the hardware has native bf16, as gdna sample)."),
+    no_render: bool = typer.Option(False, "--no-render", help="Write no contact sheet (no renderer needed)."),
+    size: int = typer.Option(256, "--size", help="Side of each contact-sheet image in pixels."),
+) -> None:
+    """Sample N people and compare them with held-out people: spread, MMD-CD, COV-CD, 1-NNA-CD (PointFlow protocol)."""
+    from rich.console import Console
+
+    from gdna_cli.evaluate.generation_command import RESULT_NAME, GenerationRequest, result_table, run_generation
+
+    doc = run_generation(GenerationRequest(heldout=heldout, out=out, count=count, model=model, train_data=train_data,
+                                           seed=seed, resolution=resolution, truncation=truncation, prior=prior,
+                                           device=device, bf16=bf16, render=not no_render, size=size))
+    Console().print(result_table(doc))
+    typer.echo(f"wrote {out / RESULT_NAME}" + (f" and {out / doc['contact_sheet']}" if doc["contact_sheet"] else ""))
 
 
 def parse_betas(text: str):

@@ -84,20 +84,31 @@ def sample_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(index)])
 
 
-def draw_latent(gaussian: dict, rng: np.random.Generator, truncation: float | None) -> np.ndarray:
-    """z = mean + std * eps with eps standard normal, optionally truncated to |eps| <= truncation (resampled).
-
-    gaussian: {mean (Z,), std (Z,)} -> (Z,) float32.
-    """
-    mean = np.asarray(gaussian["mean"], np.float64)
-    std = np.asarray(gaussian["std"], np.float64)
-    eps = rng.standard_normal(mean.shape)
+def _truncated_normal(rng: np.random.Generator, size: int, truncation: float | None) -> np.ndarray:
+    """(size,) standard normal draws; with a truncation, components beyond |eps| > truncation are redrawn."""
+    eps = rng.standard_normal(size)
     if truncation is not None:
         bad = np.abs(eps) > truncation
         while bad.any():
             eps[bad] = rng.standard_normal(int(bad.sum()))
             bad = np.abs(eps) > truncation
-    return (mean + std * eps).astype(np.float32)
+    return eps
+
+
+def draw_latent(prior: dict, rng: np.random.Generator, truncation: float | None) -> np.ndarray:
+    """A code from a latent prior, eps standard normal, optionally truncated to |eps| <= truncation (resampled).
+
+    prior: the per-dimension Gaussian {mean (Z,), std (Z,)}: z = mean + std * eps, eps (Z,); or the PCA
+    Gaussian of :mod:`gdna_cli.model.prior` {mean (Z,), basis (K, Z), scale (K,)}: z = mean + (scale * eps) @ basis,
+    eps (K,), so T keeps its meaning (T standard deviations along each principal direction). -> (Z,) float32.
+    """
+    mean = np.asarray(prior["mean"], np.float64)
+    if "basis" in prior:
+        basis = np.asarray(prior["basis"], np.float64).reshape(-1, mean.shape[0])
+        scale = np.asarray(prior["scale"], np.float64)
+        return (mean + (scale * _truncated_normal(rng, len(scale), truncation)) @ basis).astype(np.float32)
+    std = np.asarray(prior["std"], np.float64)
+    return (mean + std * _truncated_normal(rng, mean.shape[0], truncation)).astype(np.float32)
 
 
 def draw_betas(train_betas: np.ndarray, rng: np.random.Generator, config: InferenceConfig) -> np.ndarray:
@@ -258,11 +269,16 @@ def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: In
 
 def sample_avatar(modelfile, body, index: int, seed: int, *, truncation: float | None = None,
                   betas: np.ndarray | None = None, config: InferenceConfig = InferenceConfig(),
-                  model_identity: str = "") -> Avatar:
-    """Sample ``index`` of a run: draw latents (and betas unless given (6,)), mesh, query, build the avatar."""
+                  model_identity: str = "", prior: str = "pca") -> Avatar:
+    """Sample ``index`` of a run: draw latents (and betas unless given (6,)), mesh, query, build the avatar.
+
+    prior: "pca" (the Gaussian in the span of the training codes, the default) or "diagonal" (the
+    per-dimension Gaussian sampling used before model file version 2); see ``ModelFile.prior``.
+    """
     rng = sample_rng(seed, index)
-    z_shape = draw_latent(modelfile.latent_gaussian["z_shape"], rng, truncation)
-    z_detail = draw_latent(modelfile.latent_gaussian["z_detail"], rng, truncation)
+    latents = modelfile.prior(prior)
+    z_shape = draw_latent(latents["z_shape"], rng, truncation)
+    z_detail = draw_latent(latents["z_detail"], rng, truncation)
     drawn = draw_betas(modelfile.train_betas.numpy(), rng, config)
     b = drawn if betas is None else np.asarray(betas, np.float32).reshape(-1)
     device = modelfile.model.box_min.device
@@ -276,7 +292,7 @@ def sample_avatar(modelfile, body, index: int, seed: int, *, truncation: float |
         rest_joints=rest.joints[0].cpu().numpy(), canonical_transforms=a_c[0].cpu().numpy(), betas=b, z_shape=z_shape,
         z_detail=z_detail, model_id=model_identity or str(modelfile.path), rig=modelfile.rig,
         provenance={"gdna_cli": __version__, "seed": int(seed), "index": int(index), "truncation": truncation,
-                    "resolution": config.resolution, "bf16": config.bf16, "mise_queries": int(mesh.stats.queries),
+                    "latent_prior": prior, "resolution": config.resolution, "bf16": config.bf16, "mise_queries": int(mesh.stats.queries),
                     "normals": "occupancy gradient (no detail network yet)", "body_model": modelfile.body_model},
         name=f"sample {index}",
     )

@@ -2,9 +2,16 @@
 
 One ``torch.save`` dict of plain data, read with ``torch.load(..., weights_only=True)``:
 ``kind`` "gdna-model", ``format_version``, ``config`` (Config as a dict), ``state_dict``,
-``latent_gaussian`` {z_shape, z_detail: {mean (Z,), std (Z,)}}, ``train_latents``
+``latent_gaussian`` {z_shape, z_detail: {mean (Z,), std (Z,)}} (the per-dimension Gaussian,
+``gdna eval generation --prior diagonal``), ``latent_prior`` {z_shape, z_detail: {kind "pca-gaussian",
+mean (Z,), basis (K, Z), scale (K,)}} (version 2 on: the full-covariance Gaussian in the span of the
+training codes that sampling draws from; :mod:`gdna_cli.model.prior`), ``train_latents``
 {z_shape (S, Z), z_detail (S, Z)}, ``train_betas`` (S, 6), ``train_ids`` (S,), ``rig``,
 ``bone_names`` (J,), ``body_model`` ("anny <version>").
+
+Version 1 files (no ``latent_prior``) still load: their prior is computed from ``train_latents`` at
+load time, exactly as a version 2 file stores it (the decomposition of 16 x 64 codes takes
+under a millisecond, and it is what makes such a model sample people; see the default model's README).
 """
 
 from __future__ import annotations
@@ -18,7 +25,8 @@ from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output
 
 MODEL_KIND = "gdna-model"
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2  # 2: adds latent_prior
+READABLE_FORMAT_VERSIONS = (1, 2)
 
 
 @dataclasses.dataclass
@@ -35,6 +43,22 @@ class ModelFile:
     bone_names: list[str]
     body_model: str
     path: Path
+    # {z_shape, z_detail: pca-gaussian dicts}; None: computed from train_latents (a version 1 file).
+    latent_prior: dict | None = None
+
+    def __post_init__(self) -> None:
+        if self.latent_prior is None:
+            self.latent_prior = latent_priors(self.train_latents)
+
+    def prior(self, kind: str = "pca") -> dict:
+        """{z_shape, z_detail} of the prior named ``kind``: "pca" (latent_prior) or "diagonal" (latent_gaussian)."""
+        if kind not in LATENT_PRIORS:
+            raise GdnaError(f"--prior {kind!r}: choose {', '.join(LATENT_PRIORS)}")
+        return self.latent_prior if kind == "pca" else self.latent_gaussian
+
+
+# The latent priors a model file offers: "pca", the default (model.prior), and the per-dimension "diagonal".
+LATENT_PRIORS = ("pca", "diagonal")
 
 
 DEFAULT_MODEL_NAME = "default.pt"  # shipped in gdna_cli/assets/models/ (see its README.md)
@@ -53,6 +77,13 @@ def fit_latent_gaussian(codes: torch.Tensor) -> dict:
     return {"mean": codes.mean(0), "std": codes.std(0, unbiased=codes.shape[0] > 1)}
 
 
+def latent_priors(train_latents: dict) -> dict:
+    """{z_shape, z_detail: latent_prior_from_codes(codes)} of a model file's training codes."""
+    from gdna_cli.model.prior import latent_prior_from_codes
+
+    return {name: latent_prior_from_codes(train_latents[name]) for name in ("z_shape", "z_detail")}
+
+
 def write_model_file(path: Path, core, config, bone_names, train_betas: torch.Tensor, ids: list[str]) -> None:
     from gdna_cli.body import RIG, anny_version
 
@@ -67,6 +98,7 @@ def write_model_file(path: Path, core, config, bone_names, train_betas: torch.Te
         },
         "train_latents": {"z_shape": core.z_shape.weight.detach().cpu().clone(),
                           "z_detail": core.z_detail.weight.detach().cpu().clone()},
+        "latent_prior": latent_priors({"z_shape": core.z_shape.weight, "z_detail": core.z_detail.weight}),
         "train_betas": train_betas.detach().cpu().clone(),
         "train_ids": list(ids),
         "rig": RIG,
@@ -91,9 +123,10 @@ def load_model_file(path: Path | str, device: str | torch.device = "cpu") -> Mod
         raise GdnaError(f"{path}: not a readable gdna model file ({type(exc).__name__})") from None
     if not isinstance(state, dict) or state.get("kind") != MODEL_KIND:
         raise GdnaError(f"{path}: not a gdna-cli model file")
-    if state.get("format_version") != MODEL_FORMAT_VERSION:
-        raise GdnaError(f"{path}: model format version {state.get('format_version')!r}; this gdna-cli reads version "
-                        f"{MODEL_FORMAT_VERSION}")
+    version = state.get("format_version")
+    if version not in READABLE_FORMAT_VERSIONS:
+        raise GdnaError(f"{path}: model format version {version!r}; this gdna-cli reads versions "
+                        f"{', '.join(str(v) for v in READABLE_FORMAT_VERSIONS)}")
     try:
         config = Config.from_dict(state["config"])
         sd = state["state_dict"]
@@ -102,8 +135,15 @@ def load_model_file(path: Path | str, device: str | torch.device = "cpu") -> Mod
         bone_names = list(state["bone_names"])
         model = GDNAModel(config.model, len(bone_names), num_betas, num_latents, tuple(bone_names))
         model.load_state_dict(sd)
+        prior = None
+        if version >= 2:
+            from gdna_cli.model.prior import check_latent_prior
+
+            prior = state["latent_prior"]
+            for name in ("z_shape", "z_detail"):
+                check_latent_prior(prior[name], state["train_latents"][name].shape[1])
     except (KeyError, ValueError, RuntimeError, TypeError, ConfigError) as exc:
         raise GdnaError(f"{path}: a damaged gdna model file ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
     model.eval().to(device)
     return ModelFile(model, config, state["latent_gaussian"], state["train_latents"], state["train_betas"],
-                     list(state["train_ids"]), state["rig"], bone_names, state["body_model"], path)
+                     list(state["train_ids"]), state["rig"], bone_names, state["body_model"], path, prior)

@@ -1,0 +1,68 @@
+"""The latent prior that ``gdna sample`` draws codes from: a Gaussian in the span of the training codes.
+
+The training codes of an auto-decoder are few (S, one per scan) in many dimensions (Z = 64). A
+per-dimension Gaussian fitted to them (``latent_gaussian`` in the model file) puts almost all of
+a draw's energy in directions no training code has (S - 1 of Z dimensions are spanned), and the
+networks decode such codes to about the mean person (issue 17). This prior is the sample
+mean and the full sample covariance of the codes instead, which has rank at most S - 1, kept as
+its eigen-decomposition: a draw is
+
+    z = mean + sum_k scale_k * eps_k * basis_k,   eps_k ~ N(0, 1), k < K <= S - 1,
+
+so every draw lies in the affine span of the training codes, with their spread along each
+principal direction. ``scale_k`` are standard deviations (unbiased covariance, as the diagonal
+Gaussian's ``std``), so a truncation ``|eps_k| <= T`` keeps its meaning: T standard deviations.
+
+Pure torch, no I/O: the model file stores the dict as plain tensors (formats.modelfile).
+"""
+
+from __future__ import annotations
+
+import torch
+
+PRIOR_KIND = "pca-gaussian"
+# Principal directions whose standard deviation is below this fraction of the largest one are
+# dropped: they are round-off of the rank S - 1 covariance (e.g. 1.5e-7 against 2.4 on v4's codes).
+RELATIVE_TOLERANCE = 1e-5
+
+
+def latent_prior_from_codes(codes: torch.Tensor, rel_tol: float = RELATIVE_TOLERANCE) -> dict:
+    """Full-covariance Gaussian in the PCA span of codes (S, Z).
+
+    Returns {"kind": "pca-gaussian", "mean": (Z,), "basis": (K, Z) orthonormal rows,
+    "scale": (K,) standard deviations, descending}, float32, with K <= S - 1 (K = 0 for one code or
+    identical codes: every draw is the mean). Each basis row's largest-magnitude entry is positive, so the
+    decomposition (and hence a seeded draw) does not depend on the SVD's sign choice.
+    """
+    if codes.ndim != 2:
+        raise ValueError(f"codes must be (S, Z), got shape {tuple(codes.shape)}")
+    c = codes.detach().to("cpu", torch.float64)
+    s, z = c.shape
+    mean = c.mean(0)
+    if s < 2:
+        return {"kind": PRIOR_KIND, "mean": mean.float(), "basis": torch.zeros(0, z), "scale": torch.zeros(0)}
+    _, sv, vh = torch.linalg.svd(c - mean, full_matrices=False)  # (min(S, Z),), (min(S, Z), Z)
+    scale = sv / (s - 1) ** 0.5
+    keep = scale > rel_tol * scale[0] if scale[0] > 0 else torch.zeros_like(scale, dtype=torch.bool)
+    basis, scale = vh[keep], scale[keep]
+    pivot = basis.abs().argmax(1)
+    signs = torch.sign(basis.gather(1, pivot[:, None]))
+    return {"kind": PRIOR_KIND, "mean": mean.float(), "basis": (basis * signs).float().contiguous(),
+            "scale": scale.float().contiguous()}
+
+
+def check_latent_prior(prior: dict, dim: int) -> None:
+    """ValueError unless prior is a pca-gaussian over codes of ``dim`` dimensions with matching shapes."""
+    if prior.get("kind") != PRIOR_KIND:
+        raise ValueError(f"latent prior kind {prior.get('kind')!r}, expected {PRIOR_KIND!r}")
+    mean, basis, scale = prior["mean"], prior["basis"], prior["scale"]
+    k = scale.shape[0] if scale.ndim == 1 else -1
+    if mean.shape != (dim,) or basis.shape != (k, dim):
+        raise ValueError(f"latent prior shapes mean {tuple(mean.shape)}, basis {tuple(basis.shape)}, "
+                         f"scale {tuple(scale.shape)} for {dim}-d codes")
+
+
+def prior_covariance(prior: dict) -> torch.Tensor:
+    """The prior's covariance (Z, Z): basis^T diag(scale^2) basis."""
+    b = prior["basis"].double()
+    return (b.T * prior["scale"].double() ** 2) @ b
