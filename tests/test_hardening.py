@@ -291,3 +291,19 @@ def test_a_scan_that_is_all_far_points_is_still_refused_clearly():
     rng = np.random.default_rng(0)
     with pytest.raises(GdnaError, match="line"):
         scan_from_arrays(np.outer(rng.random(500), [1.0, 2.0, 3.0]))
+
+
+@pytest.mark.parametrize("drop", ["latent_gaussian", "train_ids", "rig", "body_model"])
+def test_a_model_file_missing_a_key_is_one_line(tmp_path, dev_model_file, drop):
+    import torch
+
+    from gdna_cli.formats.modelfile import load_model_file
+
+    state = torch.load(dev_model_file, weights_only=True)
+    del state[drop]
+    torch.save(state, tmp_path / "model.pt")
+    with pytest.raises(GdnaError, match="damaged gdna model file"):
+        load_model_file(tmp_path / "model.pt")
+    code, out = run("sample", "--model", tmp_path / "model.pt", "--count", 1, "--out", tmp_path / "s")
+    assert_one_line_error(code, out, "model.pt")
+    assert not (tmp_path / "s").exists()

@@ -135,6 +135,14 @@ def load_model_file(path: Path | str, device: str | torch.device = "cpu") -> Mod
         bone_names = list(state["bone_names"])
         model = GDNAModel(config.model, len(bone_names), num_betas, num_latents, tuple(bone_names))
         model.load_state_dict(sd)
+        for name in ("z_shape", "z_detail"):
+            width = state["train_latents"][name].shape[1]
+            for stat in ("mean", "std"):
+                value = state["latent_gaussian"][name][stat]
+                if not isinstance(value, torch.Tensor) or value.shape != (width,) or not torch.isfinite(value).all():
+                    raise ValueError(f"latent_gaussian {name} {stat} must be {width} finite values")
+        train_ids = [str(i) for i in state["train_ids"]]
+        rig, body_model = str(state["rig"]), state["body_model"]
         prior = None
         if version >= 2:
             from gdna_cli.model.prior import check_latent_prior
@@ -146,4 +154,4 @@ def load_model_file(path: Path | str, device: str | torch.device = "cpu") -> Mod
         raise GdnaError(f"{path}: a damaged gdna model file ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
     model.eval().to(device)
     return ModelFile(model, config, state["latent_gaussian"], state["train_latents"], state["train_betas"],
-                     list(state["train_ids"]), state["rig"], bone_names, state["body_model"], path, prior)
+                     train_ids, rig, bone_names, body_model, path, prior)
