@@ -112,6 +112,7 @@ def main() -> None:
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     work = args.work or Path(tempfile.mkdtemp(prefix="gdna_kill9_"))
+    work.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     import torch
 
@@ -122,7 +123,8 @@ def main() -> None:
     body = load_body_model()
     model = work / "model.pt"
     if not model.exists():
-        write_body_model(model, body, torch.full((1, 6), 0.5), TINY, BodyFit(steps=40, skinning_steps=20, points=1024))
+        betas = torch.tensor([[0.5, 0.5, 0.5, 0.5, 0.5, 0.5], [0.2, 0.4, 0.5, 0.7, 0.3, 0.5]])  # as tests/conftest.py
+        write_body_model(model, body, betas, TINY, BodyFit(steps=80, skinning_steps=40, points=1024, pool=20_000))
     avatar = write_avatar(work / "avatar.ply", body_avatar(body))
     jobs = {
         "sample": lambda out: gdna("sample", "--model", model, "--count", 3, "--resolution", 32, "--seed", 1,

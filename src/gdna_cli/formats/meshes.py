@@ -64,7 +64,8 @@ def read_mesh(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray | No
     if not path.is_file():
         raise GdnaError(f"{path}: no such mesh file")
     if path.suffix.lower() == ".ply":
-        head = path.open("rb").read(4096)
+        with path.open("rb") as fh:
+            head = fh.read(4096)
         if META_TAG.encode() in head:
             avatar = read_avatar(path)
             return avatar.vertices, avatar.faces, avatar.normals
