@@ -114,8 +114,10 @@ def drop_far_vertices(scan: RawScan, factor: float) -> RawScan:
     Faces touching a dropped vertex go with it; the other faces are re-indexed. Non-finite or empty
     scans are left to :func:`check_scan`.
     """
-    v = scan.vertices
+    v, f = scan.vertices, scan.faces
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or not np.isfinite(v).all():
+        return scan
+    if f is not None and (f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or f.min() < 0 or f.max() >= len(v)):
         return scan
     dist = np.linalg.norm(v - np.median(v, 0), axis=1)
     scale = np.median(dist)

@@ -38,7 +38,7 @@ def open_npz(path: Path | str, error: type[GdnaError] = GdnaError, what: str = "
         raise error(f"{path}: not a readable {what} (not an .npz archive)")
     try:
         return np.load(path, allow_pickle=False)
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, NotImplementedError) as exc:
         raise error(f"{path}: not a readable {what} ({type(exc).__name__})") from None
 
 

@@ -90,7 +90,7 @@ def read_pose_npz(path: Path) -> PoseSequence:
             )
     except PoseFormatError:
         raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, TypeError, KeyError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, TypeError, KeyError, NotImplementedError) as exc:
         raise PoseFormatError(f"{name}: not a readable pose .npz ({_first_line(exc)})") from None
 
 
