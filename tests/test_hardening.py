@@ -307,3 +307,24 @@ def test_a_model_file_missing_a_key_is_one_line(tmp_path, dev_model_file, drop):
     code, out = run("sample", "--model", tmp_path / "model.pt", "--count", 1, "--out", tmp_path / "s")
     assert_one_line_error(code, out, "model.pt")
     assert not (tmp_path / "s").exists()
+
+
+def test_folders_given_as_files_say_so(tmp_path):
+    from gdna_cli.config import load_config
+    from gdna_cli.fit.scan import load_scan
+    from gdna_cli.formats.bvh import read_bvh
+    from gdna_cli.formats.meshes import read_mesh
+    from gdna_cli.formats.modelfile import load_model_file
+
+    folder = tmp_path / "thing.ply"
+    folder.mkdir()
+    for reader in (read_mesh, load_scan, load_model_file, read_bvh, load_config):
+        with pytest.raises(GdnaError, match="is a folder"):
+            reader(folder)
+
+
+def test_train_on_unusable_data_leaves_no_run_folder(tmp_path):
+    (tmp_path / "data" / "scans").mkdir(parents=True)
+    code, out = run("train", tmp_path / "data", "--out", tmp_path / "run")
+    assert code == 2 and "Traceback" not in out
+    assert not (tmp_path / "run").exists()

@@ -270,6 +270,8 @@ def load_config(spec: str | Path | None) -> Config:
     path = Path(spec)
     if not path.exists():
         raise ConfigError(f"{spec}: not a preset ({', '.join(PRESETS)}) and no such file")
+    if path.is_dir():
+        raise ConfigError(f"{spec}: is a folder, expected a preset ({', '.join(PRESETS)}) or a TOML file")
     try:
         data = tomllib.loads(path.read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:

@@ -38,6 +38,8 @@ class RawScan:
 def load_scan(path: Path | str, config: RegistrationConfig = RegistrationConfig()) -> RawScan:
     """Read a mesh or point cloud and check it; :class:`ScanError` with one line on bad input."""
     path = Path(path)
+    if path.is_dir():
+        raise ScanError(f"{path}: is a folder, expected a scan file")
     if not path.is_file():
         raise ScanError(f"{path}: no such scan file")
     ext = path.suffix.lower().lstrip(".")

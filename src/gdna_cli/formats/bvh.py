@@ -194,6 +194,8 @@ def read_bvh(path: Path | str) -> BvhMotion:
         text = path.read_text(encoding="utf-8", errors="strict")
     except FileNotFoundError:
         raise PoseFormatError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise PoseFormatError(f"{path}: is a folder, expected a BVH file") from None
     except UnicodeDecodeError:
         raise PoseFormatError(f"{path}: not a text BVH file") from None
     except OSError as exc:

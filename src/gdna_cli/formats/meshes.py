@@ -61,6 +61,8 @@ def read_mesh(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray | No
     glTF files are converted back to our axes and read in their bind pose (no animation).
     """
     path = Path(path)
+    if path.is_dir():
+        raise GdnaError(f"{path}: is a folder, expected a mesh file")
     if not path.is_file():
         raise GdnaError(f"{path}: no such mesh file")
     if path.suffix.lower() == ".ply":

@@ -115,6 +115,8 @@ def load_model_file(path: Path | str, device: str | torch.device = "cpu") -> Mod
     from gdna_cli.model.fields import GDNAModel
 
     path = Path(path)
+    if path.is_dir():
+        raise GdnaError(f"{path}: is a folder, expected a model file (RUN/model.pt)")
     if not path.is_file():
         raise GdnaError(f"{path}: no such model file")
     try:

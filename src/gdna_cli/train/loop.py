@@ -52,13 +52,15 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     dist = setup_distributed(dev)
     t = config.train
     steps_total = max_steps if max_steps is not None else t.max_steps
-    out_dir = ensure_output_dir(out_dir) if dist.main else Path(out_dir)
+    out_dir = Path(out_dir)
     ckpt_path = out_dir / CHECKPOINT_NAME
     state = open_run(out_dir, config, resume)
 
     body = load_body_model()
     dataset = _training_scans(data_dir, config, body, RIG, dist, progress)
     check_scans(state, dataset.ids, ckpt_path, data_dir)
+    if dist.main:  # only once the data is usable: a failing run leaves no empty run folder
+        ensure_output_dir(out_dir)
     batch = min(t.batch_size, dataset.num_scans)
     loader = make_loader(dataset, batch_size=max(batch // dist.world, 1), shuffle=True, seed=t.seed,
                          num_workers=t.workers, distributed=dist.world > 1, drop_last=True)
