@@ -78,6 +78,15 @@ def test_a_full_disk_during_repose_leaves_nothing(avatar_file, tmp_path, monkeyp
     assert not out.exists()  # the folder this run created goes too
 
 
+@pytest.mark.parametrize("nth", [1, 2])  # the .glb itself, then the manifest after it
+def test_a_full_disk_during_glb_export_leaves_nothing(avatar_file, tmp_path, monkeypatch, nth):
+    full_disk_on(monkeypatch, nth)
+    out = tmp_path / "glb"
+    code, text = run("repose", avatar_file, "--pose", "walk", "--format", "glb", "--out", out)
+    assert_one_line_error(code, text, "no space left on the device")
+    assert not out.exists()
+
+
 def test_a_full_disk_during_sample_leaves_nothing_of_the_run(dev_model_file, tmp_path, monkeypatch):
     out = tmp_path / "s"
     out.mkdir()
