@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -85,6 +86,12 @@ def complete_or_empty(folder: Path) -> bool:
     return files == listed | {"gdna-run.json"}
 
 
+def fresh(folder: Path) -> Path:
+    """The folder, removed if an earlier run of this script left it."""
+    shutil.rmtree(folder, ignore_errors=True)
+    return folder
+
+
 def timed(cmd: list[str], env: dict) -> float:
     start = time.perf_counter()
     subprocess.run(cmd, env=env, check=True, capture_output=True)
@@ -141,10 +148,10 @@ def main() -> None:
     rows = {}
     for name in args.commands.split(","):
         make = jobs[name]
-        full = timed(make(work / f"{name}_timing"), env)
+        full = timed(make(fresh(work / f"{name}_timing")), env)
         killed = clean = rerun_ok = 0
         for t in range(args.tries):
-            out = work / f"{name}_{t:02d}"
+            out = fresh(work / f"{name}_{t:02d}")
             killed += kill_at(make(out), float(rng.uniform(0.5, full)), env)
             if name == "train":
                 resume = ["--resume"] if (out / "checkpoint.pt").exists() else []
