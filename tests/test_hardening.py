@@ -166,6 +166,9 @@ def test_a_non_finite_truncation_is_one_line(tmp_path, value):
     code, out = run("sample", "--count", 1, "--out", tmp_path / "s", "--truncation", value)
     assert_one_line_error(code, out, "--truncation")
     assert not (tmp_path / "s").exists()
+    code, out = run("eval", "generation", tmp_path, "--count", 2, "--out", tmp_path / "e", "--truncation", value)
+    assert_one_line_error(code, out, "--truncation")
+    assert not (tmp_path / "e").exists()
 
 
 @pytest.mark.parametrize("args,needle", [(("--size", 100000), "--size"), (("--views", 100000), "--views"),

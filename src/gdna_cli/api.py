@@ -23,7 +23,6 @@ the input raise :class:`~gdna_cli.errors.GdnaError` with a one-line message.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -174,8 +173,9 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
 
     if count < 1:
         raise GdnaError(f"count {count}: must be at least 1")
-    if truncation is not None and not 0 < truncation < math.inf:
-        raise GdnaError(f"truncation {truncation:g}: must be a positive number (a bound on |eps| of the latent draw)")
+    from gdna_cli.inference import check_truncation
+
+    check_truncation(truncation, "truncation")
     checked = check_betas(betas, name="betas")[0].numpy() if betas is not None else None
     model = _as_model(model)
     config = inference_config(resolution, bf16, model.device)

@@ -9,7 +9,6 @@ whole, with a manifest), and returns the list of paths it wrote.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -196,14 +195,13 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     from gdna_cli.formats.gltf import write_glb
     from gdna_cli.formats.meshes import write_mesh
     from gdna_cli.formats.modelfile import default_model_path
-    from gdna_cli.inference import parse_shard, shard_indices
+    from gdna_cli.inference import check_truncation, parse_shard, shard_indices
     from gdna_cli.render import save_png, select_platform
 
     fmt = check_format(req.fmt)
     if req.count < 1:
         raise GdnaError(f"--count {req.count}: must be at least 1")
-    if req.truncation is not None and not 0 < req.truncation < math.inf:
-        raise GdnaError(f"--truncation {req.truncation:g}: must be a positive number (a bound on |eps| of the latent draw)")
+    check_truncation(req.truncation)
     device = choose_device(req.device)
     config = inference_config(req.resolution, req.bf16, device)
     shard = parse_shard(req.shard)

@@ -95,6 +95,12 @@ def _truncated_normal(rng: np.random.Generator, size: int, truncation: float | N
     return eps
 
 
+def check_truncation(truncation: float | None, label: str = "--truncation") -> None:
+    """A truncation bound must be a positive finite number (or None: no bound); one-line GdnaError otherwise."""
+    if truncation is not None and not 0 < truncation < math.inf:
+        raise GdnaError(f"{label} {truncation:g}: must be a positive number (a bound on |eps| of the latent draw)")
+
+
 def draw_latent(prior: dict, rng: np.random.Generator, truncation: float | None) -> np.ndarray:
     """A code from a latent prior, eps standard normal, optionally truncated to |eps| <= truncation (resampled).
 

@@ -130,12 +130,19 @@ def run_generation(req: GenerationRequest, show_progress: bool = True) -> dict:
     from gdna_cli.body import load_body_model
     from gdna_cli.fileio import atomic_output, ensure_output_dir
     from gdna_cli.formats.modelfile import LATENT_PRIORS, default_model_path, load_model_file
-    from gdna_cli.inference import InferenceConfig, check_model_rig, mise_steps, model_id, native_bf16, sample_avatar
+    from gdna_cli.inference import (
+        InferenceConfig,
+        check_model_rig,
+        check_truncation,
+        mise_steps,
+        model_id,
+        native_bf16,
+        sample_avatar,
+    )
 
     if req.count < 2:
         raise GdnaError(f"--count {req.count}: must be at least 2 (spread and 1-NNA compare samples with each other)")
-    if req.truncation is not None and not req.truncation > 0:
-        raise GdnaError(f"--truncation {req.truncation:g}: must be positive (a bound on |eps| of the latent draw)")
+    check_truncation(req.truncation)
     if req.prior not in LATENT_PRIORS:
         raise GdnaError(f"--prior {req.prior!r}: choose {', '.join(LATENT_PRIORS)}")
     if req.render and req.size < 16:
