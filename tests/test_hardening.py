@@ -151,6 +151,8 @@ def test_an_unusable_device_is_one_line(tmp_path, device):
     code, out = run("train", tmp_path, "--out", tmp_path / "r", "--device", device)
     assert_one_line_error(code, out, f"--device {device}")
     assert not (tmp_path / "r").exists()
+    code, out = run("eval", "generation", tmp_path, "--count", 2, "--out", tmp_path / "e", "--device", device)
+    assert_one_line_error(code, out, f"--device {device}")
 
 
 def test_a_negative_seed_is_one_line_and_synth_creates_nothing(tmp_path):

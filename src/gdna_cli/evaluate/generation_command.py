@@ -125,7 +125,6 @@ def _front_map(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | No
 
 def run_generation(req: GenerationRequest, show_progress: bool = True) -> dict:
     """Sample, compare, write generation.json (and contact_sheet.png); returns the JSON document."""
-    import torch
 
     from gdna_cli.body import load_body_model
     from gdna_cli.fileio import atomic_output, ensure_output_dir
@@ -147,7 +146,9 @@ def run_generation(req: GenerationRequest, show_progress: bool = True) -> dict:
         raise GdnaError(f"--prior {req.prior!r}: choose {', '.join(LATENT_PRIORS)}")
     if req.render and req.size < 16:
         raise GdnaError(f"--size {req.size}: must be at least 16 pixels")
-    device = torch.device(req.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    from gdna_cli.devices import choose_device
+
+    device = choose_device(req.device)
     config = InferenceConfig(resolution=req.resolution, bf16=native_bf16(device) if req.bf16 is None else req.bf16)
     mise_steps(config)
     heldout = gt_people(req.heldout, "held-out data")
