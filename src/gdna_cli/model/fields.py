@@ -16,7 +16,7 @@ import torch.nn as nn
 
 from gdna_cli.config import ModelConfig
 from gdna_cli.model import deformer
-from gdna_cli.model.grids import sample_volume, smoothstep_in_cells
+from gdna_cli.model.grids import sample_stacked, sample_volume, smoothstep_in_cells, stack_subjects
 from gdna_cli.model.nets.generator import StyleGenerator3D
 from gdna_cli.model.nets.mlp import ImplicitMLP, SizeWarp, SkinningField, encoded_size, positional_encoding
 
@@ -66,8 +66,21 @@ class GDNAModel(nn.Module):
 
     def occupancy_logits(self, x: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Canonical occupancy logits and features. x: (B, N, 3); betas: (B, 6) -> (B, N), (B, N, width)."""
-        xn = self.warp(x, betas[:, None].expand(-1, x.shape[1], -1))
-        feat = sample_volume(volume, xn, self.box_min, self.box_max)
+        xn = self.warp.forward_conditioned(x, self.warp.condition(betas)[:, None])
+        return self._occupancy_warped(xn, sample_volume(volume, xn, self.box_min, self.box_max))
+
+    def occupancy_rows(self, x: torch.Tensor, subject: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`occupancy_logits` of rows of several subjects in one pass of each network.
+
+        x: (M, 3) canonical; subject: (M,) long; betas: (B, 6); volume: (B, C, D, H, W) -> (M,), (M, width).
+        """
+        xn = self.warp.forward_conditioned(x, self.warp.condition(betas), subject)
+        feat = sample_stacked(stack_subjects(volume), volume.shape[2], xn, subject, self.box_min, self.box_max)
+        return self._occupancy_warped(xn, feat)
+
+    def _occupancy_warped(self, xn: torch.Tensor, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Logits and features at size-neutral points. xn: (..., 3); feat: (..., C) their generated features."""
         if self.shared_grid is not None:  # one lookup for all subjects' rows
             xs = xn.reshape(1, -1, 3)
             if self.config.shared_grid_smoothstep:
@@ -86,8 +99,11 @@ class GDNAModel(nn.Module):
     def weights_fn(self, betas: torch.Tensor, z_shape: torch.Tensor) -> deformer.WeightsFn:
         """The skinning field as the deformer's row function (x (M, 3), subject (M,)) -> (M, J)."""
 
+        warp_cond, skinning_cond = self.warp.condition(betas), self.skinning.condition(z_shape)  # once per subject
+
         def fn(x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
-            return self.skinning(self.warp(x, betas[subject]), z_shape[subject])
+            return self.skinning.forward_conditioned(self.warp.forward_conditioned(x, warp_cond, subject), skinning_cond,
+                                                     subject)
 
         return fn
 
@@ -100,32 +116,46 @@ class GDNAModel(nn.Module):
 
         x_posed: (B, N, 3); transforms: (B, J, 4, 4) canonical -> posed; betas: (B, 6); z_shape: (B, Z).
         ``bf16`` runs the occupancy network under bfloat16 autocast (the root search stays float32).
+
+        With gradients, the max passes its gradient to one candidate per point: the roots of
+        points with several distinct roots are evaluated first without gradients to find it,
+        then only the winning root of each point is corrected (implicit differentiation) and
+        evaluated with gradients. The same loss and gradients as differentiating through every
+        candidate, with the roots that lose the max (a third of them in training) left out of
+        the backward pass and the correction, and points with one root evaluated once. The
+        returned ``candidate_logits`` carry no gradient.
         """
         weights_fn = self.weights_fn(betas, z_shape)
         with torch.no_grad():
             grid = deformer.build_skinning_grid(weights_fn, transforms, self.box_min, self.box_max, self.config.skinning_grid)
             roots = deformer.search_roots(x_posed, transforms, self.init_bones, deformer.grid_blended_fn(grid), self.broyden)
         b, n, k, _ = roots.x.shape
-        flat_valid = deformer.unique_roots(roots.x, roots.valid, self.config.duplicate_root_tol).reshape(-1)
-        rows = flat_valid.nonzero(as_tuple=True)[0]
-        subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)[rows]
-        x = roots.x.reshape(-1, 3)[rows]
-        if with_gradients:
-            x = deformer.implicit_correction(x, roots.jac_inv.reshape(-1, 3, 3)[rows], subject, weights_fn, transforms)
+        unique = deformer.unique_roots(roots.x, roots.valid, self.config.duplicate_root_tol)  # (B, N, K)
+        count = unique.sum(-1, keepdim=True)
+        rows = (unique & (count > 1) if with_gradients else unique).reshape(-1).nonzero(as_tuple=True)[0]
+        subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)
+        x = roots.x.reshape(-1, 3)
         logits = torch.full((b * n * k,), self.config.invalid_logit, device=x_posed.device, dtype=x_posed.dtype)
+        with torch.no_grad(), torch.autocast(x_posed.device.type, dtype=torch.bfloat16, enabled=bf16):
+            row_logits = self._logits_rows(x[rows], subject[rows], betas, volume)
+        candidates = logits.index_put((rows,), row_logits).reshape(b, n, k)
+        if not with_gradients:
+            return PosedQuery(candidates.max(dim=-1).values, roots, candidates)
+        # the winning candidate: the max among several roots, else the only one (argmax: the first True)
+        pick = torch.where(count[..., 0] > 1, candidates.max(dim=-1).indices, unique.int().argmax(-1))
+        points = (count.reshape(-1) > 0).nonzero(as_tuple=True)[0]  # points with a root, in B*N
+        winners = points * k + pick.reshape(-1)[points]
+        xw = deformer.implicit_correction(x[winners], roots.jac_inv.reshape(-1, 3, 3)[winners], subject[winners], weights_fn,
+                                          transforms)
         with torch.autocast(x_posed.device.type, dtype=torch.bfloat16, enabled=bf16):
-            row_logits = self._logits_rows(x, subject, betas, volume)
-        logits = logits.index_put((rows,), row_logits)
-        candidates = logits.reshape(b, n, k)
-        return PosedQuery(candidates.max(dim=-1).values, roots, candidates)
+            winner_logits = self._logits_rows(xw, subject[winners], betas, volume)
+        candidates = candidates.reshape(-1).index_put((winners,), winner_logits.detach()).reshape(b, n, k)
+        posed = torch.full((b * n,), self.config.invalid_logit, device=x_posed.device, dtype=x_posed.dtype)
+        return PosedQuery(posed.index_put((points,), winner_logits).reshape(b, n), roots, candidates)
 
     def _logits_rows(self, x: torch.Tensor, subject: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
         """Occupancy logits of canonical points given by rows, in x's dtype (also under autocast).
 
         x: (M, 3), subject: (M,) -> (M,).
         """
-        out = x.new_empty(len(x))
-        for s, rows in deformer.per_subject(subject):
-            out = out.index_put((rows,),
-                                self.occupancy_logits(x[rows][None], betas[s : s + 1], volume[s : s + 1])[0][0].to(out.dtype))
-        return out
+        return self.occupancy_rows(x, subject, betas, volume)[0].to(x.dtype)

@@ -10,6 +10,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 LEAKY_SLOPE = 0.2  # StyleGAN's LeakyReLU slope
+CHANNELS_LAST = torch.channels_last_3d
 
 
 class AdaIN(nn.Module):
@@ -42,8 +43,13 @@ class StyleGenerator3D(nn.Module):
         self.norms = nn.ModuleList(AdaIN(c, z_dim) for c in channels[1:])
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        x = F.leaky_relu(self.norm0(self.const.expand(z.shape[0], -1, -1, -1, -1), z), LEAKY_SLOPE)
+        # Channels-last volumes throughout (the output is returned in the default layout): on the
+        # CPU, oneDNN's Conv3d backward and the trilinear upsampling are both several times faster
+        # in that layout (benchmarks/train_step.py); the values are the same up to rounding.
+        x = self.const.expand(z.shape[0], -1, -1, -1, -1).contiguous(memory_format=CHANNELS_LAST)
+        x = F.leaky_relu(self.norm0(x, z), LEAKY_SLOPE)
         for conv, norm in zip(self.convs, self.norms):
-            x = F.interpolate(x, scale_factor=2, mode="trilinear", align_corners=False)
-            x = F.leaky_relu(norm(conv(x), z), LEAKY_SLOPE)
-        return x
+            x = F.interpolate(x.contiguous(memory_format=CHANNELS_LAST), scale_factor=2, mode="trilinear",
+                              align_corners=False)
+            x = F.leaky_relu(norm(conv(x.contiguous(memory_format=CHANNELS_LAST)), z), LEAKY_SLOPE)
+        return x.contiguous()

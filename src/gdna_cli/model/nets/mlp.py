@@ -85,6 +85,44 @@ class ImplicitMLP(nn.Module):
             h = self.act(layer(h))
         return self.out(h), h
 
+    # -- inputs split into points and a per-subject condition -----------------------------
+    # The first layer of [points, condition] is W_p points + W_c condition + b. The condition
+    # part is the same for every point of a subject, so it is computed once per subject
+    # (:meth:`condition`) and added per row (:meth:`forward_conditioned`): the same function
+    # without an (M, condition) copy of the codes per row and their share of the first matmul.
+
+    def condition(self, cond: torch.Tensor) -> torch.Tensor:
+        """cond: (..., C), the last C inputs -> (..., width): W_c cond + b of the first layer."""
+        first = self._split_first_layer()
+        return F.linear(cond, first.weight[:, first.weight.shape[1] - cond.shape[-1] :], first.bias)
+
+    def forward_conditioned(self, points: torch.Tensor, cond: torch.Tensor, index: torch.Tensor | None = None
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+        """forward(cat([points, c], -1)) where cond = :meth:`condition` (c).
+
+        points: (..., P) the first P inputs. cond: with ``index`` (M,), (S, width) one row per
+        subject and points (M, P); without, (..., width) broadcastable to the points.
+        Returns (output (..., out_dim), last hidden feature (..., width)).
+        """
+        first = self._split_first_layer()
+        lead = points.shape[:-1]
+        rows = points.reshape(-1, points.shape[-1])
+        if index is not None:
+            bias = cond.index_select(0, index)
+        elif cond.dim() == 2 and cond.shape[0] == 1:
+            bias = cond  # broadcast by addmm
+        else:
+            bias = cond.expand(*lead, cond.shape[-1]).reshape(-1, cond.shape[-1])
+        h = self.act(torch.addmm(bias, rows, first.weight[:, : points.shape[-1]].T))
+        for layer in self.layers[1:]:
+            h = self.act(layer(h))
+        return self.out(h).reshape(*lead, -1), h.reshape(*lead, -1)
+
+    def _split_first_layer(self) -> nn.Linear:
+        if self.skip_layer is not None and self.skip_layer > 0:
+            raise ValueError("a conditioned forward needs an MLP without a skip connection")
+        return self.layers[0]
+
 
 class SkinningField(nn.Module):
     """Skinning weights w(x, z_shape) = softmax(temperature * logits) over the bones.
@@ -102,7 +140,16 @@ class SkinningField(nn.Module):
                                activation=activation, softplus_beta=softplus_beta, weight_norm=False)
 
     def forward(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        logits, _ = self.mlp(torch.cat([positional_encoding(x, self.frequencies), z], dim=-1))
+        return self.forward_conditioned(x, self.condition(z))
+
+    def condition(self, z: torch.Tensor) -> torch.Tensor:
+        """z: (S, Z) codes -> (S, width), their part of the first layer (see ImplicitMLP.condition)."""
+        return self.mlp.condition(z)
+
+    def forward_conditioned(self, x: torch.Tensor, cond: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
+        """forward(x, z[index]) from cond = condition(z): x (M, 3), cond (S, width), index (M,); or x (..., 3), cond
+        (..., width) without index -> (..., J)."""
+        logits, _ = self.mlp.forward_conditioned(positional_encoding(x, self.frequencies), cond, index)
         return F.softmax(self.temperature * logits, dim=-1)
 
 
@@ -123,5 +170,14 @@ class SizeWarp(nn.Module):
         nn.init.zeros_(self.mlp.out.bias)
 
     def forward(self, x: torch.Tensor, betas: torch.Tensor) -> torch.Tensor:
-        disp, _ = self.mlp(torch.cat([x, betas * self.beta_scale], dim=-1))
+        return self.forward_conditioned(x, self.condition(betas))
+
+    def condition(self, betas: torch.Tensor) -> torch.Tensor:
+        """betas: (S, 6) -> (S, width), their part of the first layer (see ImplicitMLP.condition)."""
+        return self.mlp.condition(betas * self.beta_scale)
+
+    def forward_conditioned(self, x: torch.Tensor, cond: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
+        """forward(x, betas[index]) from cond = condition(betas): x (M, 3), cond (S, width), index (M,); or x (..., 3),
+        cond (..., width) without index -> (..., 3)."""
+        disp, _ = self.mlp.forward_conditioned(x, cond, index)
         return x + disp
