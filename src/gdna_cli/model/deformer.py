@@ -226,8 +226,9 @@ def search_roots(
         subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)
         # Start from the inverse of the blended rotation at the init (the exact Jacobian when
         # the weights are locally constant).
-        jac_inv0 = inverse3x3(blended_fn(x0, subject)[..., :3])
-        x, conv, jac_inv, iters = broyden(x0, jac_inv0, target, subject, blended_fn, config)
+        blended0 = blended_fn(x0, subject)
+        jac_inv0 = inverse3x3(blended0[..., :3])
+        x, conv, jac_inv, iters = broyden(x0, jac_inv0, target, subject, blended_fn, config, blended0)
     return Roots(x.reshape(b, n, k, 3), conv.reshape(b, n, k), jac_inv.reshape(b, n, k, 3, 3), iters)
 
 
@@ -238,49 +239,74 @@ def broyden(
     subject: torch.Tensor,
     blended_fn: BlendedFn,
     config: BroydenConfig,
+    blended0: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """Batched Broyden ("good" update) for d(x) - x' = 0, one 3D system per row.
 
     x0: (M, 3) starts; jac_inv0: (M, 3, 3); target: (M, 3) posed points; subject: (M,) the
-    subject of each row; blended_fn(x, subject) -> (M, 3, 4). Returns roots (M, 3), converged
-    (M,), the final inverse Jacobians (M, 3, 3) and the iterations run. Each iteration evaluates
-    only the rows still running, so converged and diverged rows cost nothing more.
+    subject of each row; blended_fn(x, subject) -> (M, 3, 4); blended0: blended_fn at x0 when
+    the caller has it. Returns roots (M, 3), converged (M,), the final inverse Jacobians
+    (M, 3, 3) and the iterations run. Each iteration evaluates only the rows still running, so
+    converged and diverged rows cost nothing more.
+
+    The rows' vectors and matrices are held by component, (3, M) and (9, M): the 3x3 products
+    are then a few elementwise passes over contiguous rows instead of millions of tiny matrix
+    products (measured: the search ~1.6x faster on the CPU, see benchmarks/deformer.py).
     """
-    x = x0.clone()
-    jac_inv = jac_inv0.clone()
-    g = apply_affine(blended_fn(x, subject), x) - target
-    norm = g.norm(dim=-1)
-    running = lambda nrm: (nrm >= config.tol) & (nrm <= config.diverge) & torch.isfinite(nrm)  # noqa: E731
+    x = x0.T.contiguous()  # (3, M)
+    jac_inv = jac_inv0.reshape(-1, 9).T.contiguous()  # (9, M), row-major components
+    target = target.T.contiguous()
+    g = _residual(blended_fn(x0, subject) if blended0 is None else blended0, x, target)
+    norm = g.norm(dim=0)
+
+    def running(nrm: torch.Tensor) -> torch.Tensor:  # NaN and inf fail both comparisons
+        return (nrm >= config.tol) & (nrm <= config.diverge)
+
     # The working set holds only the rows still running; finished rows are written back once.
     idx = running(norm).nonzero(as_tuple=True)[0]
-    xa, ja, ga, sa, ta = (t.index_select(0, idx) for t in (x, jac_inv, g, subject, target))
+    xa, ja, ga, ta = (t.index_select(1, idx) for t in (x, jac_inv, g, target))
+    sa = subject.index_select(0, idx)
     iters = 0
     for step in range(1, config.max_iter + 1):
         if idx.numel() == 0:
             break
         iters = step
-        dx = -matvec(ja, ga)
+        dx = -_matvec(ja, ga)
         xn = xa + dx
-        gn = apply_affine(blended_fn(xn, sa), xn) - ta
-        j_dg = matvec(ja, gn - ga)
-        denom = (dx * j_dg).sum(-1, keepdim=True)
+        gn = _residual(blended_fn(xn.T, sa), xn, ta)
+        j_dg = _matvec(ja, gn - ga)
+        denom = (dx * j_dg).sum(0)
         ok = denom.abs() > config.eps
         u = torch.where(ok, (dx - j_dg) / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(dx))
-        dx_j = torch.bmm(dx[:, None, :], ja)  # dx^T J^-1: (M, 1, 3)
-        ja = torch.baddbmm(ja, u[:, :, None], dx_j)  # J^-1 + u (dx^T J^-1)
-        nrm = gn.norm(dim=-1)
+        dx_j = (ja.view(3, 3, -1) * dx[:, None]).sum(0)  # dx^T J^-1: (3, M)
+        ja = ja + (u[:, None] * dx_j[None]).reshape(9, -1)  # J^-1 + u (dx^T J^-1)
+        nrm = gn.norm(dim=0)
         go = running(nrm)
         if not bool(go.all()):  # (index_select is ~3x faster than boolean-mask indexing here)
             done, keep = (~go).nonzero(as_tuple=True)[0], go.nonzero(as_tuple=True)[0]
             rows = idx.index_select(0, done)
-            x.index_copy_(0, rows, xn.index_select(0, done))
-            jac_inv.index_copy_(0, rows, ja.index_select(0, done))
+            x.index_copy_(1, rows, xn.index_select(1, done))
+            jac_inv.index_copy_(1, rows, ja.index_select(1, done))
             norm.index_copy_(0, rows, nrm.index_select(0, done))
-            idx, xn, ja, gn, sa, ta = (t.index_select(0, keep) for t in (idx, xn, ja, gn, sa, ta))
+            idx, sa = idx.index_select(0, keep), sa.index_select(0, keep)
+            xn, ja, gn, ta = (t.index_select(1, keep) for t in (xn, ja, gn, ta))
         xa, ga = xn, gn
     if idx.numel():  # rows still running after max_iter
-        x[idx], jac_inv[idx], norm[idx] = xa, ja, ga.norm(dim=-1)
-    return x, norm < config.tol, jac_inv, iters
+        x.index_copy_(1, idx, xa)
+        jac_inv.index_copy_(1, idx, ja)
+        norm.index_copy_(0, idx, ga.norm(dim=0))
+    return x.T.contiguous(), norm < config.tol, jac_inv.T.reshape(-1, 3, 3).contiguous(), iters
+
+
+def _matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Per-row 3x3 products by component. m: (9, M) row-major; v: (3, M) -> (3, M)."""
+    return (m.view(3, 3, -1) * v[None]).sum(1)
+
+
+def _residual(blended: torch.Tensor, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """d(x) - x' by component. blended: (M, 3, 4) (a view of a (12, M) tensor costs no copy); x, target: (3, M) -> (3, M)."""
+    a = blended.permute(1, 2, 0)  # (3, 4, M)
+    return (a[:, :3] * x[None]).sum(1) + a[:, 3] - target
 
 
 def refine_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, transforms: torch.Tensor,

@@ -73,7 +73,8 @@ ROWS_PER_THREAD = 16384
 
 
 def _lookup_rows(volume: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """Trilinear lookups of rows in one volume. volume: (1, C, D, H, W); u: (M, 3) in [-1, 1] -> (M, C)."""
+    """Trilinear lookups of rows in one volume. volume: (1, C, D, H, W); u: (M, 3) in [-1, 1] -> (M, C),
+    a transposed view of a (C, M) tensor (the layout the CPU kernel writes)."""
     m = len(u)
     parts = min(torch.get_num_threads(), m // ROWS_PER_THREAD) if volume.device.type == "cpu" else 1
     if parts <= 1:
@@ -83,4 +84,4 @@ def _lookup_rows(volume: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     u = torch.cat([u, u.new_zeros(parts * rows - m, 3)])
     out = F.grid_sample(volume.expand(parts, -1, -1, -1, -1), u.reshape(parts, rows, 1, 1, 3), mode="bilinear",
                         padding_mode="border", align_corners=True)
-    return out[:, :, :, 0, 0].transpose(1, 2).reshape(parts * rows, -1)[:m]
+    return out[:, :, :, 0, 0].transpose(0, 1).reshape(-1, parts * rows)[:, :m].T

@@ -9,6 +9,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from gdna_cli.model.nets.conv import conv3x3
+
 LEAKY_SLOPE = 0.2  # StyleGAN's LeakyReLU slope
 CHANNELS_LAST = torch.channels_last_3d
 
@@ -44,12 +46,13 @@ class StyleGenerator3D(nn.Module):
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         # Channels-last volumes throughout (the output is returned in the default layout): on the
-        # CPU, oneDNN's Conv3d backward and the trilinear upsampling are both several times faster
-        # in that layout (benchmarks/train_step.py); the values are the same up to rounding.
+        # CPU the trilinear upsampling and its backward are several times faster in that layout,
+        # and so is the convolutions' weight gradient (nets/conv.py); the same values up to rounding.
         x = self.const.expand(z.shape[0], -1, -1, -1, -1).contiguous(memory_format=CHANNELS_LAST)
         x = F.leaky_relu(self.norm0(x, z), LEAKY_SLOPE)
         for conv, norm in zip(self.convs, self.norms):
             x = F.interpolate(x.contiguous(memory_format=CHANNELS_LAST), scale_factor=2, mode="trilinear",
                               align_corners=False)
-            x = F.leaky_relu(norm(conv(x.contiguous(memory_format=CHANNELS_LAST)), z), LEAKY_SLOPE)
+            x = conv3x3(x.contiguous(memory_format=CHANNELS_LAST), conv.weight, conv.bias)
+            x = F.leaky_relu(norm(x, z), LEAKY_SLOPE)
         return x.contiguous()

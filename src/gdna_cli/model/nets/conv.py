@@ -1,0 +1,73 @@
+"""A 3x3x3 Conv3d (stride 1, padding 1) whose weight gradient is a few large matrix products on the CPU.
+
+oneDNN's CPU backward for the weight of a 3D convolution with few channels (the generator's
+32 -> 16 at 32x16x32 voxels) runs at a fraction of its forward's speed. On channels-last
+volumes the weight gradient is instead 27 products of contiguous row blocks: with the input
+zero-padded and both tensors flattened to (voxels, channels), the kernel tap (i, j, k) pairs
+output voxel p with input voxel p + s(i, j, k), a constant row shift, so
+
+    dL/dW[:, :, i, j, k] = G[0:L].T @ X[s : s + L]
+
+where G holds the output gradient at the same padded positions (zero elsewhere), over all
+batch entries at once (a shift never crosses into the next entry's block: those rows of G are
+zero). The input gradient and the bias gradient stay oneDNN's. Elsewhere than on the CPU
+(or for other kernel shapes) this is plain ``F.conv3d``.
+
+Shapes: x (B, Ci, D, H, W), weight (Co, Ci, 3, 3, 3), bias (Co,) -> (B, Co, D, H, W).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
+
+
+def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """F.conv3d(x, weight, bias, padding=1), with the weight gradient of this module on the CPU."""
+    if x.device.type != "cpu" or tuple(weight.shape[2:]) != (3, 3, 3) or not torch.is_grad_enabled():
+        return F.conv3d(x, weight, bias, padding=1)
+    return _Conv3x3.apply(x, weight, bias)
+
+
+def weight_gradient(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """dL/dW of a 3x3x3 convolution with padding 1. x: (B, Ci, D, H, W); grad: (B, Co, D, H, W) -> (Co, Ci, 3, 3, 3)."""
+    b, ci, d, h, w = x.shape
+    co = grad.shape[1]
+    xp = x.new_zeros(b, d + 2, h + 2, w + 2, ci)
+    xp[:, 1:-1, 1:-1, 1:-1] = x.permute(0, 2, 3, 4, 1)
+    gp = grad.new_zeros(b, d + 2, h + 2, w + 2, co)
+    gp[:, :d, :h, :w] = grad.permute(0, 2, 3, 4, 1)
+    xf, gf = xp.reshape(-1, ci), gp.reshape(-1, co)
+    plane, row = (h + 2) * (w + 2), w + 2
+    length = len(xf) - (2 * plane + 2 * row + 2)  # rows of G that can pair with a tap
+    gt = gf[:length].T
+    out = x.new_empty(3, 3, 3, co, ci)
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                shift = i * plane + j * row + k
+                torch.mm(gt, xf[shift : shift + length], out=out[i, j, k])
+    return out.permute(3, 4, 0, 1, 2).contiguous()
+
+
+class _Conv3x3(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        return F.conv3d(x, weight, bias, padding=1)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        need_x, need_w, need_b = ctx.needs_input_grad
+        grad_x = grad_b = grad_w = None
+        if need_x or need_b:
+            grad_x, _, grad_b = torch.ops.aten.convolution_backward(
+                grad, x, weight, [weight.shape[0]] if ctx.has_bias else None, (1, 1, 1), (1, 1, 1), (1, 1, 1), False,
+                (0, 0, 0), 1, (need_x, False, need_b and ctx.has_bias))
+        if need_w:
+            grad_w = weight_gradient(x, grad)
+        return grad_x, grad_w, grad_b
