@@ -1,7 +1,8 @@
 """Garments as offset fields over the canonical body, for synthetic clothed scans.
 
 The clothed surface is the zero level of ``s(x) = s_body(x) - o(p(x))`` unioned with a few
-free volumes (skirt shell, long hair), where ``s_body`` is the body's signed distance (negative
+free volumes (shoes and long hair here; loose shells in ``shells.py``; hood, ponytail and a cap's
+peak in ``headwear.py``; ``outfits.py`` draws the families together), where ``s_body`` is the body's signed distance (negative
 inside), ``p(x)`` the closest body point and ``o >= 0`` the garment offset there. Because
 ``o >= 0`` the clothes contain the body by construction.
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -25,7 +27,10 @@ from gdna_cli.geometry import vertex_normals
 MM = 1e-3
 
 # Garment labels stored per vertex in gt/<id>.npz.
-LABELS = ("skin", "tight-top", "t-shirt", "jacket", "shorts", "trousers", "skirt", "hair-short", "hair-long", "shoes")
+# New families are appended, so the indices of older gt files keep their meaning (each file also
+# stores its label_names).
+LABELS = ("skin", "tight-top", "t-shirt", "jacket", "shorts", "trousers", "skirt", "hair-short", "hair-long", "shoes",
+          "dress", "long-coat", "hoodie", "wide-trousers", "tank-top", "hair-ponytail", "hat")
 LABEL = {name: i for i, name in enumerate(LABELS)}
 
 # Skinning-weight groups: a body point belongs to a group by the sum of its weights on these bones.
@@ -61,6 +66,17 @@ VOLUME_MARGIN = 0.06
 FAR_DISTANCE = 1.0
 # Group weights below this do not move a point's offset visibly; such points skip the limb maths.
 LIMB_WEIGHT_EPS = 1e-4
+# A sleeve "length" that covers no part of the arm (tank tops, sleeveless dresses).
+NO_SLEEVE = -1.0
+# Armholes are spheres around the shoulder joint, dropped by this much so a strap stays on top (m).
+ARMHOLE_DROP = 0.03
+# A scoop neckline is a U this wide (half, m) that reaches full depth this far in front of the neck.
+SCOOP_HALF_WIDTH = 0.09
+SCOOP_FRONT_DEPTH = 0.06
+# Share of dresses without sleeves (the rest have short sleeves); our choice.
+DRESS_SLEEVELESS = 0.5
+# A hat's lower edge: the width of its step, in cosine units around the head centre.
+HAT_EDGE_WIDTH = 0.02
 
 
 def smoothstep(x: np.ndarray, edge0: float, edge1: float) -> np.ndarray:
@@ -83,7 +99,9 @@ class BodyFrame:
     """The canonical body a subject's garments are built on.
 
     vertices (V, 3), faces (F, 3), normals (V, 3), groups (V, G) in the order of GROUPS,
-    joints: name -> (3,) canonical joint position (bone head), tails: name -> (3,) bone tail.
+    joints: name -> (3,) canonical joint position (bone head), tails: name -> (3,) bone tail,
+    weights (V, J): the body's skinning weights over ``bone_names``, to_rest (J, 4, 4): each bone's
+    rigid motion from the canonical pose back to the rest pose (loose shells are designed there).
     """
 
     vertices: np.ndarray
@@ -92,9 +110,12 @@ class BodyFrame:
     groups: np.ndarray
     joints: dict[str, np.ndarray]
     tails: dict[str, np.ndarray]
+    weights: np.ndarray | None = None
+    bone_names: tuple[str, ...] = ()
+    to_rest: np.ndarray | None = None
 
     @staticmethod
-    def from_arrays(vertices, faces, weights, bone_names, joints, tails) -> BodyFrame:
+    def from_arrays(vertices, faces, weights, bone_names, joints, tails, to_rest=None) -> BodyFrame:
         index = {n: i for i, n in enumerate(bone_names)}
         groups = np.stack([weights[:, [index[b] for b in bones]].sum(1) for bones in GROUPS.values()], 1)
         return BodyFrame(
@@ -104,7 +125,22 @@ class BodyFrame:
             groups=groups,
             joints={n: np.asarray(joints[i], np.float64) for n, i in index.items()},
             tails={n: np.asarray(tails[i], np.float64) for n, i in index.items()},
+            weights=np.asarray(weights, np.float64),
+            bone_names=tuple(bone_names),
+            to_rest=None if to_rest is None else np.asarray(to_rest, np.float64),
         )
+
+    def rest_points(self, points: np.ndarray, vertex: np.ndarray) -> np.ndarray:
+        """Canonical points (N, 3) carried to the rest pose with the weights of body vertices vertex (N,)."""
+        w = self.weights[vertex]  # (N, J)
+        homo = np.concatenate([points, np.ones((len(points), 1))], 1)
+        per_bone = np.einsum("jab,nb->nja", self.to_rest[:, :3, :], homo)  # (N, J, 3)
+        return (w[..., None] * per_bone).sum(1)
+
+    def trunk_mask(self, threshold: float = 0.5) -> np.ndarray:
+        """Body vertices (V,) of the torso and legs, not arms, hands or head (what a skirt must contain)."""
+        gi = self.group_index
+        return self.groups[:, [gi["torso"], gi["leg.L"], gi["leg.R"], gi["foot.L"], gi["foot.R"]]].sum(1) > threshold
 
     def chain(self, side: str, limb: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The joint chain of an arm (shoulder, elbow, wrist) or leg (hip, knee, ankle)."""
@@ -153,6 +189,17 @@ class Query:
                 limb_angle[(side, limb)] = ang
                 limb_length[(side, limb)] = float(np.linalg.norm(b - a) + np.linalg.norm(c - b))
         return Query(points, normals, groups, limb_t, limb_angle, limb_length)
+
+    @staticmethod
+    def at_vertices(frame: BodyFrame, vertex: np.ndarray) -> Query:
+        """The body attributes at its own vertices vertex (N,) (a face through each, one-hot barycentrics)."""
+        face_of = np.zeros(len(frame.vertices), np.int64)
+        corner = np.zeros(len(frame.vertices), np.int64)
+        for k in range(3):
+            face_of[frame.faces[:, k]] = np.arange(len(frame.faces))
+            corner[frame.faces[:, k]] = k
+        bary = np.eye(3)[corner[vertex]]
+        return Query.at(frame, frame.vertices[vertex], face_of[vertex], bary)
 
     def group(self, frame: BodyFrame, name: str) -> np.ndarray:
         return self.groups[:, frame.group_index[name]]
@@ -288,7 +335,12 @@ def coverage_mask(blended: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass
 class Top:
-    """Tight long-sleeve top, t-shirt or jacket: torso between hem and neckline, sleeves to a length."""
+    """A top: torso between hem and neckline, sleeves to a length (NO_SLEEVE: none).
+
+    Families: tight long-sleeve top, t-shirt, jacket, hoodie (its hood is a ``Hood`` volume),
+    tank top (no sleeves, armholes, scoop neck), the bodice of a dress and the upper part of a
+    long coat (their skirts are ``Tube`` shells).
+    """
 
     label: str
     sleeve: float  # along the arm chain, 0 shoulder .. 1 wrist
@@ -304,6 +356,8 @@ class Top:
     noise: ValueNoise
     patches: ValueNoise
     fold_envelope: float  # elbow fold concentration width (in chain units)
+    armhole: float = 0.0  # radius (m) of the bare armholes around the shoulders; 0: none
+    scoop: float = 0.0  # depth (m) the neckline drops at the front centre; 0: none
 
     @staticmethod
     def draw(rng: np.random.Generator, frame: BodyFrame, label: str) -> Top:
@@ -319,13 +373,35 @@ class Top:
                                            rng.uniform(4, 15) * MM)
             hem = hips_z - rng.uniform(0.02, 0.14)
             relief = rng.uniform(2.0, 4.5) * MM
-        else:  # jacket / hoodie: thick, long sleeves, longer hem, higher collar
+        elif label == "jacket":  # thick, long sleeves, longer hem, higher collar
             sleeve, thick, loose, flare = (rng.uniform(0.93, 1.04), rng.uniform(8, 16) * MM, rng.uniform(8, 22) * MM,
                                            rng.uniform(5, 20) * MM)
             hem = hips_z - rng.uniform(0.08, 0.22)
             relief = rng.uniform(3.0, 5.0) * MM
-        collar = rng.uniform(0.0, 0.03) if label != "jacket" else rng.uniform(0.03, 0.07)
-        return Top(
+        elif label == "hoodie":  # thick and baggy, long sleeves; the hood lies around the neck
+            sleeve, thick, loose, flare = (rng.uniform(0.93, 1.02), rng.uniform(7, 13) * MM, rng.uniform(12, 24) * MM,
+                                           rng.uniform(3, 12) * MM)
+            hem = hips_z - rng.uniform(0.04, 0.14)
+            relief = rng.uniform(3.5, 5.5) * MM
+        elif label == "tank-top":  # thin, bare arms and shoulders
+            sleeve, thick, loose, flare = NO_SLEEVE, rng.uniform(2, 3.5) * MM, rng.uniform(1, 8) * MM, rng.uniform(2, 12) * MM
+            hem = hips_z - rng.uniform(-0.02, 0.1)
+            relief = rng.uniform(1.0, 3.0) * MM
+        elif label == "dress":  # the bodice; the hem hides inside the dress's skirt shell
+            sleeveless = rng.random() < DRESS_SLEEVELESS
+            sleeve = NO_SLEEVE if sleeveless else rng.uniform(0.12, 0.35)
+            thick, loose, flare = rng.uniform(2.5, 4) * MM, rng.uniform(2, 8) * MM, 0.0
+            hem = hips_z - 0.06
+            relief = rng.uniform(1.5, 3.5) * MM
+        elif label == "long-coat":  # the upper part; the coat's skirt is a shell from the hips down
+            sleeve, thick, loose, flare = (rng.uniform(0.95, 1.04), rng.uniform(10, 16) * MM, rng.uniform(10, 20) * MM,
+                                           rng.uniform(0, 8) * MM)
+            hem = hips_z - rng.uniform(0.0, 0.06)
+            relief = rng.uniform(3.0, 5.0) * MM
+        else:
+            raise ValueError(f"not a top: {label}")
+        collar = rng.uniform(0.0, 0.03) if label not in ("jacket", "long-coat") else rng.uniform(0.03, 0.07)
+        top = Top(
             label=label, sleeve=sleeve, hem_z=hem, neck_z=neck_z - 0.03 + collar, thickness=thick, looseness=loose,
             flare=flare, lip=rng.uniform(0.8, 2.0) * MM,
             folds_limb=FoldBank.draw(rng, 5, relief, (0.02, 0.06)),
@@ -335,13 +411,21 @@ class Top:
             patches=ValueNoise.draw(rng, cell=rng.uniform(0.1, 0.2), amp=1.0),
             fold_envelope=rng.uniform(0.1, 0.2),
         )
+        if top.sleeve == NO_SLEEVE:
+            top.armhole = rng.uniform(0.075, 0.1)
+        if label in ("tank-top", "dress"):
+            top.scoop = rng.uniform(0.03, 0.12)
+        return top
 
     def offset(self, frame: BodyFrame, q: Query) -> np.ndarray:
         z = q.points[:, 2]
         # The body's trunk includes the tops of the thighs: a long top covers them down to its hem.
         trunk = q.group(frame, "torso") + q.group(frame, "leg.L") + q.group(frame, "leg.R")
-        torso = trunk * below(-z, -self.hem_z) * below(z, self.neck_z)
-        neck = q.group(frame, "head") * below(z, self.neck_z)
+        neck_z = self.neck_z - self._scoop(frame, q.points) if self.scoop > 0 else self.neck_z
+        torso = trunk * below(-z, -self.hem_z) * below(z, neck_z)
+        if self.armhole > 0:
+            torso = torso * self._outside_armholes(frame, q.points)
+        neck = q.group(frame, "head") * below(z, neck_z)
         cov = torso + neck
         folds = trunk * self._torso_folds(frame, q)
         loose = self.looseness + self.flare * smoothstep(-z, -(self.hem_z + 0.25), -self.hem_z)
@@ -358,6 +442,24 @@ class Top:
         hem_lip = self.lip * self._near_hem(frame, q, trunk)
         o = self.thickness + loose_map + patchy(folds, self.patches, q.points) + self.noise(q.points) + hem_lip
         return mask * np.maximum(o, self.thickness)
+
+    def _armhole_distances(self, frame: BodyFrame, p: np.ndarray) -> list[np.ndarray]:
+        centres = [frame.joints[f"{_SIDE_PREFIX[s]}Arm"] + np.array([0.0, 0.0, -ARMHOLE_DROP]) for s in SIDES]
+        return [np.linalg.norm(p - c, axis=1) for c in centres]
+
+    def _outside_armholes(self, frame: BodyFrame, p: np.ndarray) -> np.ndarray:
+        """0 inside the armholes (spheres around the shoulders), 1 elsewhere, with a hem-like edge."""
+        out = np.ones(len(p))
+        for d in self._armhole_distances(frame, p):
+            out = out * (1.0 - below(d, self.armhole))
+        return out
+
+    def _scoop(self, frame: BodyFrame, p: np.ndarray) -> np.ndarray:
+        """How far (m) the neckline drops at p: a U deepest at the front centre, zero at the back."""
+        neck = frame.joints["Neck"]
+        front = smoothstep(neck[1] - p[:, 1], 0.0, SCOOP_FRONT_DEPTH)
+        across = np.sqrt(np.clip(1.0 - ((p[:, 0] - neck[0]) / SCOOP_HALF_WIDTH) ** 2, 0.0, 1.0))
+        return self.scoop * front * across
 
     def _torso_folds(self, frame: BodyFrame, q: Query) -> np.ndarray:
         """Drapes radiating under the arms, and compression folds around the waist above the hem."""
@@ -377,12 +479,19 @@ class Top:
             g = q.group(frame, f"arm.{side}")
             length = q.limb_length[(side, "arm")]
             lip = lip + g * lip_profile((q.limb_t[(side, "arm")] - self.sleeve) * length)
+        if self.armhole > 0:  # a bound edge around the armholes
+            for d in self._armhole_distances(frame, q.points):
+                lip = lip + trunk * lip_profile(d - self.armhole)
         return lip
 
 
 @dataclasses.dataclass
 class Bottom:
-    """Shorts or trousers: the pelvis below the waistband and the legs down to a length."""
+    """Shorts, trousers or wide trousers: the pelvis below the waistband and the legs down to a length.
+
+    Shorts drawn ``under`` a skirt or dress are short and tight. Wide trousers flare to several
+    centimetres at the hem and hang in vertical folds (``drape_*``; 0 for the other families).
+    """
 
     label: str
     length: float  # along the leg chain, 0 hip .. 1 ankle
@@ -395,17 +504,30 @@ class Bottom:
     noise: ValueNoise
     patches: ValueNoise
     fold_envelope: float
+    flare_start: float = 0.3  # along the leg chain, where the flare begins
+    drape_count: int = 0  # vertical folds around each leg
+    drape_amp: float = 0.0  # their half-amplitude (m)
+    drape_phase: float = 0.0
+    drape_twist: float = 0.0  # radians the folds turn from hip to ankle
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame, label: str) -> Bottom:
+    def draw(rng: np.random.Generator, frame: BodyFrame, label: str, under: bool = False) -> Bottom:
         hips_z = frame.joints["Hips"][2]
-        if label == "shorts":
+        if label == "shorts" and under:
+            length, loose, flare = rng.uniform(0.1, 0.2), rng.uniform(1, 4) * MM, rng.uniform(0, 3) * MM
+            relief = rng.uniform(0.8, 2.0) * MM
+        elif label == "shorts":
             length, loose, flare = rng.uniform(0.2, 0.48), rng.uniform(4, 15) * MM, rng.uniform(3, 15) * MM
             relief = rng.uniform(1.5, 3.5) * MM
-        else:
+        elif label == "trousers":
             length, loose, flare = rng.uniform(0.93, 1.03), rng.uniform(3, 12) * MM, rng.uniform(0, 14) * MM
             relief = rng.uniform(2.0, 4.5) * MM
-        return Bottom(
+        elif label == "wide-trousers":
+            length, loose, flare = rng.uniform(0.97, 1.04), rng.uniform(8, 14) * MM, rng.uniform(22, 36) * MM
+            relief = rng.uniform(2.0, 4.0) * MM
+        else:
+            raise ValueError(f"not a bottom: {label}")
+        bottom = Bottom(
             label=label, length=length, waist_z=hips_z + rng.uniform(0.03, 0.12), thickness=rng.uniform(2.5, 5) * MM,
             looseness=loose, flare=flare, lip=rng.uniform(1.0, 2.5) * MM,
             folds=FoldBank.draw(rng, 5, relief, (0.025, 0.07)),
@@ -413,6 +535,13 @@ class Bottom:
             patches=ValueNoise.draw(rng, cell=rng.uniform(0.1, 0.2), amp=1.0),
             fold_envelope=rng.uniform(0.1, 0.2),
         )
+        if label == "wide-trousers":
+            bottom.flare_start = rng.uniform(0.1, 0.25)
+            bottom.drape_count = int(rng.integers(5, 10))
+            bottom.drape_amp = rng.uniform(3, 6) * MM
+            bottom.drape_phase = rng.uniform(0, 2 * np.pi)
+            bottom.drape_twist = rng.uniform(-0.6, 0.6)
+        return bottom
 
     def offset(self, frame: BodyFrame, q: Query) -> np.ndarray:
         z = q.points[:, 2]
@@ -427,8 +556,12 @@ class Bottom:
             cov = cov + g * below(t, self.length)
             env = joint_envelope(t, 0.5, self.fold_envelope) + 0.6 * smoothstep(t, 0.75, 1.0)  # knee folds, ankle pooling
             folds = folds + g * env * self.folds.rings(t * length, q.limb_angle[(side, "leg")])
-            loose = loose + g * self.flare * smoothstep(t, 0.3, max(self.length, 0.31))
+            loose = loose + g * self.flare * smoothstep(t, self.flare_start, max(self.length, self.flare_start + 0.01))
             lip = lip + g * lip_profile((t - self.length) * length)
+            if self.drape_count:  # vertical folds, growing from the thigh toward the hem
+                angle = q.limb_angle[(side, "leg")]
+                folds = folds + g * smoothstep(t, 0.1, 0.6) * self.drape_amp * np.sin(
+                    self.drape_count * angle + self.drape_phase + self.drape_twist * t)
         mask = coverage_mask(cov)
         o = self.thickness + loose + patchy(folds, self.patches, q.points) + self.noise(q.points) + self.lip * lip
         return mask * np.maximum(o, self.thickness)
@@ -463,6 +596,7 @@ class ShoeVolume:
     half: np.ndarray  # (3,) half extents before rounding
     rounding: float
     label: str = "shoes"
+    loose: ClassVar[bool] = False  # follows the feet: carried weights are right
 
     @staticmethod
     def draw(rng: np.random.Generator, frame: BodyFrame, side: str) -> ShoeVolume:
@@ -498,7 +632,11 @@ class ShoeVolume:
 
 @dataclasses.dataclass
 class HairCap:
-    """Short hair: an offset cap on the head above a hairline that is higher at the forehead."""
+    """Short hair: an offset cap on the head above a hairline that is higher at the forehead.
+
+    Under long hair it reaches lower at the back; hair ``tied`` back (a ponytail) is thin, combed
+    flat and covers the back of the head down to the nape.
+    """
 
     front_cos: float  # coverage where the direction from the head centre has z above this (front)
     back_cos: float  # ... at the back
@@ -508,7 +646,13 @@ class HairCap:
     label: str = "hair-short"
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame, long: bool = False) -> HairCap:
+    def draw(rng: np.random.Generator, frame: BodyFrame, long: bool = False, tied: bool = False) -> HairCap:
+        if tied:
+            return HairCap(
+                front_cos=rng.uniform(0.45, 0.65), back_cos=rng.uniform(-0.6, -0.4), thickness=rng.uniform(3, 7) * MM,
+                strands=FoldBank.draw(rng, 4, rng.uniform(0.6, 1.2) * MM, (0.004, 0.01)),
+                noise=ValueNoise.draw(rng, cell=rng.uniform(0.03, 0.06), amp=rng.uniform(0.5, 1.2) * MM),
+            )
         return HairCap(
             front_cos=rng.uniform(0.45, 0.65),
             back_cos=rng.uniform(-0.45, 0.0) if long else rng.uniform(-0.3, 0.15),
@@ -516,6 +660,10 @@ class HairCap:
             strands=FoldBank.draw(rng, 4, rng.uniform(0.8, 2.0) * MM, (0.004, 0.012)),
             noise=ValueNoise.draw(rng, cell=rng.uniform(0.03, 0.06), amp=rng.uniform(1.0, 3.0) * MM),
         )
+
+    def max_thickness(self) -> float:
+        """An upper bound of the offset (m): what a hat over this hair must exceed."""
+        return self.thickness + float(self.strands.amp.sum()) + self.noise.amp
 
     def centre(self, frame: BodyFrame) -> np.ndarray:
         return 0.5 * (frame.joints["Head"] + frame.tails["Head"])
@@ -530,6 +678,57 @@ class HairCap:
         strands = self.strands.rings(azimuth * 0.1, np.zeros(len(d)))  # fine ridges running top to bottom
         o = self.thickness * smoothstep(u[:, 2], limit - 0.05, limit + 0.25) + strands + self.noise(q.points)
         return coverage_mask(cov) * np.maximum(o, 1 * MM)
+
+
+@dataclasses.dataclass
+class HatDome:
+    """The crown of a hat over the hair: a baseball cap (panel seams; its peak is a ``Brim``) or a
+    knitted beanie (vertical ribs, a turned-up cuff)."""
+
+    style: str  # "cap" or "beanie"
+    front_cos: float  # the lower edge, as HairCap's hairline
+    back_cos: float
+    thickness: float  # above the hair's thickest point
+    ribs: int  # seams (cap) or knit ribs (beanie) around the head
+    rib_amp: float
+    cuff: float  # beanie: extra thickness of the cuff band (m); cap: 0
+    cuff_height: float  # the band's height in the same cosine units as the edge
+    noise: ValueNoise
+    label: str = "hat"
+
+    @staticmethod
+    def draw(rng: np.random.Generator, frame: BodyFrame, hair: HairCap, style: str) -> HatDome:
+        base = hair.max_thickness()
+        if style == "cap":
+            return HatDome(style=style, front_cos=rng.uniform(0.3, 0.42), back_cos=rng.uniform(-0.1, 0.1),
+                           thickness=base + rng.uniform(2, 5) * MM, ribs=6, rib_amp=rng.uniform(0.8, 1.5) * MM, cuff=0.0,
+                           cuff_height=0.0, noise=ValueNoise.draw(rng, cell=0.05, amp=rng.uniform(0.3, 0.8) * MM))
+        return HatDome(style=style, front_cos=rng.uniform(0.2, 0.38), back_cos=rng.uniform(-0.35, -0.1),
+                       thickness=base + rng.uniform(4, 9) * MM, ribs=int(rng.integers(40, 70)),
+                       rib_amp=rng.uniform(0.6, 1.2) * MM,
+                       cuff=rng.uniform(3, 7) * MM, cuff_height=rng.uniform(0.15, 0.25),
+                       noise=ValueNoise.draw(rng, cell=rng.uniform(0.03, 0.06), amp=rng.uniform(0.5, 1.5) * MM))
+
+    def centre(self, frame: BodyFrame) -> np.ndarray:
+        return 0.5 * (frame.joints["Head"] + frame.tails["Head"])
+
+    def edge(self, u: np.ndarray) -> np.ndarray:
+        """The lower edge in cosine units at unit directions u (N, 3) from the head centre."""
+        return self.back_cos + (self.front_cos - self.back_cos) * smoothstep(-u[:, 1], -0.2, 0.6)
+
+    def offset(self, frame: BodyFrame, q: Query) -> np.ndarray:
+        d = q.points - self.centre(frame)
+        u = d / (np.linalg.norm(d, axis=1, keepdims=True) + 1e-12)
+        limit = self.edge(u)
+        cov = q.group(frame, "head") * (1.0 - below(u[:, 2], limit, HAT_EDGE_WIDTH))
+        azimuth = np.arctan2(d[:, 1], d[:, 0])
+        if self.style == "cap":  # seams: shallow grooves between the panels
+            relief = -self.rib_amp * np.cos(self.ribs * azimuth * 0.5) ** 8
+        else:
+            relief = self.rib_amp * np.sin(self.ribs * azimuth)
+            relief = relief + self.cuff * below(u[:, 2], limit + self.cuff_height, HAT_EDGE_WIDTH)  # the turned-up band
+        o = self.thickness + relief + self.noise(q.points)
+        return coverage_mask(cov) * np.maximum(o, self.thickness * 0.5)
 
 
 # --------------------------------------------------------------------------------------
@@ -549,6 +748,7 @@ class LongHair:
     strands: FoldBank
     face_y: float  # the hair stays behind this plane (y larger is further back), off the face
     label: str = "hair-long"
+    loose: ClassVar[bool] = True  # hangs off the body: its weights get the loose garments' extra smoothing
 
     @staticmethod
     def draw(rng: np.random.Generator, frame: BodyFrame) -> LongHair:
@@ -580,115 +780,3 @@ class LongHair:
         azimuth = np.arctan2(rel[:, 1], rel[:, 0])
         d = d / self.flatten ** 0.5 - self.strands.rings(azimuth * 0.1, np.zeros(len(x)))
         return np.maximum(d, self.face_y - x[:, 1])
-
-
-@dataclasses.dataclass
-class Skirt:
-    """A flared elliptic tube shell from the waist to a hem, with pleats: the hard case of the method."""
-
-    top_z: float
-    hem_z: float
-    centre: np.ndarray  # (2,) x, y of the tube axis
-    radii_top: np.ndarray  # (2,) half-axes at the waist (inside the body, so the shell joins it)
-    radii_hem: np.ndarray
-    thickness: float
-    pleats: int
-    pleat_amp: float
-    pleat_phase: float
-    label: str = "skirt"
-
-    @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame) -> Skirt:
-        hips = frame.joints["Hips"]
-        top_z = hips[2] + rng.uniform(0.02, 0.08)
-        knee_z = 0.5 * (frame.joints["LeftLeg"][2] + frame.joints["RightLeg"][2])
-        hem_z = top_z + (knee_z - top_z) * rng.uniform(0.45, 0.95)
-        gi = frame.group_index
-        trunk = frame.groups[:, [gi["torso"], gi["leg.L"], gi["leg.R"]]].sum(1) > 0.5
-        v = frame.vertices[trunk]  # not the arms, which hang down to hip height
-        centre = np.array([hips[0], np.median(v[np.abs(v[:, 2] - top_z) < 0.01, 1])])
-
-        def half_axes(z: float) -> np.ndarray:
-            band = v[np.abs(v[:, 2] - z) < 0.01]
-            return np.abs(band[:, :2] - centre).max(0)
-
-        return Skirt(top_z=top_z, hem_z=hem_z, centre=centre, radii_top=half_axes(top_z) * 0.92,
-                     radii_hem=half_axes(hem_z) + rng.uniform(0.02, 0.07), thickness=rng.uniform(10, 14) * MM,
-                     pleats=int(rng.integers(8, 20)), pleat_amp=rng.uniform(0.0, 0.04), pleat_phase=rng.uniform(0, 2 * np.pi))
-
-    def signed_distance(self, x: np.ndarray) -> np.ndarray:
-        centre = np.array([self.centre[0], self.centre[1], 0.5 * (self.top_z + self.hem_z)])
-        radius = float(np.hypot(np.max(self.radii_hem) * (1 + self.pleat_amp), 0.5 * (self.top_z - self.hem_z)))
-        return bounded(self._sdf, centre, radius, x)
-
-    def _sdf(self, x: np.ndarray) -> np.ndarray:
-        z = x[:, 2]
-        s = np.clip((self.top_z - z) / (self.top_z - self.hem_z), 0.0, 1.0)
-        radii = self.radii_top + (self.radii_hem - self.radii_top) * s[:, None]
-        rel = x[:, :2] - self.centre
-        angle = np.arctan2(rel[:, 1], rel[:, 0])
-        radii = radii * (1.0 + self.pleat_amp * s * np.sin(self.pleats * angle + self.pleat_phase))[:, None]
-        r = np.linalg.norm(rel / radii, axis=1)
-        # Distance to the ellipse, to first order: (r - 1) / |grad r|.
-        grad = np.linalg.norm(rel / radii**2, axis=1) / np.maximum(r, 1e-9)
-        d_wall = (r - 1.0) / np.maximum(grad, 1e-9)
-        shell = np.abs(d_wall) - self.thickness / 2
-        return np.maximum(shell, np.maximum(self.hem_z - z, z - self.top_z))
-
-
-# --------------------------------------------------------------------------------------
-# Outfits
-# --------------------------------------------------------------------------------------
-
-TOPS = ("tight-top", "t-shirt", "jacket")
-BOTTOMS = ("shorts", "trousers", "skirt")
-
-
-@dataclasses.dataclass
-class OutfitConfig:
-    """Probabilities of the garment families (our choice: a spread, with skirts as the minority)."""
-
-    top_probs: tuple[float, float, float] = (0.35, 0.4, 0.25)
-    bottom_probs: tuple[float, float, float] = (0.3, 0.58, 0.12)
-    long_hair_prob: float = 0.4
-
-
-@dataclasses.dataclass
-class Outfit:
-    """A top, a bottom, hair and shoes for one subject."""
-
-    offsets: list  # garments with .offset(frame, q) and .label
-    volumes: list  # free volumes with .signed_distance(x) and .label
-
-    @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame, config: OutfitConfig | None = None) -> Outfit:
-        config = config or OutfitConfig()
-        top = TOPS[rng.choice(len(TOPS), p=config.top_probs)]
-        bottom = BOTTOMS[rng.choice(len(BOTTOMS), p=config.bottom_probs)]
-        long_hair = rng.random() < config.long_hair_prob
-        offsets = [Top.draw(rng, frame, top)]
-        volumes = []
-        if bottom == "skirt":
-            offsets.append(Bottom.draw(rng, frame, "shorts"))  # under the skirt, as in reality
-            volumes.append(Skirt.draw(rng, frame))
-        else:
-            offsets.append(Bottom.draw(rng, frame, bottom))
-        offsets.append(Shoes.draw(rng, frame))
-        volumes.extend(ShoeVolume.draw(rng, frame, side) for side in SIDES)
-        offsets.append(HairCap.draw(rng, frame, long=long_hair))
-        if long_hair:
-            volumes.append(LongHair.draw(rng, frame))
-        return Outfit(offsets, volumes)
-
-    @property
-    def description(self) -> list[str]:
-        return list(dict.fromkeys([g.label for g in self.offsets] + [v.label for v in self.volumes]))
-
-    def offset(self, frame: BodyFrame, q: Query) -> tuple[np.ndarray, np.ndarray]:
-        """The combined offset (N,) (the max over garments: outer layers win) and the label of the winner."""
-        per = np.stack([g.offset(frame, q) for g in self.offsets], 1)
-        winner = per.argmax(1)
-        o = per[np.arange(len(per)), winner]
-        labels = np.array([LABEL[g.label] for g in self.offsets])[winner]
-        labels = np.where(o > 0.5 * MM, labels, LABEL["skin"])
-        return o, labels

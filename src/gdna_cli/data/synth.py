@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gdna_cli.data.garments import LABEL, LABELS, BodyFrame, Outfit, OutfitConfig, Query
+from gdna_cli.data.garments import LABEL, LABELS, BodyFrame, Query
+from gdna_cli.data.outfits import Outfit, OutfitConfig
 from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir
 from gdna_cli.formats.meshes import write_mesh
@@ -32,17 +33,22 @@ from gdna_cli.geometry import barycentric, signed_distance, top_k_weights
 from gdna_cli.model.mise import extract_isosurface, largest_component
 from gdna_cli.progress import advance, progress_bar
 
-GENERATOR_VERSION = "gdna-synth-1"
+# 2: the garment families of issue 17 (dresses, coats, hoodies, wide trousers, tank tops,
+# ponytails, hats) and rest-pose skirt shells; a seed draws other outfits than under 1.
+GENERATOR_VERSION = "gdna-synth-2"
 DATASET_FORMAT_VERSION = 1
 PROGRESS_DIR = ".synth"
 GT_TOP_K = 4  # GT skinning weights stored as the top-k bones per vertex, renormalised
-SKIRT_THIGH_SHARE = 0.6
-# An upper bound of any garment offset (m): the thickest jacket with folds stays below 6 cm.
+# An upper bound of any garment offset (m): the thickest jacket with folds stays below 6 cm, wide
+# trousers at the hem below 8 cm (tests/test_outfits.py checks it over many draws).
 MAX_GARMENT_OFFSET = 0.08
 # Offsets are evaluated from this depth inside the body (m); deeper points are inside anyway.
 OFFSET_BAND_INSIDE = 0.01
 # ... up to this far beyond MAX_GARMENT_OFFSET outside (m): more than MISE's coarsest band (41 mm).
-OFFSET_BAND_OUTSIDE = 0.05  # at the hem, this share of a skirt vertex's weight goes to the thighs
+OFFSET_BAND_OUTSIDE = 0.05
+# GT files are deflated at this zlib level: 1 is several times faster than the default 6 and
+# the files stay ordinary .npz (about 10% larger).
+GT_COMPRESS_LEVEL = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,8 +59,9 @@ class SynthConfig:
     mise_steps: int = 3  # coarse grid = voxel * 2^steps (32 mm); thinner parts are caught by the distance band
     distance_band: float = 0.75  # MISE distance band in cell diagonals: L / 2 for the field's Lipschitz bound L = 1.5
     box_margin: float = 0.12  # m around the canonical body: room for jackets, skirts and hair
+    far_grid_spacing: float = 0.05  # m, FarBound's grid: ~20k exact queries buy a bound for every far point
     weight_smoothing_iters: int = 8  # Laplacian smoothing of carried weights (synth-notes: "a few steps")
-    loose_smoothing_iters: int = 60  # extra smoothing on skirts and long hair, which the body does not support
+    loose_smoothing_iters: int = 60  # extra smoothing on loose volumes (skirts, dresses, coats, hair, hood)
     smoothing_rate: float = 0.5
     age_range: tuple[float, float] = (0.62, 0.95)  # Anny age: 0.667 = "young" adult anchor, 1.0 = "old"
     height_range: tuple[float, float] = (1.5, 2.0)  # metres, rest pose
@@ -117,18 +124,66 @@ def closest_body_points(frame: BodyFrame, x: np.ndarray) -> tuple[np.ndarray, np
     return s_body, face, closest, bary
 
 
-def clothed_field(frame: BodyFrame, outfit: Outfit, max_offset: float = MAX_GARMENT_OFFSET):
-    """The clothed implicit as a MISE field: points (N, 3) -> values (N,), positive inside."""
+@dataclasses.dataclass
+class FarBound:
+    """A cheap lower bound of the body's signed distance, from exact values on a coarse grid.
+
+    The signed distance is 1-Lipschitz, so s(x) >= s(g) - |x - g| for the nearest grid node g.
+    Where the bound shows a point is farther than the garments reach (FAR_REACH), the clothed
+    field needs no exact body query there: its value only has to stay outside MISE's bands, and
+    the bound does (see clothed_field). Loose shells put much of their surface that far out.
+    """
+
+    origin: np.ndarray  # (3,)
+    spacing: float
+    values: np.ndarray  # (nx, ny, nz) exact body signed distances at the nodes
+
+    @staticmethod
+    def build(frame: BodyFrame, lo: np.ndarray, hi: np.ndarray, spacing: float) -> FarBound:
+        counts = np.ceil((hi - lo) / spacing).astype(np.int64) + 1
+        axes = [lo[i] + spacing * np.arange(counts[i]) for i in range(3)]
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        values = signed_distance(frame.vertices, frame.faces, nodes)[0].reshape(*counts)
+        return FarBound(np.asarray(lo, np.float64), float(spacing), values)
+
+    def lower(self, x: np.ndarray) -> np.ndarray:
+        """A lower bound (N,) of the body's signed distance at points x (N, 3)."""
+        idx = np.clip(np.rint((x - self.origin) / self.spacing).astype(np.int64), 0, np.array(self.values.shape) - 1)
+        node = self.origin + idx * self.spacing
+        return self.values[idx[:, 0], idx[:, 1], idx[:, 2]] - np.linalg.norm(x - node, axis=1)
+
+
+# Beyond this distance from the body (m) no offset garment reaches, with MISE's margin.
+FAR_REACH = MAX_GARMENT_OFFSET + OFFSET_BAND_OUTSIDE
+
+
+def clothed_field(frame: BodyFrame, outfit: Outfit, max_offset: float = MAX_GARMENT_OFFSET, far: FarBound | None = None):
+    """The clothed implicit as a MISE field: points (N, 3) -> values (N,), positive inside.
+
+    far: skip the exact body query where its bound shows a point beyond FAR_REACH. There the
+    value is bound - max_offset >= OFFSET_BAND_OUTSIDE instead of s_body - max_offset: both lie
+    outside MISE's largest band, so the same cells split, and a cell that holds the surface there
+    holds a volume's, whose value is exact; the mesh is the same.
+    """
 
     def field(x: np.ndarray) -> np.ndarray:
-        s_body, face, closest, bary = closest_body_points(frame, x)
+        s = np.empty(len(x))
+        if far is not None:
+            bound = far.lower(x)
+            is_far = bound > max_offset + OFFSET_BAND_OUTSIDE
+            s[is_far] = bound[is_far] - max_offset
+            exact = np.flatnonzero(~is_far)
+        else:
+            exact = np.arange(len(x))
+        s_body, face, closest, bary = closest_body_points(frame, x[exact])
         # Garments only move the surface within [0, max_offset] outside the body. Deeper inside
         # the body, the offset does not matter; far outside, s_body - max_offset is a lower bound
         # of the true value that stays above MISE's coarsest band, so no cell is wrongly skipped.
-        s = np.where(s_body > 0, s_body - max_offset, s_body)
+        s_exact = np.where(s_body > 0, s_body - max_offset, s_body)
         near = np.flatnonzero((s_body > -OFFSET_BAND_INSIDE) & (s_body < max_offset + OFFSET_BAND_OUTSIDE))
         o, _ = outfit.offset(frame, Query.at(frame, closest[near], face[near], bary[near]))
-        s[near] = s_body[near] - o
+        s_exact[near] = s_body[near] - o
+        s[exact] = s_exact
         for vol in outfit.volumes:
             s = np.minimum(s, vol.signed_distance(x))
         return -s
@@ -136,59 +191,94 @@ def clothed_field(frame: BodyFrame, outfit: Outfit, max_offset: float = MAX_GARM
     return field
 
 
-def vertex_attributes(frame: BodyFrame, outfit: Outfit, weights: np.ndarray, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Carried skinning weights (V, J) and garment labels (V,) at clothed vertices."""
-    s_body, face, closest, bary = closest_body_points(frame, verts)
-    w = (weights[frame.faces[face]] * bary[..., None]).sum(1)
-    o, labels = outfit.offset(frame, Query.at(frame, closest, face, bary))
-    s_offset = s_body - o
-    for vol in outfit.volumes:
-        s_vol = vol.signed_distance(verts)
-        labels = np.where(s_vol < s_offset, LABEL[vol.label], labels)
-        s_offset = np.minimum(s_offset, s_vol)
-    return w, labels
+def vertex_attributes(frame: BodyFrame, outfit: Outfit, weights: np.ndarray, verts: np.ndarray,
+                      far: FarBound | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Carried skinning weights (V, J), garment labels (V,) and owners (V,) at clothed vertices.
 
-
-def skirt_weights(weights: np.ndarray, verts: np.ndarray, labels: np.ndarray, outfit: Outfit, bone_names) -> np.ndarray:
-    """Skirt vertices follow the pelvis at the waist and both thighs equally toward the hem.
-
-    The closest body point would tie each side of the skirt to one leg and tear it between the
-    legs when posed; a blend that does not pick a leg keeps the tube whole (the method's stated
-    hard case is then that a rigid-ish cone is all LBS can do).
+    owner: the index in outfit.volumes of the free volume the vertex lies on, -1 for the offset surface.
+    Vertices beyond FAR_REACH (by ``far``) lie on a volume; their body query is skipped when that
+    volume skins itself without the carried weights (their carried weights are then 0).
     """
-    from gdna_cli.data.garments import Skirt
+    n = len(verts)
+    bound = far.lower(verts) if far is not None else np.full(n, -np.inf)
+    is_far = bound > FAR_REACH
+    s_offset = np.where(is_far, bound, np.inf)
+    vol_s = [vol.signed_distance(verts) for vol in outfit.volumes]
+    owner_far = np.full(n, -1)
+    if is_far.any():
+        best = s_offset.copy()
+        for i, v in enumerate(vol_s):
+            wins = is_far & (v < best)
+            owner_far[wins] = i
+            best = np.minimum(best, v)
+    self_skinned = np.array([bool(getattr(vol, "skin_ignores_carried", False)) for vol in outfit.volumes] + [False])
+    skip = is_far & self_skinned[owner_far]
+    exact = np.flatnonzero(~skip)
+    w = np.zeros((n, weights.shape[1]))
+    labels = np.full(n, LABEL["skin"])
+    s_body, face, closest, bary = closest_body_points(frame, verts[exact])
+    w[exact] = (weights[frame.faces[face]] * bary[..., None]).sum(1)
+    o, labels[exact] = outfit.offset(frame, Query.at(frame, closest, face, bary))
+    s_offset[exact] = s_body - o
+    owner = np.full(n, -1)
+    for i, (vol, s_vol) in enumerate(zip(outfit.volumes, vol_s)):
+        wins = s_vol < s_offset
+        labels = np.where(wins, LABEL[vol.label], labels)
+        owner[wins] = i
+        s_offset = np.minimum(s_offset, s_vol)
+    return w, labels, owner
 
-    skirts = [v for v in outfit.volumes if isinstance(v, Skirt)]
-    on = labels == LABEL["skirt"]
-    if not skirts or not on.any():
-        return weights
-    sk = skirts[0]
-    s = np.clip((sk.top_z - verts[on, 2]) / (sk.top_z - sk.hem_z), 0.0, 1.0)[:, None]
-    j = {n: i for i, n in enumerate(bone_names)}
-    target = np.zeros((int(on.sum()), weights.shape[1]))
-    target[:, j["Hips"]] = 1.0 - SKIRT_THIGH_SHARE * s[:, 0]
-    target[:, j["LeftUpLeg"]] = target[:, j["RightUpLeg"]] = 0.5 * SKIRT_THIGH_SHARE * s[:, 0]
+
+def volume_weights(weights: np.ndarray, verts: np.ndarray, owner: np.ndarray, outfit: Outfit, bone_names) -> np.ndarray:
+    """Weights of vertices on free volumes that skin themselves (``skin``: loose shells, hood, peak).
+
+    The closest body point would tie each side of a skirt to one leg and tear it between the legs
+    when posed; shells blend pelvis and legs instead (``shells.LegBlend``).
+    """
     out = weights.copy()
-    out[on] = target
+    for i, vol in enumerate(outfit.volumes):
+        on = owner == i
+        if on.any() and hasattr(vol, "skin"):
+            out[on] = vol.skin(verts[on], weights[on], bone_names)
     return out
 
 
-def smooth_weights(weights: np.ndarray, faces: np.ndarray, iters: int, rate: float, mask: np.ndarray | None = None) -> np.ndarray:
-    """Uniform Laplacian smoothing of per-vertex weights over the mesh (only at mask vertices if given)."""
+def neighbour_average(faces: np.ndarray, n: int):
+    """The (n, n) float32 CSR operator that averages each vertex's mesh neighbours."""
     import scipy.sparse as sp
 
-    n = len(weights)
     rows = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2], faces[:, 1], faces[:, 2], faces[:, 0]])
     cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0], faces[:, 0], faces[:, 1], faces[:, 2]])
     adj = sp.csr_matrix((np.ones(len(rows), np.float32), (rows, cols)), shape=(n, n))
     adj.data[:] = 1.0
     deg = np.asarray(adj.sum(1)).ravel()
-    avg = (sp.diags((1.0 / np.maximum(deg, 1)).astype(np.float32)) @ adj).tocsr()
-    sel = np.arange(n) if mask is None else np.flatnonzero(mask)
-    avg_sel = avg[sel]
+    return (sp.diags((1.0 / np.maximum(deg, 1)).astype(np.float32)) @ adj).tocsr()
+
+
+def smooth_weights(weights: np.ndarray, faces: np.ndarray, iters: int, rate: float, mask: np.ndarray | None = None,
+                   average=None) -> np.ndarray:
+    """Uniform Laplacian smoothing of per-vertex weights over the mesh (only at mask vertices if given).
+
+    average: ``neighbour_average(faces, V)`` if already built. Only the bones that are nonzero on
+    the smoothed vertices or their neighbours are touched: the others stay 0 there, exactly.
+    """
+    n = len(weights)
+    avg = neighbour_average(faces, n) if average is None else average
     w = weights.astype(np.float32)
-    for _ in range(iters):
-        w[sel] += rate * (avg_sel @ w - w[sel])
+    if mask is None:
+        cols = np.flatnonzero(w.any(0))
+        sub = np.ascontiguousarray(w[:, cols])
+        for _ in range(iters):
+            sub += rate * (avg @ sub - sub)
+    else:
+        sel = np.flatnonzero(mask)
+        avg_sel = avg[sel]
+        reach = np.union1d(sel, avg_sel.indices)  # the smoothed vertices and their neighbours
+        cols = np.flatnonzero(w[reach].any(0))
+        sub = np.ascontiguousarray(w[:, cols])
+        for _ in range(iters):
+            sub[sel] += rate * (avg_sel @ sub - sub[sel])
+    w[:, cols] = sub
     w = np.clip(w, 0.0, None)
     return w / w.sum(1, keepdims=True)
 
@@ -203,21 +293,26 @@ def build_canonical(subject: int, seed: int, body, config: SynthConfig) -> Canon
         joints = body.posed_joints(rest.joints, a_c)[0].double().numpy()
         tails = body.posed_joints(rest.tails, a_c)[0].double().numpy()
     weights = body.skinning_weights.double().numpy()
-    frame = BodyFrame.from_arrays(canon, body.faces.numpy(), weights, body.bone_names, joints, tails)
+    to_rest = np.linalg.inv(a_c[0].double().numpy())
+    frame = BodyFrame.from_arrays(canon, body.faces.numpy(), weights, body.bone_names, joints, tails, to_rest)
     outfit = Outfit.draw(rng, frame, config.outfit)
     base = config.voxel * 2**config.mise_steps
+    lo, hi = canon.min(0) - config.box_margin, canon.max(0) + config.box_margin
+    far = FarBound.build(frame, lo, hi, config.far_grid_spacing)
     verts, faces, _, stats = extract_isosurface(
-        clothed_field(frame, outfit), canon.min(0) - config.box_margin, canon.max(0) + config.box_margin,
+        clothed_field(frame, outfit, far=far), lo, hi,
         base_spacing=base, steps=config.mise_steps, level=0.0, distance_band=config.distance_band,
         band_levels=config.mise_steps - 1,  # the thinnest part (the skirt shell, >= 10 mm) spans two final steps
     )
     verts, faces = largest_component(verts, faces)
-    w, labels = vertex_attributes(frame, outfit, weights, verts)
-    w = skirt_weights(w, verts, labels, outfit, body.bone_names)
-    w = smooth_weights(w, faces, config.weight_smoothing_iters, config.smoothing_rate)
-    loose = np.isin(labels, [LABEL["skirt"], LABEL["hair-long"]])
+    w, labels, owner = vertex_attributes(frame, outfit, weights, verts, far=far)
+    w = volume_weights(w, verts, owner, outfit, body.bone_names)
+    average = neighbour_average(faces, len(verts))
+    w = smooth_weights(w, faces, config.weight_smoothing_iters, config.smoothing_rate, average=average)
+    loose_volumes = [i for i, vol in enumerate(outfit.volumes) if vol.loose]
+    loose = np.isin(owner, loose_volumes)
     if loose.any():
-        w = smooth_weights(w, faces, config.loose_smoothing_iters, config.smoothing_rate, mask=loose)
+        w = smooth_weights(w, faces, config.loose_smoothing_iters, config.smoothing_rate, mask=loose, average=average)
     return CanonicalSubject(
         betas=betas, frame=frame, outfit=outfit, vertices=verts, faces=faces, weights=w.astype(np.float32),
         labels=labels.astype(np.uint8), canonical_transforms=a_c[0].numpy(), rest_joints=rest.joints[0].numpy(),
@@ -287,7 +382,7 @@ def make_subject(subject: int, seed: int, k: int, out: Path, config: SynthConfig
             canonical_vertices=subj.vertices.astype(np.float32), faces=subj.faces.astype(np.int32),
             weight_index=idx, weight_value=w, labels=subj.labels, label_names=np.array(LABELS),
             posed_body_vertices=naked.astype(np.float32), body_faces=body.faces.numpy().astype(np.int32),
-        ), compress=True)
+        ), compress=True, compresslevel=GT_COMPRESS_LEVEL)
         write_params(out / "scans" / f"{sid}.npz", ScanParams(RIG, subj.betas, rotvec, transl))
         write_mesh(out / "scans" / f"{sid}.ply", posed, subj.faces)
         poses.append(source)

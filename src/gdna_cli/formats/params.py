@@ -37,11 +37,15 @@ class ScanParams:
     transl: np.ndarray
 
 
-def write_npz_deterministic(path: Path | str, arrays: dict, compress: bool = False) -> Path:
-    """Like ``np.savez`` but byte-for-byte reproducible (fixed member timestamps), written atomically."""
+def write_npz_deterministic(path: Path | str, arrays: dict, compress: bool = False, compresslevel: int | None = None) -> Path:
+    """Like ``np.savez`` but byte-for-byte reproducible (fixed member timestamps), written atomically.
+
+    compresslevel: zlib level 1-9 when compress (None: zlib's default, 6).
+    """
     path = Path(path)
     with atomic_output(path) as tmp:
         method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+        level = compresslevel if compress else None
         with zipfile.ZipFile(tmp, "w", compression=method) as zf:
             for name in sorted(arrays):
                 buf = io.BytesIO()
@@ -49,7 +53,7 @@ def write_npz_deterministic(path: Path | str, arrays: dict, compress: bool = Fal
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_EPOCH)
                 info.compress_type = method
                 info.external_attr = 0o644 << 16
-                zf.writestr(info, buf.getvalue())
+                zf.writestr(info, buf.getvalue(), compresslevel=level)
     return path
 
 
