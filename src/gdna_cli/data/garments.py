@@ -204,6 +204,11 @@ class Query:
     def group(self, frame: BodyFrame, name: str) -> np.ndarray:
         return self.groups[:, frame.group_index[name]]
 
+    def subset(self, sel: np.ndarray) -> Query:
+        """The query at points sel (M,) only."""
+        return Query(self.points[sel], self.normals[sel], self.groups[sel], {k: v[sel] for k, v in self.limb_t.items()},
+                     {k: v[sel] for k, v in self.limb_angle.items()}, self.limb_length)
+
 
 def chain_coordinates(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Position along a two-segment chain a-b-c and angle around it.
@@ -333,6 +338,16 @@ def coverage_mask(blended: np.ndarray) -> np.ndarray:
     return smoothstep(blended, COVERAGE_THRESHOLD - COVERAGE_SOFTNESS / 2, COVERAGE_THRESHOLD + COVERAGE_SOFTNESS / 2)
 
 
+def masked_offset(mask: np.ndarray, q: Query, thickness_at, floor: float) -> np.ndarray:
+    """``mask * max(thickness_at(q), floor)``, with the (costly) thickness evaluated only where the
+    coverage mask (N,) is nonzero: elsewhere the product is exactly 0 anyway."""
+    out = np.zeros(len(mask))
+    sel = np.flatnonzero(mask > 0)
+    if len(sel):
+        out[sel] = mask[sel] * np.maximum(thickness_at(q.subset(sel)), floor)
+    return out
+
+
 @dataclasses.dataclass
 class Top:
     """A top: torso between hem and neckline, sleeves to a length (NO_SLEEVE: none).
@@ -418,6 +433,9 @@ class Top:
         return top
 
     def offset(self, frame: BodyFrame, q: Query) -> np.ndarray:
+        return masked_offset(coverage_mask(self._coverage(frame, q)), q, lambda qs: self._thickness(frame, qs), self.thickness)
+
+    def _coverage(self, frame: BodyFrame, q: Query) -> np.ndarray:
         z = q.points[:, 2]
         # The body's trunk includes the tops of the thighs: a long top covers them down to its hem.
         trunk = q.group(frame, "torso") + q.group(frame, "leg.L") + q.group(frame, "leg.R")
@@ -427,21 +445,27 @@ class Top:
             torso = torso * self._outside_armholes(frame, q.points)
         neck = q.group(frame, "head") * below(z, neck_z)
         cov = torso + neck
+        for side in SIDES:
+            t = q.limb_t[(side, "arm")]
+            g = q.group(frame, f"arm.{side}") + q.group(frame, f"hand.{side}")
+            cov = cov + g * below(t, self.sleeve)
+        return cov
+
+    def _thickness(self, frame: BodyFrame, q: Query) -> np.ndarray:
+        z = q.points[:, 2]
+        trunk = q.group(frame, "torso") + q.group(frame, "leg.L") + q.group(frame, "leg.R")
         folds = trunk * self._torso_folds(frame, q)
         loose = self.looseness + self.flare * smoothstep(-z, -(self.hem_z + 0.25), -self.hem_z)
         loose_map = np.full(len(z), 1.0) * loose
         for side in SIDES:
             t = q.limb_t[(side, "arm")]
             g = q.group(frame, f"arm.{side}") + q.group(frame, f"hand.{side}")
-            cov = cov + g * below(t, self.sleeve)
             env = joint_envelope(t, 0.5, self.fold_envelope)  # compression folds at the elbow
             folds = folds + g * env * self.folds_limb.rings(t * q.limb_length[(side, "arm")], q.limb_angle[(side, "arm")])
             # Sleeves are looser toward their end for short sleeves.
             loose_map = loose_map + g * (self.flare * 0.5) * smoothstep(t, 0.0, max(self.sleeve, 1e-3))
-        mask = coverage_mask(cov)
         hem_lip = self.lip * self._near_hem(frame, q, trunk)
-        o = self.thickness + loose_map + patchy(folds, self.patches, q.points) + self.noise(q.points) + hem_lip
-        return mask * np.maximum(o, self.thickness)
+        return self.thickness + loose_map + patchy(folds, self.patches, q.points) + self.noise(q.points) + hem_lip
 
     def _armhole_distances(self, frame: BodyFrame, p: np.ndarray) -> list[np.ndarray]:
         centres = [frame.joints[f"{_SIDE_PREFIX[s]}Arm"] + np.array([0.0, 0.0, -ARMHOLE_DROP]) for s in SIDES]
@@ -544,8 +568,18 @@ class Bottom:
         return bottom
 
     def offset(self, frame: BodyFrame, q: Query) -> np.ndarray:
+        return masked_offset(coverage_mask(self._coverage(frame, q)), q, lambda qs: self._thickness(frame, qs), self.thickness)
+
+    def _coverage(self, frame: BodyFrame, q: Query) -> np.ndarray:
         z = q.points[:, 2]
         cov = q.group(frame, "torso") * below(z, self.waist_z)
+        for side in SIDES:
+            g = q.group(frame, f"leg.{side}") + q.group(frame, f"foot.{side}")
+            cov = cov + g * below(q.limb_t[(side, "leg")], self.length)
+        return cov
+
+    def _thickness(self, frame: BodyFrame, q: Query) -> np.ndarray:
+        z = q.points[:, 2]
         folds = np.zeros(len(z))
         loose = np.full(len(z), self.looseness)
         lip = q.group(frame, "torso") * lip_profile(z - self.waist_z)
@@ -553,7 +587,6 @@ class Bottom:
             t = q.limb_t[(side, "leg")]
             length = q.limb_length[(side, "leg")]
             g = q.group(frame, f"leg.{side}") + q.group(frame, f"foot.{side}")
-            cov = cov + g * below(t, self.length)
             env = joint_envelope(t, 0.5, self.fold_envelope) + 0.6 * smoothstep(t, 0.75, 1.0)  # knee folds, ankle pooling
             folds = folds + g * env * self.folds.rings(t * length, q.limb_angle[(side, "leg")])
             loose = loose + g * self.flare * smoothstep(t, self.flare_start, max(self.length, self.flare_start + 0.01))
@@ -562,9 +595,7 @@ class Bottom:
                 angle = q.limb_angle[(side, "leg")]
                 folds = folds + g * smoothstep(t, 0.1, 0.6) * self.drape_amp * np.sin(
                     self.drape_count * angle + self.drape_phase + self.drape_twist * t)
-        mask = coverage_mask(cov)
-        o = self.thickness + loose + patchy(folds, self.patches, q.points) + self.noise(q.points) + self.lip * lip
-        return mask * np.maximum(o, self.thickness)
+        return self.thickness + loose + patchy(folds, self.patches, q.points) + self.noise(q.points) + self.lip * lip
 
 
 @dataclasses.dataclass
@@ -669,15 +700,26 @@ class HairCap:
         return 0.5 * (frame.joints["Head"] + frame.tails["Head"])
 
     def offset(self, frame: BodyFrame, q: Query) -> np.ndarray:
-        d = q.points - self.centre(frame)
+        u, limit = self._hairline(frame, q.points)
+        cov = q.group(frame, "head") * (1.0 - below(u[:, 2], limit, 0.04))
+        return masked_offset(coverage_mask(cov), q, self._thickness_at(frame), 1 * MM)
+
+    def _hairline(self, frame: BodyFrame, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit directions (N, 3) from the head centre and the hairline there (N,), in cosine units."""
+        d = p - self.centre(frame)
         u = d / (np.linalg.norm(d, axis=1, keepdims=True) + 1e-12)
         # Front is -Y: interpolate the hairline between the back and the front by u_y.
-        limit = self.back_cos + (self.front_cos - self.back_cos) * smoothstep(-u[:, 1], -0.2, 0.6)
-        cov = q.group(frame, "head") * (1.0 - below(u[:, 2], limit, 0.04))
-        azimuth = np.arctan2(d[:, 1], d[:, 0])
-        strands = self.strands.rings(azimuth * 0.1, np.zeros(len(d)))  # fine ridges running top to bottom
-        o = self.thickness * smoothstep(u[:, 2], limit - 0.05, limit + 0.25) + strands + self.noise(q.points)
-        return coverage_mask(cov) * np.maximum(o, 1 * MM)
+        return u, self.back_cos + (self.front_cos - self.back_cos) * smoothstep(-u[:, 1], -0.2, 0.6)
+
+    def _thickness_at(self, frame: BodyFrame):
+        def thickness(q: Query) -> np.ndarray:
+            u, limit = self._hairline(frame, q.points)
+            d = q.points - self.centre(frame)
+            azimuth = np.arctan2(d[:, 1], d[:, 0])
+            strands = self.strands.rings(azimuth * 0.1, np.zeros(len(d)))  # fine ridges running top to bottom
+            return self.thickness * smoothstep(u[:, 2], limit - 0.05, limit + 0.25) + strands + self.noise(q.points)
+
+        return thickness
 
 
 @dataclasses.dataclass
@@ -719,16 +761,20 @@ class HatDome:
     def offset(self, frame: BodyFrame, q: Query) -> np.ndarray:
         d = q.points - self.centre(frame)
         u = d / (np.linalg.norm(d, axis=1, keepdims=True) + 1e-12)
+        cov = q.group(frame, "head") * (1.0 - below(u[:, 2], self.edge(u), HAT_EDGE_WIDTH))
+        return masked_offset(coverage_mask(cov), q, lambda qs: self._thickness(frame, qs), self.thickness * 0.5)
+
+    def _thickness(self, frame: BodyFrame, q: Query) -> np.ndarray:
+        d = q.points - self.centre(frame)
+        u = d / (np.linalg.norm(d, axis=1, keepdims=True) + 1e-12)
         limit = self.edge(u)
-        cov = q.group(frame, "head") * (1.0 - below(u[:, 2], limit, HAT_EDGE_WIDTH))
         azimuth = np.arctan2(d[:, 1], d[:, 0])
         if self.style == "cap":  # seams: shallow grooves between the panels
             relief = -self.rib_amp * np.cos(self.ribs * azimuth * 0.5) ** 8
         else:
             relief = self.rib_amp * np.sin(self.ribs * azimuth)
             relief = relief + self.cuff * below(u[:, 2], limit + self.cuff_height, HAT_EDGE_WIDTH)  # the turned-up band
-        o = self.thickness + relief + self.noise(q.points)
-        return coverage_mask(cov) * np.maximum(o, self.thickness * 0.5)
+        return self.thickness + relief + self.noise(q.points)
 
 
 # --------------------------------------------------------------------------------------

@@ -51,7 +51,12 @@ TUBE_SAMPLE_ANGLES = 48
 
 def _apply(transform: np.ndarray, x: np.ndarray) -> np.ndarray:
     """A rigid (4, 4) transform applied to points (N, 3)."""
-    return x @ transform[:3, :3].T + transform[:3, 3]
+    return np.stack([_apply_row(transform[i], x) for i in range(3)], 1)
+
+
+def _apply_row(row: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """One row (4,) of a transform applied to points (N, 3): that coordinate of the result (N,)."""
+    return x[:, 0] * row[0] + x[:, 1] * row[1] + x[:, 2] * row[2] + row[3]
 
 
 def _moving_average(values: np.ndarray, half: int) -> np.ndarray:
@@ -128,10 +133,9 @@ class LegBlend:
         z = x[:, 2]
         xl, xr = np.interp(z, self.axis_z, self.axis_x[0]), np.interp(z, self.axis_z, self.axis_x[1])
         row_l, row_r = self.to_rest[1, 0], self.to_rest[2, 0]  # the x rows of the thighs' motions
-        ax, bx = x @ row_l[:3] + row_l[3], x @ row_r[:3] + row_r[3]
-        on_l, on_r = x.copy(), x.copy()
-        on_l[:, 0], on_r[:, 0] = xl, xr
-        al, br = on_l @ row_l[:3] + row_l[3], on_r @ row_r[:3] + row_r[3]
+        ax, bx = _apply_row(row_l, x), _apply_row(row_r, x)
+        # The same rows at the leg axes (only the x coordinate differs from x's).
+        al, br = ax + (xl - x[:, 0]) * row_l[0], bx + (xr - x[:, 0]) * row_r[0]
         target = br + (x[:, 0] - xr) / (xl - xr) * (al - br)
         den = ax - bx
         safe = np.abs(den) > 1e-9
@@ -194,14 +198,15 @@ class Tube:
     z_low: float = -np.inf  # no canonical point below this maps into the tube
     loose: ClassVar[bool] = True
     skin_ignores_carried: ClassVar[bool] = True
+    analytic_skin: ClassVar[bool] = True  # its weights are smooth already: not Laplacian-smoothed (see synth)
 
     @staticmethod
     def draw(rng: np.random.Generator, frame: BodyFrame, label: str, length: str = "knee", knee_share: float = 0.3) -> Tube:
         """label: skirt, dress (length: mini, knee or midi) or long-coat."""
         hips_z = frame.joints["Hips"][2]
         index = {n: i for i, n in enumerate(frame.bone_names)}
-        rest = [(_apply(frame.to_rest[index[f"{p}UpLeg"]], frame.joints[f"{p}Leg"])[2],
-                 _apply(frame.to_rest[index[f"{p}UpLeg"]], frame.joints[f"{p}Foot"])[2]) for p in ("Left", "Right")]
+        rest = [_apply(frame.to_rest[index[f"{p}UpLeg"]], np.stack([frame.joints[f"{p}Leg"], frame.joints[f"{p}Foot"]]))[:, 2]
+                for p in ("Left", "Right")]
         knee_z, ankle_z = np.mean([r[0] for r in rest]), np.mean([r[1] for r in rest])
         if label == "skirt":
             top = hips_z + rng.uniform(0.02, 0.08)

@@ -61,7 +61,8 @@ class SynthConfig:
     box_margin: float = 0.12  # m around the canonical body: room for jackets, skirts and hair
     far_grid_spacing: float = 0.05  # m, FarBound's grid: ~20k exact queries buy a bound for every far point
     weight_smoothing_iters: int = 8  # Laplacian smoothing of carried weights (synth-notes: "a few steps")
-    loose_smoothing_iters: int = 60  # extra smoothing on loose volumes (skirts, dresses, coats, hair, hood)
+    loose_smoothing_iters: int = 60  # extra smoothing on loose volumes (hair, hood; shells only at their junction)
+    shell_junction_rings: int = 6  # shell weights are smoothed this many edges (~2.4 cm) from the rest of the mesh
     smoothing_rate: float = 0.5
     age_range: tuple[float, float] = (0.62, 0.95)  # Anny age: 0.667 = "young" adult anchor, 1.0 = "old"
     height_range: tuple[float, float] = (1.5, 2.0)  # metres, rest pose
@@ -129,9 +130,8 @@ class FarBound:
     """A cheap lower bound of the body's signed distance, from exact values on a coarse grid.
 
     The signed distance is 1-Lipschitz, so s(x) >= s(g) - |x - g| for the nearest grid node g.
-    Where the bound shows a point is farther than the garments reach (FAR_REACH), the clothed
-    field needs no exact body query there: its value only has to stay outside MISE's bands, and
-    the bound does (see clothed_field). Loose shells put much of their surface that far out.
+    Where the bound settles the clothed field's value, no exact body query is needed there (see
+    clothed_field); loose shells put much of their surface far from the body.
     """
 
     origin: np.ndarray  # (3,)
@@ -153,26 +153,27 @@ class FarBound:
         return self.values[idx[:, 0], idx[:, 1], idx[:, 2]] - np.linalg.norm(x - node, axis=1)
 
 
-# Beyond this distance from the body (m) no offset garment reaches, with MISE's margin.
-FAR_REACH = MAX_GARMENT_OFFSET + OFFSET_BAND_OUTSIDE
-
-
 def clothed_field(frame: BodyFrame, outfit: Outfit, max_offset: float = MAX_GARMENT_OFFSET, far: FarBound | None = None):
     """The clothed implicit as a MISE field: points (N, 3) -> values (N,), positive inside.
 
-    far: skip the exact body query where its bound shows a point beyond FAR_REACH. There the
-    value is bound - max_offset >= OFFSET_BAND_OUTSIDE instead of s_body - max_offset: both lie
-    outside MISE's largest band, so the same cells split, and a cell that holds the surface there
-    holds a volume's, whose value is exact; the mesh is the same.
+    far: skip the exact body query (and the garment offsets) where its bound settles the value:
+    * where a free volume is closer than the bound minus max_offset, the volume is the surface
+      there and the value is the volume's, exactly as the full computation gives it;
+    * beyond max_offset + OFFSET_BAND_OUTSIDE the value is bound - max_offset >= OFFSET_BAND_OUTSIDE instead of
+      s_body - max_offset: both lie outside MISE's largest band, so the same cells split, and a
+      cell that holds the surface there holds a volume's, whose value is exact: the mesh is the same.
     """
 
     def field(x: np.ndarray) -> np.ndarray:
+        vol = np.full(len(x), np.inf)
+        for v in outfit.volumes:
+            vol = np.minimum(vol, v.signed_distance(x))
         s = np.empty(len(x))
         if far is not None:
-            bound = far.lower(x)
-            is_far = bound > max_offset + OFFSET_BAND_OUTSIDE
-            s[is_far] = bound[is_far] - max_offset
-            exact = np.flatnonzero(~is_far)
+            bound = far.lower(x) - max_offset  # <= the offset surface's value
+            settled = (bound > OFFSET_BAND_OUTSIDE) | (vol < bound)
+            s[settled] = bound[settled]
+            exact = np.flatnonzero(~settled)
         else:
             exact = np.arange(len(x))
         s_body, face, closest, bary = closest_body_points(frame, x[exact])
@@ -184,38 +185,34 @@ def clothed_field(frame: BodyFrame, outfit: Outfit, max_offset: float = MAX_GARM
         o, _ = outfit.offset(frame, Query.at(frame, closest[near], face[near], bary[near]))
         s_exact[near] = s_body[near] - o
         s[exact] = s_exact
-        for vol in outfit.volumes:
-            s = np.minimum(s, vol.signed_distance(x))
-        return -s
+        return -np.minimum(s, vol)
 
     return field
 
 
 def vertex_attributes(frame: BodyFrame, outfit: Outfit, weights: np.ndarray, verts: np.ndarray,
-                      far: FarBound | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      far: FarBound | None = None,
+                      max_offset: float = MAX_GARMENT_OFFSET) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Carried skinning weights (V, J), garment labels (V,) and owners (V,) at clothed vertices.
 
     owner: the index in outfit.volumes of the free volume the vertex lies on, -1 for the offset surface.
-    Vertices beyond FAR_REACH (by ``far``) lie on a volume; their body query is skipped when that
-    volume skins itself without the carried weights (their carried weights are then 0).
+    Where ``far`` shows a volume is closer than the offset surface can be, that volume owns the
+    vertex; when it also skins itself without carried weights, the body query is skipped (the
+    carried weights stay 0 there).
     """
     n = len(verts)
-    bound = far.lower(verts) if far is not None else np.full(n, -np.inf)
-    is_far = bound > FAR_REACH
-    s_offset = np.where(is_far, bound, np.inf)
     vol_s = [vol.signed_distance(verts) for vol in outfit.volumes]
-    owner_far = np.full(n, -1)
-    if is_far.any():
-        best = s_offset.copy()
-        for i, v in enumerate(vol_s):
-            wins = is_far & (v < best)
-            owner_far[wins] = i
-            best = np.minimum(best, v)
-    self_skinned = np.array([bool(getattr(vol, "skin_ignores_carried", False)) for vol in outfit.volumes] + [False])
-    skip = is_far & self_skinned[owner_far]
+    skip = np.zeros(n, bool)
+    if far is not None and vol_s:
+        stack = np.stack(vol_s, 1)
+        first_min = stack.argmin(1)  # the owner in the sequence below whenever the minimum beats the offset
+        settled = stack[np.arange(n), first_min] < far.lower(verts) - max_offset
+        self_skinned = np.array([bool(getattr(vol, "skin_ignores_carried", False)) for vol in outfit.volumes])
+        skip = settled & self_skinned[first_min]
     exact = np.flatnonzero(~skip)
     w = np.zeros((n, weights.shape[1]))
     labels = np.full(n, LABEL["skin"])
+    s_offset = np.full(n, np.inf)
     s_body, face, closest, bary = closest_body_points(frame, verts[exact])
     w[exact] = (weights[frame.faces[face]] * bary[..., None]).sum(1)
     o, labels[exact] = outfit.offset(frame, Query.at(frame, closest, face, bary))
@@ -255,6 +252,14 @@ def neighbour_average(faces: np.ndarray, n: int):
     return (sp.diags((1.0 / np.maximum(deg, 1)).astype(np.float32)) @ adj).tocsr()
 
 
+def within_rings(seed: np.ndarray, average, rings: int) -> np.ndarray:
+    """Vertices (V,) bool within ``rings`` mesh edges of a seed vertex; average: neighbour_average's operator."""
+    reach = seed.astype(np.float32)
+    for _ in range(rings):
+        reach = np.maximum(reach, (average @ reach > 0).astype(np.float32))
+    return reach > 0
+
+
 def smooth_weights(weights: np.ndarray, faces: np.ndarray, iters: int, rate: float, mask: np.ndarray | None = None,
                    average=None) -> np.ndarray:
     """Uniform Laplacian smoothing of per-vertex weights over the mesh (only at mask vertices if given).
@@ -276,16 +281,17 @@ def smooth_weights(weights: np.ndarray, faces: np.ndarray, iters: int, rate: flo
         reach = np.union1d(sel, avg_sel.indices)  # the smoothed vertices and their neighbours
         cols = np.flatnonzero(w[reach].any(0))
         sub = np.ascontiguousarray(w[:, cols])
+        x = sub[sel]
         for _ in range(iters):
-            sub[sel] += rate * (avg_sel @ sub - sub[sel])
+            x += rate * (avg_sel @ sub - x)
+            sub[sel] = x
     w[:, cols] = sub
     w = np.clip(w, 0.0, None)
     return w / w.sum(1, keepdims=True)
 
 
-def build_canonical(subject: int, seed: int, body, config: SynthConfig) -> CanonicalSubject:
-    rng = np.random.default_rng([seed, subject])
-    betas = draw_betas(rng, body, config)
+def canonical_frame(body, betas: np.ndarray):
+    """The canonical body of betas (6,) as a BodyFrame, with its rest body and rest -> canonical transforms."""
     with torch.no_grad():
         rest = body.rest(torch.from_numpy(betas)[None])
         a_c = body.canonical_transforms(rest.joints)
@@ -295,6 +301,14 @@ def build_canonical(subject: int, seed: int, body, config: SynthConfig) -> Canon
     weights = body.skinning_weights.double().numpy()
     to_rest = np.linalg.inv(a_c[0].double().numpy())
     frame = BodyFrame.from_arrays(canon, body.faces.numpy(), weights, body.bone_names, joints, tails, to_rest)
+    return frame, rest, a_c
+
+
+def build_canonical(subject: int, seed: int, body, config: SynthConfig) -> CanonicalSubject:
+    rng = np.random.default_rng([seed, subject])
+    betas = draw_betas(rng, body, config)
+    frame, rest, a_c = canonical_frame(body, betas)
+    canon, weights = frame.vertices, frame.weights
     outfit = Outfit.draw(rng, frame, config.outfit)
     base = config.voxel * 2**config.mise_steps
     lo, hi = canon.min(0) - config.box_margin, canon.max(0) + config.box_margin
@@ -308,9 +322,15 @@ def build_canonical(subject: int, seed: int, body, config: SynthConfig) -> Canon
     w, labels, owner = vertex_attributes(frame, outfit, weights, verts, far=far)
     w = volume_weights(w, verts, owner, outfit, body.bone_names)
     average = neighbour_average(faces, len(verts))
-    w = smooth_weights(w, faces, config.weight_smoothing_iters, config.smoothing_rate, average=average)
+    # Shell weights are a smooth analytic field already; uniform Laplacian smoothing would drift
+    # them on the irregular mesh, and the shells' canonical-to-rest squeeze turns that drift into
+    # folds. So they are smoothed only near where they meet the rest of the mesh.
+    analytic = np.isin(owner, [i for i, vol in enumerate(outfit.volumes) if getattr(vol, "analytic_skin", False)])
+    frozen = analytic & ~within_rings(~analytic, average, config.shell_junction_rings)
+    w = smooth_weights(w, faces, config.weight_smoothing_iters, config.smoothing_rate, average=average,
+                       mask=~frozen if frozen.any() else None)
     loose_volumes = [i for i, vol in enumerate(outfit.volumes) if vol.loose]
-    loose = np.isin(owner, loose_volumes)
+    loose = np.isin(owner, loose_volumes) & ~frozen
     if loose.any():
         w = smooth_weights(w, faces, config.loose_smoothing_iters, config.smoothing_rate, mask=loose, average=average)
     return CanonicalSubject(
