@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 
 from gdna_cli.data.garments import LABEL, LABELS, Query
@@ -21,7 +22,15 @@ from gdna_cli.data.outfits import (
     pick,
 )
 from gdna_cli.data.shells import LEG_BONES, Tube
-from gdna_cli.data.synth import MAX_GARMENT_OFFSET, SynthConfig, build_canonical, canonical_frame, pose_subject
+from gdna_cli.data.synth import (
+    MAX_GARMENT_OFFSET,
+    SynthConfig,
+    build_canonical,
+    canonical_frame,
+    neighbour_average,
+    pose_subject,
+    within_rings,
+)
 from gdna_cli.errors import GdnaError
 from gdna_cli.geometry import signed_distance
 
@@ -242,37 +251,56 @@ def test_new_families_mesh_watertight_around_the_body_with_their_labels(built, c
         assert (subj.labels[subj.faces[face, 0]] == LABEL["skin"]).mean() > 0.9
 
 
-def face_normals(v, f):
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+def pose_transforms(body, subj, rotvec):
+    """The per-bone canonical -> posed transforms (J, 4, 4) of a pose, as pose_subject uses them."""
+    with torch.no_grad():
+        joints = torch.from_numpy(subj.rest_joints)[None]
+        a_t = body.bone_transforms(joints, torch.from_numpy(rotvec)[None], torch.zeros(1, 3))
+        return (a_t[0] @ torch.linalg.inv(torch.from_numpy(subj.canonical_transforms))).double().numpy()
+
+
+def blend_pose(tube, rel, p):
+    """Where LBS with the shell's analytic weights puts canonical points p (N, 3); rel (5, 4, 4) over LEG_BONES."""
+    per_bone = np.einsum("kab,nb->nka", rel[:, :3, :3], p) + rel[None, :, :3, 3]
+    return np.einsum("nk,nkd->nd", tube.blend.weights(p), per_bone)
 
 
 @pytest.mark.parametrize("case", ["dress+ponytail+cap", "tank+skirt"])
 def test_loose_shells_pose_smoothly(body, built, case):
-    """A walk swings the shell without tearing or folding: no shell edge grows past 3 voxels'
-    worth of stretch, and neighbouring shell triangles that agree in the canonical mesh still
-    agree when posed (a fold or tear turns one of them over)."""
+    """A walk swings the shell without tearing or folding.
+
+    * Below where it leaves the body, a shell's weights are its smooth analytic blend (Laplacian
+      smoothing on the irregular mesh would drift them, and the canonical-to-rest squeeze turns
+      drift into folds).
+    * That blend's posing map keeps a positive Jacobian determinant (no fold) on the shell.
+    * No shell edge stretches past 3 voxels' worth (no tear).
+    """
     from gdna_cli.formats.poses import load_pose
 
     subj = built[case]
     tube = next(v for v in subj.outfit.volumes if isinstance(v, Tube))
-    shell = (subj.labels == LABEL[tube.label]) & (subj.vertices[:, 2] < tube.top_z - 0.03)  # not a dress's bodice
+    index = [body.bone_names.index(b) for b in LEG_BONES]
+    shell = (subj.labels == LABEL[tube.label]) & (subj.vertices[:, 2] < tube.blend.full_z)
+    x = subj.vertices[shell]
+    assert len(x) > 1000
+    average = neighbour_average(subj.faces, len(subj.vertices))
+    away = shell & ~within_rings(~shell, average, SynthConfig().shell_junction_rings + 1)
+    assert away.sum() > 0.5 * shell.sum()
+    np.testing.assert_allclose(subj.weights[away][:, index], tube.blend.weights(subj.vertices[away]), atol=1e-6)
     mesh = trimesh.Trimesh(subj.vertices, subj.faces, process=False)
-    pairs = mesh.face_adjacency[shell[subj.faces[mesh.face_adjacency]].all((1, 2))]
-    assert len(pairs) > 1000
-    canon_n = face_normals(subj.vertices, subj.faces)
-    agree = (canon_n[pairs[:, 0]] * canon_n[pairs[:, 1]]).sum(1) > 0.5
     edges = mesh.edges_unique[shell[mesh.edges_unique].all(1)]
     walk = load_pose("walk", bone_names=body.bone_names)
     for t in range(0, walk.num_frames, max(walk.num_frames // 6, 1)):
-        posed, _, _ = pose_subject(subj, body, walk.rotvec[t].astype(np.float32), np.zeros(3, np.float32))
-        posed = posed.astype(np.float64)
+        rotvec = walk.rotvec[t].astype(np.float32)
+        rel = pose_transforms(body, subj, rotvec)[index]
+
+        h = 1e-4
+        jac = np.stack([(blend_pose(tube, rel, x + h * e) - blend_pose(tube, rel, x - h * e)) / (2 * h) for e in np.eye(3)], 2)
+        assert np.linalg.det(jac).min() > 0.02, t
+        posed, _, _ = pose_subject(subj, body, rotvec, np.zeros(3, np.float32))
         a = np.linalg.norm(subj.vertices[edges[:, 0]] - subj.vertices[edges[:, 1]], axis=1)
         b = np.linalg.norm(posed[edges[:, 0]] - posed[edges[:, 1]], axis=1)
         assert (b / np.maximum(a, FAST_VOXEL)).max() < 3.0, t
-        posed_n = face_normals(posed, subj.faces)
-        turned = agree & ((posed_n[pairs[:, 0]] * posed_n[pairs[:, 1]]).sum(1) < -0.5)
-        assert turned.mean() < 1e-3, (t, turned.sum(), len(pairs))
 
 
 def test_rest_pose_shows_the_designed_skirt(body, built):
@@ -280,8 +308,8 @@ def test_rest_pose_shows_the_designed_skirt(body, built):
     subj = built["dress+ponytail+cap"]
     tube = next(v for v in subj.outfit.volumes if isinstance(v, Tube))
     rest_pose = np.zeros((len(body.bone_names), 3), np.float32)
-    posed, _, _ = pose_subject(subj, body, rest_pose, np.zeros(3, np.float32))
-    lift = posed[:, 2].min() - subj.rest_vertices[:, 2].min()  # pose_subject stands the scan on z = 0
+    posed, _, transl = pose_subject(subj, body, rest_pose, np.zeros(3, np.float32))
+    lift = transl[2]  # pose_subject stands the scan on z = 0
     on = subj.labels == LABEL["dress"]
     low = posed[on, 2] - lift
     hem = low < np.quantile(low, 0.02)
