@@ -6,7 +6,7 @@ Presets:
 - ``cpu-small`` (default): sized so that stage one trains on a 2-core CPU in about two hours.
 
 Every field notes its origin. ``load_config`` reads a preset name or a TOML file whose tables
-(``[model]``, ``[train]``, ``[sampling]``) override a preset (``preset = "cpu-small"`` at the top
+(``[model]``, ``[train]``, ``[sampling]``, ``[detail]``) override a preset (``preset = "cpu-small"`` at the top
 picks the base); unknown keys, wrong types and values outside a field's choices (its ``Literal``
 type) are refused with one line.
 """
@@ -210,11 +210,84 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DetailConfig:
+    """Stage two (the detail stage): the normal network, the implicit renderer, the discriminator, losses, optimisers.
+
+    Defaults are the reference's fine stage (../shared/design/reference.md, "Fine stage in numbers");
+    ``cpu-small`` narrows the networks and halves the resolution.
+    """
+
+    # -- the normal network: MLP on [encoded canonical point, occupancy feature f, z_detail] -> canonical normal
+    normal_width: int = 256  # reference
+    normal_depth: int = 8  # reference
+    normal_skip: int | None = 4  # reference: the input is re-injected at layer 4
+    normal_encoding_frequencies: int = 4  # reference: 4 frequencies (27 dims)
+    normal_activation: Activation = "softplus"  # reference: Softplus(beta=100), as the occupancy net
+    normal_weight_norm: bool = True  # reference
+    # Ours: "residual" predicts an offset to the coarse normal (the occupancy gradient), the last layer
+    # starting at zero, so that the untrained network gives the coarse normals; "direct" is the reference.
+    normal_mode: Literal["direct", "residual"] = "direct"
+    # -- the implicit surface renderer (predicted normal maps) and the correspondence cache
+    resolution: int = 256  # reference: 256 x 256 normal maps (the issue: 128 in cpu-small)
+    march_steps: int = 128  # reference: 128 uniform steps over the depth range
+    secant_steps: int = 8  # reference: 8 secant steps at occupancy 0.5
+    # Reference: only points within 0.1 (its normalised units, about metres here) of the posed body are
+    # queried; ours marks them on a grid of this cell size (m) over the posed body model's vertices.
+    body_margin: float = 0.1
+    body_cell: float = 0.02  # ours
+    # Ours: scan surface points per scan whose canonical correspondences are cached for the cosine loss
+    # (the reference solves 2000 of its 100k for every step; frozen coarse networks make them cacheable).
+    surface_points: int = 20_000
+    surface_per_step: int = 2000  # reference: the cosine normal loss on 2000 surface points per scan
+    # -- the discriminator (StyleGAN2-like residual, from GSN): channels from the input block to the 4x4 head
+    disc_channels: tuple[int, ...] = (64, 128, 256, 512, 512, 512, 512)  # reference: 6 down blocks 256 -> 4
+    mbstd_group: int = 4  # reference: minibatch standard deviation over groups of 4
+    mbstd_channels: int = 1  # reference (StyleGAN2)
+    # Ours: the real and the predicted map of a pixel are both masked by the two silhouettes' intersection, so
+    # that the discriminator judges normals, not the frozen coarse silhouette (reference: each its own mask).
+    shared_mask: bool = True
+    # -- losses
+    adversarial: bool = True  # False: the ablation without the GAN term (``--no-adversarial``)
+    w_gan: float = 1.0  # reference
+    w_normal: float = 1.0  # reference: (1 - cos) normal loss
+    w_latent: float = 1e-3  # reference: z_detail L2
+    r1_gamma: float = 10.0  # reference: R1 on real maps, gamma 10 ...
+    r1_interval: int = 16  # ... every 16 steps (lazy, weighted gamma / 2 x 16)
+    # -- optimisers
+    batch_size: int = 8  # reference
+    lr: float = 2e-3  # reference: detail codes and normal MLP, Adam (0.9, 0.999)
+    betas: tuple[float, float] = (0.9, 0.999)  # reference
+    disc_lr: float = 2e-3  # reference
+    disc_betas: tuple[float, float] = (0.0, 0.99)  # reference
+    grad_clip: float = 0.1  # reference (normal MLP and codes; the discriminator is not clipped)
+    # Ours: the reference's fine-stage length is not in its configs; stage one's step count.
+    max_steps: int = 300_000
+
+    def __post_init__(self) -> None:
+        for name in ("normal_width", "normal_depth", "resolution", "march_steps", "surface_points",
+                     "surface_per_step", "mbstd_group", "r1_interval", "batch_size", "max_steps"):
+            if int(getattr(self, name)) < 1:
+                raise GdnaError(f"detail config: {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("body_margin", "body_cell", "lr", "disc_lr", "grad_clip"):
+            if not float(getattr(self, name)) > 0:
+                raise GdnaError(f"detail config: {name} must be > 0, got {getattr(self, name)}")
+        if len(self.disc_channels) < 2 or self.resolution != DISC_HEAD_SIZE * 2 ** (len(self.disc_channels) - 1):
+            raise GdnaError(f"detail config: {len(self.disc_channels) - 1} discriminator blocks halve resolution "
+                            f"{self.resolution} to {self.resolution / 2 ** max(len(self.disc_channels) - 1, 0):g}, "
+                            f"not the {DISC_HEAD_SIZE} x {DISC_HEAD_SIZE} head (give resolution / 4 = 2^blocks)")
+
+
+# The discriminator's head works on 4 x 4 maps (StyleGAN2).
+DISC_HEAD_SIZE = 4
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     name: str = "paper"
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)  # per-scan caches and per-step points
+    detail: DetailConfig = dataclasses.field(default_factory=DetailConfig)  # stage two (absent in older files: defaults)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -256,6 +329,12 @@ CPU_SMALL = Config(
     train=dataclasses.replace(TrainConfig(), batch_size=8, max_steps=1500, lr_decay_steps=1500, grad_clip=1.0,
                               lr=2e-3, lr_grid=2e-2, weight_average_decay=0.99),
     sampling=dataclasses.replace(SamplingConfig(), scale=2.0),
+    # The issue: 128 x 128 maps; the networks narrowed for the CPU (a 6-layer 128-wide ReLU normal net has
+    # 1/3.6 of the multiply-adds per point of the reference's 8 x 256 one, and ReLU costs ~1/3 of Softplus(100)
+    # here), 6 encoding frequencies as the occupancy net's, a discriminator 1/4 as wide (5 blocks, 128 to 4).
+    detail=dataclasses.replace(DetailConfig(), resolution=128, normal_width=128, normal_depth=6, normal_skip=3,
+                               normal_encoding_frequencies=6, normal_activation="relu",
+                               disc_channels=(16, 32, 64, 128, 128, 128), max_steps=1500),
 )
 PRESETS = {"paper": PAPER, "cpu-small": CPU_SMALL}
 DEFAULT_PRESET = "cpu-small"
@@ -281,8 +360,8 @@ def load_config(spec: str | Path | None) -> Config:
         raise ConfigError(f"{path}: unknown preset {base_name!r} (choose {', '.join(PRESETS)})")
     merged = PRESETS[base_name].to_dict()
     for section, values in data.items():
-        if section not in ("model", "train", "sampling") or not isinstance(values, dict):
-            raise ConfigError(f"{path}: unknown section {section!r} (use [model], [train] and [sampling])")
+        if section not in ("model", "train", "sampling", "detail") or not isinstance(values, dict):
+            raise ConfigError(f"{path}: unknown section {section!r} (use [model], [train], [sampling] and [detail])")
         merged[section].update(values)
     merged["name"] = f"{base_name}+{path.name}"
     return _checked(_build(Config, merged, str(path)), str(path))

@@ -30,6 +30,16 @@ class PosedQuery:
     candidate_logits: torch.Tensor  # (B, N, K), invalid and repeated candidates at ``invalid_logit``
 
 
+@dataclasses.dataclass
+class CanonicalQuery:
+    """The occupancy network at canonical points: logits (B, N), last hidden features (B, N, width) and the
+    size-neutral points (B, N, 3) it saw."""
+
+    logits: torch.Tensor
+    features: torch.Tensor
+    neutral: torch.Tensor
+
+
 class GDNAModel(nn.Module):
     """Generator, occupancy, skinning and warp fields plus the auto-decoder latent tables."""
 
@@ -66,6 +76,15 @@ class GDNAModel(nn.Module):
 
     def occupancy_logits(self, x: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Canonical occupancy logits and features. x: (B, N, 3); betas: (B, 6) -> (B, N), (B, N, width)."""
+        query = self.canonical_query(x, betas, volume)
+        return query.logits, query.features
+
+    def canonical_query(self, x: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> CanonicalQuery:
+        """The occupancy network at canonical points: logits (B, N), its last hidden feature ``f`` (B, N, width)
+        (the detail stage's normal network reads it) and the size-neutral points (B, N, 3) it saw.
+
+        x: (B, N, 3); betas: (B, 6); volume: (B, C, D, H, W).
+        """
         xn = self.warp(x, betas[:, None].expand(-1, x.shape[1], -1))
         feat = sample_volume(volume, xn, self.box_min, self.box_max)
         if self.shared_grid is not None:  # one lookup for all subjects' rows
@@ -75,7 +94,7 @@ class GDNAModel(nn.Module):
             shared = sample_volume(self.shared_grid, xs, self.box_min, self.box_max)
             feat = torch.cat([feat, shared.reshape(*xn.shape[:-1], -1).to(feat.dtype)], -1)
         logit, hidden = self.occupancy(torch.cat([positional_encoding(xn, self.config.encoding_frequencies), feat], -1))
-        return logit[..., 0], hidden
+        return CanonicalQuery(logit[..., 0], hidden, xn)
 
     def skinning_weights(self, x: torch.Tensor, betas: torch.Tensor, z_shape: torch.Tensor) -> torch.Tensor:
         """x: (B, N, 3) canonical -> (B, N, J)."""
