@@ -144,14 +144,20 @@ def synth(
 @user_errors
 def train(
     data: Path = typer.Argument(..., help="Dataset folder (scans/ with params; see docs/formats.md)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Run folder: checkpoint, logs, loss plot, model.pt, metrics.json."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: checkpoint, logs, loss plot, model.pt, metrics.json "
+                             "(the detail stage: detail.pt; with --stage all in RUN/detail)."),
     config: str = typer.Option("cpu-small", "--config", "-c", help="Preset (cpu-small, paper) or a TOML file."),
-    stage: str = typer.Option("coarse", "--stage", help="coarse (shape, skinning, warp), detail or all."),
-    max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Stop after this many steps (default: the config's)."),
+    stage: str = typer.Option("coarse", "--stage", help="coarse (shape, skinning, warp), detail (the normal network, "
+                              "from a stage-one --model) or all (both, the detail stage in OUT/detail)."),
+    max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Stop after this many steps (default: the "
+                                         "config's; with --stage all, each stage's)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its checkpoint."),
     device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
+    model: Path | None = typer.Option(None, "--model", "-m", help="--stage detail: the stage-one model file (or its "
+                                      "run folder) whose frozen coarse networks the detail stage starts from."),
+    no_adversarial: bool = typer.Option(False, "--no-adversarial", help="Detail stage without the GAN loss (the ablation)."),
 ) -> None:
-    """Train the model on a dataset folder (stage one: coarse shape, skinning and body-size warp)."""
+    """Train the model on a dataset folder: stage one (coarse shape, skinning, body-size warp), the detail stage, or both."""
     from gdna_cli.config import load_config
 
     if device is not None:
@@ -161,17 +167,41 @@ def train(
 
     if stage not in ("coarse", "detail", "all"):
         fail(f"--stage {stage!r}: choose coarse, detail or all")
-    if stage != "coarse":
-        not_built("train --stage detail", "the detail-stage issue")
+    if stage == "detail" and model is None:
+        fail("--stage detail needs --model: the stage-one model file (RUN/model.pt) or its run folder")
+    if stage != "detail" and model is not None:
+        fail(f"--model is for --stage detail (--stage {stage} trains stage one itself)")
+    if stage == "coarse" and no_adversarial:
+        fail("--no-adversarial is for --stage detail or all")
     if not data.is_dir():
         fail(f"{data}: no such dataset folder")
     cfg = load_config(config)
-    from gdna_cli.train.loop import train as run_training
+    if no_adversarial:
+        import dataclasses
 
-    metrics = run_training(data, out, cfg, max_steps=max_steps, resume=resume, device=device)
-    if metrics and "rank" not in metrics:  # other ranks of a distributed run return only their digest
-        typer.echo(f"wrote {out}/model.pt, metrics.json, log.jsonl, loss.png: " + ", ".join(
-            f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items()))
+        cfg = dataclasses.replace(cfg, detail=dataclasses.replace(cfg.detail, adversarial=False))
+    if stage in ("coarse", "all"):
+        from gdna_cli.train.loop import train as run_training
+
+        coarse_done = stage == "all" and resume and (out / "metrics.json").is_file() and (out / "model.pt").is_file()
+        if not coarse_done:
+            metrics = run_training(data, out, cfg, max_steps=max_steps, resume=resume, device=device)
+            if metrics and "rank" not in metrics:  # other ranks of a distributed run return only their digest
+                typer.echo(f"wrote {out}/model.pt, metrics.json, log.jsonl, loss.png: " + _metric_line(metrics))
+    if stage in ("detail", "all"):
+        from gdna_cli.train.detail import train_detail
+
+        detail_out = out if stage == "detail" else out / "detail"
+        detail_resume = resume if stage == "detail" else resume and (detail_out / "checkpoint.pt").is_file()
+        metrics = train_detail(data, detail_out, cfg, model if stage == "detail" else out / "model.pt",
+                               max_steps=max_steps, resume=detail_resume, device=device)
+        if metrics and "rank" not in metrics:
+            typer.echo(f"wrote {detail_out}/detail.pt, metrics.json, log.jsonl, loss.png, preview.png: "
+                       + _metric_line(metrics))
+
+
+def _metric_line(metrics: dict) -> str:
+    return ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
 
 
 @app.command()

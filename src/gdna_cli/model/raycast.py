@@ -108,6 +108,7 @@ def march(
     level: float = 0.0,
     may_query: PointTest | None = None,
     normals_fn: NormalsFn | None = None,
+    with_normals: bool = True,
     max_points: int = DEFAULT_MAX_POINTS,
     chunk_steps: int = DEFAULT_CHUNK_STEPS,
 ) -> RayHits:
@@ -116,7 +117,8 @@ def march(
     origins, directions: (R, 3) (unit directions); near, far: floats or (R,) ray parameters of the first and
     last of ``steps`` uniform samples; ``secant_steps`` bracketed secant steps refine a crossing.
     posed_occupancy is called without gradients. Normals: ``normals_fn(points)`` when given, else the
-    normalised negative gradient of the logit (autograd through ``posed_occupancy``).
+    normalised negative gradient of the logit (autograd through ``posed_occupancy``); none (zeros) without
+    ``with_normals``.
     """
     r = len(origins)
     device, dtype = origins.device, origins.dtype
@@ -160,7 +162,7 @@ def march(
     points = torch.zeros_like(origins)
     points[ids] = origins[ids] + depth[ids, None] * directions[ids]
     normals = torch.zeros_like(origins)
-    if ids.numel():
+    if ids.numel() and with_normals:
         normals[ids] = (normals_fn or _gradient_normals(posed_occupancy, max_points))(points[ids]).to(dtype)
     return RayHits(hit, depth, points, normals)
 

@@ -17,8 +17,8 @@ CURVES = ("total", "occupancy", "body_skinning", "warp", "joint_skinning", "bone
 LABELS = {"latent": "latent |z|^2"}
 
 
-def write_loss_plot(log_path: Path, out_path: Path) -> Path | None:
-    """Plot the losses of a log.jsonl on a log scale against the step; returns the PNG path."""
+def write_loss_plot(log_path: Path, out_path: Path, curves: tuple[str, ...] = CURVES) -> Path | None:
+    """Plot the losses of a log.jsonl (the keys in ``curves``) on a log scale against the step; returns the PNG path."""
     from PIL import Image, ImageDraw
 
     from gdna_cli.render import save_png
@@ -29,7 +29,7 @@ def write_loss_plot(log_path: Path, out_path: Path) -> Path | None:
     img = Image.new("RGB", PLOT_SIZE, (255, 255, 255))
     draw = ImageDraw.Draw(img)
     steps = np.array([r["step"] for r in rows], float)
-    series = {k: np.array([r.get(k, np.nan) for r in rows], float) for k in CURVES}
+    series = {k: np.array([r.get(k, np.nan) for r in rows], float) for k in curves}
     series = {k: v for k, v in series.items() if np.isfinite(v).any() and (v[np.isfinite(v)] > 0).any()}
     values = np.concatenate([v[np.isfinite(v) & (v > 0)] for v in series.values()])
     lo, hi = math.log10(values.min()), math.log10(values.max())

@@ -1,0 +1,92 @@
+"""The detail file ``detail.pt``: what ``gdna train --stage detail`` writes next to a stage-one model file.
+
+One ``torch.save`` dict of plain data, read with ``torch.load(..., weights_only=True)``:
+``kind`` "gdna-detail", ``format_version``, ``config`` (the Config of the detail run, as a dict; its
+``detail`` table sizes the normal network), ``coarse_model_sha256`` (the stage-one model file it was trained
+on), ``train_ids`` (S,), ``normal_net`` (the normal network's state dict), ``z_detail`` (S, Z) the learned
+detail codes, ``latent_gaussian`` {mean (Z,), std (Z,)} and ``latent_prior`` (the PCA Gaussian of
+:mod:`gdna_cli.model.prior`) over them.
+
+Planned integration into the model file (format version 3): ``detail`` {config: DetailConfig dict,
+state_dict: this file's ``normal_net``}; ``state_dict["z_detail.weight"]``, ``train_latents["z_detail"]``,
+``latent_gaussian["z_detail"]`` and ``latent_prior["z_detail"]`` taken from this file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+
+from gdna_cli.errors import GdnaError
+from gdna_cli.fileio import atomic_output
+
+DETAIL_KIND = "gdna-detail"
+DETAIL_FORMAT_VERSION = 1
+
+
+@dataclasses.dataclass
+class DetailFile:
+    """A loaded detail file: the normal network (eval mode), the codes and their priors."""
+
+    normal_net: torch.nn.Module
+    z_detail: torch.Tensor
+    config: object
+    coarse_model_sha256: str
+    train_ids: list[str]
+    latent_gaussian: dict
+    latent_prior: dict
+    path: Path
+
+
+def write_detail_file(path: Path, normal_net: torch.nn.Module, z_detail: torch.Tensor, config, coarse_sha256: str,
+                      ids: list[str]) -> None:
+    from gdna_cli.formats.modelfile import fit_latent_gaussian
+    from gdna_cli.model.prior import latent_prior_from_codes
+
+    codes = z_detail.detach().cpu().clone()
+    state = {
+        "kind": DETAIL_KIND,
+        "format_version": DETAIL_FORMAT_VERSION,
+        "config": config.to_dict(),
+        "coarse_model_sha256": str(coarse_sha256),
+        "train_ids": list(ids),
+        "normal_net": {k: v.detach().cpu() for k, v in normal_net.state_dict().items()},
+        "z_detail": codes,
+        "latent_gaussian": fit_latent_gaussian(codes),
+        "latent_prior": latent_prior_from_codes(codes),
+    }
+    with atomic_output(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_detail_file(path: Path | str, device: str | torch.device = "cpu") -> DetailFile:
+    """Read a detail file; one-line GdnaError when it is missing, corrupt, foreign or of another version."""
+    from gdna_cli.config import Config, ConfigError
+    from gdna_cli.model.nets.normals import make_normal_net
+
+    path = Path(path)
+    if not path.is_file():
+        raise GdnaError(f"{path}: no such detail file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise GdnaError(f"{path}: not a readable gdna detail file ({type(exc).__name__})") from None
+    if not isinstance(state, dict) or state.get("kind") != DETAIL_KIND:
+        raise GdnaError(f"{path}: not a gdna-cli detail file")
+    if state.get("format_version") != DETAIL_FORMAT_VERSION:
+        raise GdnaError(f"{path}: detail format version {state.get('format_version')!r}; this gdna-cli reads "
+                        f"{DETAIL_FORMAT_VERSION}")
+    try:
+        config = Config.from_dict(state["config"])
+        net = make_normal_net(config.model, config.detail)
+        net.load_state_dict(state["normal_net"])
+        z = state["z_detail"]
+        ids = [str(i) for i in state["train_ids"]]
+        if not isinstance(z, torch.Tensor) or z.shape != (len(ids), config.model.z_detail_dim):
+            raise ValueError(f"z_detail must be ({len(ids)}, {config.model.z_detail_dim})")
+    except (KeyError, ValueError, RuntimeError, TypeError, ConfigError) as exc:
+        raise GdnaError(f"{path}: a damaged gdna detail file ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+    return DetailFile(net.eval().to(device), z.to(device), config, str(state["coarse_model_sha256"]), ids,
+                      state["latent_gaussian"], state["latent_prior"], path)

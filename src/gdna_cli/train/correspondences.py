@@ -1,0 +1,254 @@
+"""The detail stage's per-scan caches: canonical correspondences of pixels and surface points, and the real maps.
+
+The coarse networks are frozen in the detail stage, so where the posed coarse surface lies and which
+canonical point each of its pixels comes from is fixed per scan and view (the reference caches them too).
+For every scan, once:
+
+- every view of the scan's cached normal maps (same yaw and framing, at ``detail.resolution``) is raycast
+  through the frozen posed occupancy (:func:`gdna_cli.model.raycast.march` over the deformer), only near the
+  scan and its posed body (:class:`gdna_cli.model.raycast.ProximityGrid`);
+- each hit's canonical root is the candidate of largest occupancy (as the posed occupancy itself takes);
+  with it are cached the inverse-transpose of the blended bone rotation there (canonical -> posed normals)
+  and the coarse canonical normal (the occupancy gradient);
+- the same for ``detail.surface_points`` of the scan's cached surface points (the cosine loss).
+
+File (``RUN/correspondences/<id>.npz``, written atomically, float32 unless noted)::
+
+    format_version () int64, key () str
+    view_counts (V,) int64                       hits per view; the pixel rows are in view order
+    pixel_index (P,) int64                       row * R + col of each hit within its view
+    pixel_canonical (P, 3), pixel_matrix (P, 3, 3), pixel_coarse (P, 3)
+    surface_rows (Q,) int64                      rows of the scan cache's surface_points
+    surface_canonical (Q, 3), surface_matrix (Q, 3, 3), surface_coarse (Q, 3), surface_valid (Q,) bool
+
+The key is the SHA-256 of this format's version, the coarse model file's SHA-256, the scan cache's key and
+the detail fields that shape the entry; a stale or foreign file is recomputed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from gdna_cli.config import DetailConfig
+from gdna_cli.model import deformer
+from gdna_cli.model.raycast import OrthoCamera, ProximityGrid, march, orthographic_rays
+
+CORRESPONDENCE_VERSION = 1
+CORRESPONDENCE_DIRNAME = "correspondences"
+# Ours: a pixel of a cached (multisampled) real map is fully covered when its decoded normal has unit length
+# within this tolerance; edge pixels blend toward the black background and come out shorter.
+FULL_COVERAGE_TOL = 0.1
+# Points per correspondence call (root search + occupancy).
+POINT_CHUNK = 32768
+
+
+@dataclasses.dataclass
+class ScanCorrespondences:
+    """One scan's cache as tensors (see the module docstring for the fields)."""
+
+    view_counts: torch.Tensor
+    pixel_index: torch.Tensor
+    pixel_canonical: torch.Tensor
+    pixel_matrix: torch.Tensor
+    pixel_coarse: torch.Tensor
+    surface_rows: torch.Tensor
+    surface_canonical: torch.Tensor
+    surface_matrix: torch.Tensor
+    surface_coarse: torch.Tensor
+    surface_valid: torch.Tensor
+
+    @property
+    def view_offsets(self) -> torch.Tensor:
+        """(V + 1,) start of each view's rows."""
+        return torch.cat([self.view_counts.new_zeros(1), self.view_counts.cumsum(0)])
+
+    def to_arrays(self, key: str) -> dict[str, np.ndarray]:
+        out = {f.name: getattr(self, f.name).cpu().numpy() for f in dataclasses.fields(self)}
+        return {"format_version": np.int64(CORRESPONDENCE_VERSION), "key": np.str_(key), **out}
+
+    @staticmethod
+    def from_arrays(arrays) -> ScanCorrespondences:
+        return ScanCorrespondences(**{f.name: torch.from_numpy(np.array(arrays[f.name]))
+                                      for f in dataclasses.fields(ScanCorrespondences)})
+
+
+def correspondence_key(model_sha256: str, scan_key: str, detail: DetailConfig, seed: int) -> str:
+    doc = dict(version=CORRESPONDENCE_VERSION, model=model_sha256, scan=scan_key, seed=int(seed),
+               fields={k: getattr(detail, k) for k in ("resolution", "march_steps", "secant_steps", "body_margin",
+                                                       "body_cell", "surface_points")})
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def read_correspondences(path: Path, key: str) -> ScanCorrespondences | None:
+    """The cached entry when it is current; None when missing, stale or unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if int(data["format_version"]) != CORRESPONDENCE_VERSION or str(data["key"]) != key:
+                return None
+            return ScanCorrespondences.from_arrays(data)
+    except Exception:  # missing, truncated, foreign: recompute
+        return None
+
+
+# --------------------------------------------------------------------------------------
+# Computing one scan's entry
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class PosedSubject:
+    """What the frozen coarse model needs to query one scan's posed space: transforms (1, J, 4, 4) canonical ->
+    posed, betas (1, 6), z_shape (1, Z), the feature volume (1, C, D, H, W)."""
+
+    transforms: torch.Tensor
+    betas: torch.Tensor
+    z_shape: torch.Tensor
+    volume: torch.Tensor
+
+
+def posed_logits(model, subject: PosedSubject):
+    """The posed occupancy of a subject as a function points (M, 3) -> logits (M,), without gradients."""
+
+    def fn(x: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return model.posed_occupancy(x[None], subject.transforms, subject.betas, subject.z_shape, subject.volume,
+                                         with_gradients=False).logits[0]
+
+    return fn
+
+
+def correspond(model, subject: PosedSubject, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Canonical correspondences of posed points and what maps normals there.
+
+    x: (M, 3) posed -> canonical (M, 3) (the candidate root of largest occupancy), valid (M,) bool, the
+    inverse-transpose of the blended rotation at the root (M, 3, 3) and the coarse canonical normal (M, 3).
+    """
+    outs = [_correspond_chunk(model, subject, x[s:s + POINT_CHUNK]) for s in range(0, len(x), POINT_CHUNK)]
+    if not outs:
+        z = x.new_zeros(0, 3)
+        return z, torch.zeros(0, dtype=torch.bool, device=x.device), x.new_zeros(0, 3, 3), z
+    return tuple(torch.cat(parts) for parts in zip(*outs))
+
+
+def _correspond_chunk(model, subject: PosedSubject, x: torch.Tensor):
+    m = len(x)
+    with torch.no_grad():
+        query = model.posed_occupancy(x[None], subject.transforms, subject.betas, subject.z_shape, subject.volume,
+                                      with_gradients=False)
+        logits = query.candidate_logits[0]  # (M, K)
+        best = logits.argmax(-1)
+        rows = torch.arange(m, device=x.device)
+        canonical = query.roots.x[0, rows, best]
+        valid = query.roots.valid[0, rows, best] & (logits[rows, best] > model.config.invalid_logit)
+        weights = model.skinning_weights(canonical[None], subject.betas, subject.z_shape)
+        rot = deformer.blend_transforms(weights, subject.transforms)[0, :, :, :3]
+        inverse, info = torch.linalg.inv_ex(rot)
+        matrix = inverse.transpose(-1, -2)
+        valid = valid & (info == 0)
+    coarse = coarse_normals(model, canonical, subject)
+    valid = valid & (coarse.norm(dim=-1) > 0)
+    canonical = torch.where(valid[:, None], canonical, torch.zeros_like(canonical))
+    matrix = torch.where(valid[:, None, None], matrix, torch.eye(3, device=x.device, dtype=x.dtype).expand_as(matrix))
+    return canonical, valid, matrix, coarse
+
+
+def coarse_normals(model, canonical: torch.Tensor, subject: PosedSubject) -> torch.Tensor:
+    """Outward unit normals of the canonical occupancy, -grad(logit) / |grad|; zero where it vanishes. (M, 3) -> (M, 3)."""
+    x = canonical.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        logits, _ = model.occupancy_logits(x[None], subject.betas, subject.volume)
+        (grad,) = torch.autograd.grad(logits.sum(), x)
+    g = -grad
+    norm = g.norm(dim=-1, keepdim=True)
+    return torch.where(norm > 0, g / norm.clamp_min(1e-30), torch.zeros_like(g)).detach()
+
+
+def view_camera(yaw_deg: float, center: np.ndarray, half_extent: float, size: int, device, dtype=torch.float32) -> OrthoCamera:
+    """The camera of one cached view (gdna_cli.render's conventions) at another image size."""
+    from gdna_cli.render import camera_rotation
+
+    return OrthoCamera(torch.tensor(camera_rotation(float(yaw_deg)), device=device, dtype=dtype),
+                       torch.tensor(np.asarray(center, np.float64), device=device, dtype=dtype), float(half_extent), int(size))
+
+
+def ray_range(camera: OrthoCamera, points: torch.Tensor, margin: float) -> tuple[torch.Tensor, float, float, float]:
+    """Where the rays must look for a surface near ``points`` (M, 3): the camera distance and the near and far ray
+    parameters covering the points' depth along the view, grown by ``margin``."""
+    toward = camera.rotation[:, 2]
+    depth = (points - camera.center) @ toward  # toward the viewer
+    distance = float(depth.max()) + 2 * margin
+    return toward, distance, distance - float(depth.max()) - margin, distance - float(depth.min()) + margin
+
+
+def compute_correspondences(model, subject: PosedSubject, near_points: torch.Tensor, arrays: dict, detail: DetailConfig,
+                            seed: int, progress=None) -> ScanCorrespondences:
+    """One scan's entry. near_points: (M, 3) posed points the surface lies near (the scan's and the posed body's
+    vertices); arrays: the scan cache (view_yaws_deg, view_center, view_half_extent, surface_points)."""
+    device = near_points.device
+    grid = ProximityGrid.around(near_points, detail.body_margin, detail.body_cell)
+    fn = posed_logits(model, subject)
+    counts, index, canonical, matrix, coarse = [], [], [], [], []
+    for yaw in np.asarray(arrays["view_yaws_deg"], np.float64):
+        camera = view_camera(yaw, arrays["view_center"], float(arrays["view_half_extent"]), detail.resolution, device)
+        _, distance, near, far = ray_range(camera, near_points, detail.body_margin)
+        origins, dirs = orthographic_rays(camera, distance)
+        hits = march(fn, origins, dirs, near, far, detail.march_steps, detail.secant_steps, may_query=grid,
+                     with_normals=False)
+        rows = hits.hit.nonzero(as_tuple=True)[0]
+        c, ok, m, n = correspond(model, subject, hits.points[rows])
+        rows = rows[ok]
+        counts.append(len(rows))
+        index.append(rows)
+        canonical.append(c[ok])
+        matrix.append(m[ok])
+        coarse.append(n[ok])
+        if progress is not None:
+            progress()
+    surface = torch.from_numpy(np.array(arrays["surface_points"], np.float32)).to(device)
+    rng = np.random.default_rng([int(seed), len(surface)])
+    count = min(detail.surface_points, len(surface))
+    surface_rows = torch.from_numpy(np.sort(rng.choice(len(surface), size=count, replace=False))).to(device)
+    sc, sv, sm, sn = correspond(model, subject, surface[surface_rows])
+    return ScanCorrespondences(
+        view_counts=torch.tensor(counts, dtype=torch.int64), pixel_index=torch.cat(index).long().cpu(),
+        pixel_canonical=torch.cat(canonical).float().cpu(), pixel_matrix=torch.cat(matrix).float().cpu(),
+        pixel_coarse=torch.cat(coarse).float().cpu(), surface_rows=surface_rows.long().cpu(),
+        surface_canonical=sc.float().cpu(), surface_matrix=sm.float().cpu(), surface_coarse=sn.float().cpu(),
+        surface_valid=sv.cpu(),
+    )
+
+
+# --------------------------------------------------------------------------------------
+# The real maps
+# --------------------------------------------------------------------------------------
+
+
+def real_normal_maps(maps: np.ndarray, resolution: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cached normal maps (V, S, S, 3) uint8 -> camera-space unit normals (V, R, R, 3) and masks (V, R, R) at R = resolution.
+
+    Pixels count only where fully covered (FULL_COVERAGE_TOL), so that real maps have hard silhouettes as the
+    raycast ones do; S must be a multiple of R: a block of (S/R)^2 pixels is foreground when at least half of
+    it is, with the normalised mean of its foreground normals.
+    """
+    from gdna_cli.render import decode_normals
+
+    v, s = maps.shape[0], maps.shape[1]
+    if s % resolution:
+        raise ValueError(f"cached normal maps of {s} px do not divide into {resolution} px")
+    k = s // resolution
+    n = torch.from_numpy(decode_normals(np.asarray(maps)))  # (V, S, S, 3)
+    length = n.norm(dim=-1)
+    full = (length - 1).abs() <= FULL_COVERAGE_TOL
+    n = torch.where(full[..., None], n, torch.zeros_like(n))
+    blocks = n.reshape(v, resolution, k, resolution, k, 3).sum((2, 4))
+    share = full.reshape(v, resolution, k, resolution, k).float().mean((2, 4))
+    mask = share >= 0.5
+    normals = F.normalize(blocks, dim=-1)
+    return torch.where(mask[..., None], normals, torch.zeros_like(normals)), mask

@@ -1,0 +1,188 @@
+"""The detail stage (train/detail.py): a smoke run on a tiny model, its caches, resume, the ablation, the command line."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from cli_helpers import assert_one_line_error, run
+
+from gdna_cli.config import DetailConfig
+from gdna_cli.data.cache import SamplingConfig
+from gdna_cli.data.synth import SynthConfig, synthesize
+from gdna_cli.devmodels import TINY, BodyFit, fit_body_model
+from gdna_cli.errors import GdnaError
+from gdna_cli.formats.detailfile import load_detail_file
+from gdna_cli.train.detail import CHECKPOINT_NAME, DetailNetworks, load_detail_checkpoint, train_detail
+
+# A few steps of everything at toy sizes: 16 x 16 maps from 2 cached views of 32 x 32.
+CFG = dataclasses.replace(
+    TINY, name="detail-test",
+    train=dataclasses.replace(TINY.train, log_every=1, checkpoint_seconds=1e9),
+    sampling=SamplingConfig(near_count=2000, uniform_count=1000, surface_count=2000, views=2, view_size=32),
+    detail=DetailConfig(normal_width=32, normal_depth=3, normal_skip=None, normal_encoding_frequencies=4,
+                        normal_activation="relu", resolution=16, march_steps=48, disc_channels=(8, 16, 16),
+                        surface_points=600, surface_per_step=200, r1_interval=2, batch_size=2, max_steps=6),
+)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory, body):
+    out = tmp_path_factory.mktemp("detail") / "data"
+    synthesize(out, subjects=1, poses_per_subject=2, seed=5, workers=1, config=SynthConfig(voxel=0.01), progress=False)
+    (out / "dataset.json").unlink()  # both scans in train
+    return out
+
+
+@pytest.fixture(scope="module")
+def coarse_model(data, body, tmp_path_factory):
+    """A tiny stage-one model file for the scans of ``data`` (the real network, fitted briefly to their bodies)."""
+    from gdna_cli.data.dataset import ScanDataset
+    from gdna_cli.formats.modelfile import write_model_file
+
+    dataset = ScanDataset(data, split="train", config=CFG.sampling, body=body, progress=False)
+    model = fit_body_model(body, dataset.betas, CFG, BodyFit(steps=150, skinning_steps=150, points=2048, pool=20_000))
+    path = tmp_path_factory.mktemp("coarse") / "model.pt"
+    write_model_file(path, model, CFG, body.bone_names, dataset.betas, dataset.ids)
+    return path
+
+
+@pytest.fixture
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def log_of(run_dir):
+    return [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def smoke(data, coarse_model, tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke") / "run"
+    metrics = train_detail(data, out, CFG, coarse_model, progress=False)
+    return out, metrics
+
+
+def test_smoke_run_losses_are_finite_and_the_discriminator_learns(smoke, data, coarse_model):
+    out, metrics = smoke
+    log = log_of(out)
+    assert [r["step"] for r in log] == list(range(1, 7))
+    for record in log:
+        for key in ("total", "normal", "gan", "latent", "d_loss", "d_real", "d_fake", "angle_deg"):
+            assert np.isfinite(record[key]), (key, record)
+    assert sum("r1" in r for r in log) == 3  # every r1_interval = 2 steps
+    for name in ("checkpoint.pt", "detail.pt", "metrics.json", "loss.png", "log.jsonl", "preview.png"):
+        assert (out / name).exists(), name
+    assert len(list((out / "correspondences").glob("*.npz"))) == 2
+    assert metrics["steps"] == 6 and metrics["adversarial"] is True
+    assert 0 < metrics["train_angle_deg_coarse"] < 90 and 0 < metrics["train_angle_deg_detail"] < 120
+    # the discriminator's output on a fixed map changed from its initial weights (same seed, same order of creation)
+    torch.manual_seed(CFG.train.seed)
+    DetailNetworks(CFG, 2)
+    from gdna_cli.model.nets.discriminator import make_discriminator
+
+    fresh, trained = make_discriminator(CFG.detail), make_discriminator(CFG.detail)
+    trained.load_state_dict(load_detail_checkpoint(out / CHECKPOINT_NAME)["discriminator"])
+    probe = torch.nn.functional.normalize(torch.randn(2, 3, 16, 16, generator=torch.Generator().manual_seed(0)), dim=1)
+    with torch.no_grad():
+        assert float((fresh(probe) - trained(probe)).abs().max()) > 1e-4
+    detail = load_detail_file(out / "detail.pt")
+    assert detail.z_detail.shape == (2, 64) and float(detail.z_detail.abs().sum()) > 0  # the codes moved off zero
+    assert detail.train_ids == json.loads(json.dumps(detail.train_ids))
+
+
+def test_correspondences_skin_back_onto_the_rays(smoke, data, coarse_model, body):
+    """Each cached canonical pixel point, skinned forward by the frozen model, lies on its pixel's ray, and the
+    coarse silhouettes overlap the scans' (the dev model is the naked body, the scans are clothed)."""
+    from gdna_cli.data.cache import npz_views
+    from gdna_cli.data.dataset import ScanDataset
+    from gdna_cli.formats.modelfile import load_model_file
+    from gdna_cli.model import deformer
+    from gdna_cli.model.raycast import orthographic_rays
+    from gdna_cli.train.correspondences import ScanCorrespondences, real_normal_maps, view_camera
+
+    out, _ = smoke
+    core = load_model_file(coarse_model).model
+    dataset = ScanDataset(data, split="train", config=CFG.sampling, body=body, progress=False)
+    rest = body.rest(dataset.betas)
+    transforms = dataset.bone_transforms @ torch.linalg.inv(body.canonical_transforms(rest.joints))
+    for s, scan in enumerate(dataset.ids):
+        with np.load(out / "correspondences" / f"{scan}.npz") as f:
+            c = ScanCorrespondences.from_arrays(f)
+        arrays = npz_views(dataset.cache_paths[scan])
+        real, real_mask = real_normal_maps(np.asarray(arrays["normal_maps"]), 16)
+        offsets = c.view_offsets
+        for v in range(2):
+            rows = slice(int(offsets[v]), int(offsets[v + 1]))
+            x = c.pixel_canonical[rows]
+            with torch.no_grad():  # the search's own forward map: the blended transforms of the skinning grid
+                grid = deformer.build_skinning_grid(core.weights_fn(dataset.betas[s:s + 1], core.z_shape.weight[s:s + 1]),
+                                                    transforms[s:s + 1], core.box_min, core.box_max, CFG.model.skinning_grid)
+                blended = deformer.grid_blended_fn(grid)(x, torch.zeros(len(x), dtype=torch.long))
+            posed = deformer.apply_affine(blended, x)
+            cam = view_camera(arrays["view_yaws_deg"][v], arrays["view_center"], float(arrays["view_half_extent"]), 16, "cpu")
+            origins, dirs = orthographic_rays(cam, 1.0)
+            o, dv = origins[c.pixel_index[rows]], dirs[c.pixel_index[rows]]
+            off_ray = torch.linalg.cross(posed - o, dv).norm(dim=-1)
+            assert float(off_ray.max()) < 1e-3  # Broyden's tolerance is 1e-4
+            mask = torch.zeros(256, dtype=torch.bool)
+            mask[c.pixel_index[rows]] = True
+            inter = float((mask.reshape(16, 16) & real_mask[v]).sum())
+            union = float((mask.reshape(16, 16) | real_mask[v]).sum())
+            assert inter / union > 0.5
+        assert c.surface_valid.float().mean() > 0.9
+
+
+def test_resume_is_bit_exact(data, coarse_model, tmp_path, one_thread):
+    full, part = tmp_path / "full", tmp_path / "part"
+    train_detail(data, full, CFG, coarse_model, max_steps=4, progress=False)
+    train_detail(data, part, CFG, coarse_model, max_steps=2, progress=False)
+    train_detail(data, part, CFG, coarse_model, max_steps=4, resume=True, progress=False)
+    a, b = load_detail_checkpoint(full / CHECKPOINT_NAME), load_detail_checkpoint(part / CHECKPOINT_NAME)
+    assert all(torch.equal(a["nets"][k], b["nets"][k]) for k in a["nets"])
+    assert all(torch.equal(a["discriminator"][k], b["discriminator"][k]) for k in a["discriminator"])
+    assert [r["total"] for r in log_of(full)] == [r["total"] for r in log_of(part)]
+
+
+def test_no_adversarial_trains_without_a_discriminator(data, coarse_model, tmp_path):
+    cfg = dataclasses.replace(CFG, detail=dataclasses.replace(CFG.detail, adversarial=False))
+    metrics = train_detail(data, tmp_path / "run", cfg, coarse_model, max_steps=3, progress=False)
+    log = log_of(tmp_path / "run")
+    assert metrics["adversarial"] is False and all("d_loss" not in r and np.isfinite(r["normal"]) for r in log)
+    assert load_detail_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)["discriminator"] == {}
+    normal = [r["normal"] for r in log]
+    assert normal[-1] < normal[0]  # the cosine loss alone falls
+
+
+def test_bad_inputs(data, coarse_model, tmp_path, body):
+    with pytest.raises(GdnaError, match="no such model file"):
+        train_detail(data, tmp_path / "a", CFG, tmp_path / "missing.pt", progress=False)
+    with pytest.raises(GdnaError, match="without a stage-one model.pt"):
+        train_detail(data, tmp_path / "b", CFG, tmp_path, progress=False)
+    with pytest.raises(GdnaError, match="no checkpoint"):
+        train_detail(data, tmp_path / "c", CFG, coarse_model, resume=True, progress=False)
+    # a model trained on other scans
+    from gdna_cli.formats.modelfile import write_model_file
+
+    other = tmp_path / "other.pt"
+    model = fit_body_model(body, torch.full((1, 6), 0.5), CFG, BodyFit(steps=1, skinning_steps=1, points=64, pool=500))
+    write_model_file(other, model, CFG, body.bone_names, torch.full((1, 6), 0.5), ["someone-else"])
+    with pytest.raises(GdnaError, match="was not trained on scan"):
+        train_detail(data, tmp_path / "d", CFG, other, progress=False)
+    assert not (tmp_path / "d").exists()
+
+
+def test_cli_detail_stage_needs_a_model(data, tmp_path):
+    code, out = run("train", data, "--out", tmp_path / "run", "--stage", "detail")
+    assert_one_line_error(code, out, "--stage detail needs --model")
+    code, out = run("train", data, "--out", tmp_path / "run", "--stage", "coarse", "--no-adversarial")
+    assert_one_line_error(code, out, "--no-adversarial is for --stage detail or all")
+    code, out = run("train", data, "--out", tmp_path / "run", "--stage", "detail", "--model", tmp_path / "nope.pt")
+    assert_one_line_error(code, out, "no such model file")
+    assert not (tmp_path / "run").exists()
