@@ -186,8 +186,27 @@ def test_proximity_culling_queries_fewer_points_and_keeps_the_hits():
 def test_proximity_grid_marks_the_margin():
     pts = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     grid = ProximityGrid.around(pts, margin=0.1, cell=0.02)
-    probe = torch.tensor([[0.0, 0.0, 0.09], [1.05, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.3, 0.0], [5.0, 5.0, 5.0]])
-    assert grid(probe).tolist() == [True, True, False, False, False]
+    probe = torch.tensor([[0.0, 0.0, 0.09], [1.05, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.3, 0.0], [5.0, 5.0, 5.0],
+                          [0.1, 0.1, 0.1], [-0.06, 0.06, -0.06]])
+    assert grid(probe).tolist() == [True, True, False, False, False, False, True]  # a ball, not a cube
+    # every point within the margin of a point of the set is marked
+    cloud = torch.rand(300, 3, generator=torch.Generator().manual_seed(0))
+    grid = ProximityGrid.around(cloud, margin=0.05, cell=0.02)
+    offsets = torch.nn.functional.normalize(torch.randn(5000, 3), dim=-1) * torch.rand(5000, 1)
+    near = cloud[torch.randint(300, (5000,))] + 0.05 * offsets
+    assert bool(grid(near).all())
+
+
+def test_a_ray_that_enters_the_queried_region_inside_the_shape_has_no_hit():
+    """Where culling hides the front of a shape, the first queried sample is inside: no hit (not the back surface)."""
+    radius = 0.3
+    field = lambda x: SLOPE * (radius - x.norm(dim=-1))  # noqa: E731
+    cam = front_camera(32, 0.5)  # looking along +Y: the front is at y = -0.3
+    origins, dirs = orthographic_rays(cam, 1.0)
+    back = torch.nn.functional.normalize(torch.randn(4000, 3, dtype=torch.float64), dim=-1) * radius
+    back = back[back[:, 1] > 0.1]  # only the far cap is near
+    hits = march(field, origins, dirs, 0.0, 2.0, STEPS, SECANT, may_query=ProximityGrid.around(back, 0.05, 0.02))
+    assert not hits.hit.any()
 
 
 def test_the_camera_matches_gdna_render():

@@ -232,9 +232,10 @@ class DetailConfig:
     march_steps: int = 128  # reference: 128 uniform steps over the depth range
     secant_steps: int = 8  # reference: 8 secant steps at occupancy 0.5
     # Reference: only points within 0.1 (its normalised units, about metres here) of the posed body are
-    # queried; ours marks them on a grid of this cell size (m) over the posed body model's vertices.
-    body_margin: float = 0.1
-    body_cell: float = 0.02  # ours
+    # queried. Ours: within near_margin of the scan's and the posed body's vertices, marked on a grid of
+    # near_cell (m); a ray whose first queried sample is inside has no hit.
+    near_margin: float = 0.1
+    near_cell: float = 0.02
     # Ours: scan surface points per scan whose canonical correspondences are cached for the cosine loss
     # (the reference solves 2000 of its 100k for every step; frozen coarse networks make them cacheable).
     surface_points: int = 20_000
@@ -268,7 +269,7 @@ class DetailConfig:
                      "surface_per_step", "mbstd_group", "r1_interval", "batch_size", "max_steps"):
             if int(getattr(self, name)) < 1:
                 raise GdnaError(f"detail config: {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("body_margin", "body_cell", "lr", "disc_lr", "grad_clip"):
+        for name in ("near_margin", "near_cell", "lr", "disc_lr", "grad_clip"):
             if not float(getattr(self, name)) > 0:
                 raise GdnaError(f"detail config: {name} must be > 0, got {getattr(self, name)}")
         if len(self.disc_channels) < 2 or self.resolution != DISC_HEAD_SIZE * 2 ** (len(self.disc_channels) - 1):
@@ -332,9 +333,14 @@ CPU_SMALL = Config(
     # The issue: 128 x 128 maps; the networks narrowed for the CPU (a 6-layer 128-wide ReLU normal net has
     # 1/3.6 of the multiply-adds per point of the reference's 8 x 256 one, and ReLU costs ~1/3 of Softplus(100)
     # here), 6 encoding frequencies as the occupancy net's, a discriminator 1/4 as wide (5 blocks, 128 to 4).
+    # The correspondence cache queries only within 4 cm of the scan (1 cm cells), with 64 march and 6 secant
+    # steps: on a side view of a default-model training scan, 0.38 of the posed queries of 0.1 / 128 / 8, and
+    # 99.7 % of the same hits at the same points (0.3 % fewer; the coarse surface of a training scan lies that
+    # close to the scan: silhouette IoU ~0.96).
     detail=dataclasses.replace(DetailConfig(), resolution=128, normal_width=128, normal_depth=6, normal_skip=3,
                                normal_encoding_frequencies=6, normal_activation="relu",
-                               disc_channels=(16, 32, 64, 128, 128, 128), max_steps=1500),
+                               disc_channels=(16, 32, 64, 128, 128, 128), max_steps=1500, near_margin=0.04,
+                               near_cell=0.01, march_steps=64, secant_steps=6),
 )
 PRESETS = {"paper": PAPER, "cpu-small": CPU_SMALL}
 DEFAULT_PRESET = "cpu-small"

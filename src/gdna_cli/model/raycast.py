@@ -11,7 +11,9 @@ Pure torch, no I/O (gDNA's fine stage renders its predicted normal maps this way
   (inside where the logit exceeds ``level``), finds the first outside-to-inside crossing, and refines it
   with secant steps on the logit that keep the crossing bracketed (regula falsi, Illinois variant: robust
   where an endpoint sits at a huge invalid logit). Points a ``may_query`` test rejects (far from the body)
-  count as outside without a query. Rays already inside at their first sample have no crossing: no hit;
+  are not queried. A ray stops at its first inside sample; it hits only when the sample before it was
+  queried and outside (a ray already inside at its first sample, or entering the queried region inside
+  the shape, has no hit);
 - :class:`ProximityGrid` is such a test: cells within a margin of a set of points (the posed body's
   vertices), on a voxel grid.
 
@@ -34,7 +36,7 @@ NormalsFn = Callable[[torch.Tensor], torch.Tensor]  # hit points (M, 3) -> unit 
 # Points per posed-occupancy call (bounds the memory of a call through the deformer).
 DEFAULT_MAX_POINTS = 65536
 # Depth samples marched per round (rays that hit stop after their round).
-DEFAULT_CHUNK_STEPS = 16
+DEFAULT_CHUNK_STEPS = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,16 +145,22 @@ def march(
             f = (_query(posed_occupancy, pts.reshape(-1, 3), may_query, max_points).reshape(t.shape) - level)
             if prev_t is not None:
                 t, f = torch.cat([prev_t[:, None], t], 1), torch.cat([prev_f[:, None], f], 1)
-            crossing = (f[:, :-1] <= 0) & (f[:, 1:] > 0)  # outside (or rejected) -> inside
-            found = crossing.any(1)
+            else:  # the first sample of a ray has no predecessor: an inside start is no crossing
+                t, f = torch.cat([t[:, :1], t], 1), torch.cat([torch.full_like(f[:, :1], math.inf), f], 1)
+            inside = f[:, 1:] > 0
+            done = inside.any(1)  # a ray stops at its first inside sample, crossing or not
+            k = inside.int().argmax(1)  # that sample's index (valid where done)
+            before = f.gather(1, k[:, None])[:, 0]  # the sample before it
+            # a crossing needs a queried outside sample before it (not a rejected or an inside start)
+            found = done & torch.isfinite(before) & (before <= 0)
             if found.any():
-                k = crossing.int().argmax(1)[found]  # the first crossing of each ray that has one
                 rows = found.nonzero(as_tuple=True)[0]
+                kk = k[rows]
                 ids = active[rows]
                 hit[ids] = True
-                lo_t[ids], lo_f[ids] = t[rows, k], f[rows, k]
-                hi_t[ids], hi_f[ids] = t[rows, k + 1], f[rows, k + 1]
-            keep = ~found
+                lo_t[ids], lo_f[ids] = t[rows, kk], f[rows, kk]
+                hi_t[ids], hi_f[ids] = t[rows, kk + 1], f[rows, kk + 1]
+            keep = ~done
             active = active[keep]
             prev_t, prev_f = t[keep, -1], f[keep, -1]
         ids = hit.nonzero(as_tuple=True)[0]
@@ -216,8 +224,9 @@ def _gradient_normals(fn: PosedOccupancy, max_points: int) -> NormalsFn:
 
 @dataclasses.dataclass
 class ProximityGrid:
-    """Voxels (D, H, W) bool over [lo, hi] (z, y, x order) marking space within ``margin`` of a point set
-    (conservatively: the cells of the points dilated by ceil(margin / cell) cells in every direction)."""
+    """Voxels (D, H, W) bool over a box from ``lo`` (z, y, x order) marking every cell that may hold a point within
+    ``margin`` of a point set: the cells whose centres lie within margin + sqrt(3) x cell of a point's cell centre
+    (conservative: each point is within sqrt(3)/2 cell of its cell's centre)."""
 
     occupied: torch.Tensor
     lo: torch.Tensor
@@ -225,18 +234,21 @@ class ProximityGrid:
 
     @staticmethod
     def around(points: torch.Tensor, margin: float, cell: float) -> ProximityGrid:
-        """points: (V, 3) -> the grid over their box grown by margin plus a cell."""
-        pad = margin + cell
-        lo = points.min(0).values - pad
-        hi = points.max(0).values + pad
-        dims = torch.ceil((hi - lo) / cell).long() + 1  # (x, y, z) cells
-        idx = torch.floor((points - lo) / cell).long()
-        grid = torch.zeros(int(dims[2]), int(dims[1]), int(dims[0]), dtype=torch.float32, device=points.device)
-        grid[idx[:, 2], idx[:, 1], idx[:, 0]] = 1.0
-        radius = math.ceil(margin / cell)
-        if radius > 0:
-            grid = F.max_pool3d(grid[None, None], 2 * radius + 1, stride=1, padding=radius)[0, 0]
-        return ProximityGrid(grid > 0, lo, float(cell))
+        """points: (V, 3) -> the grid over their box grown by the margin and two cells."""
+        reach = margin + math.sqrt(3.0) * cell
+        radius = math.ceil(reach / cell)
+        lo = points.min(0).values - (radius + 1) * cell
+        hi = points.max(0).values + (radius + 1) * cell
+        dims = (torch.ceil((hi - lo) / cell).long() + 1).tolist()  # (x, y, z) cells
+        cells = torch.unique(torch.floor((points - lo) / cell).long(), dim=0)  # (U, 3) x, y, z
+        r = torch.arange(-radius, radius + 1, device=points.device)
+        offsets = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+        offsets = offsets[offsets.float().norm(dim=-1) * cell <= reach]  # a ball of cells
+        grid = torch.zeros(dims[2] * dims[1] * dims[0], dtype=torch.bool, device=points.device)
+        for part in cells.split(max(1, (1 << 22) // len(offsets))):
+            c = (part[:, None] + offsets).reshape(-1, 3)
+            grid[(c[:, 2] * dims[1] + c[:, 1]) * dims[0] + c[:, 0]] = True
+        return ProximityGrid(grid.reshape(dims[2], dims[1], dims[0]), lo, float(cell))
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, 3) -> (M,) bool: within the margin (by the grid)."""

@@ -6,7 +6,8 @@ For every scan, once:
 
 - every view of the scan's cached normal maps (same yaw and framing, at ``detail.resolution``) is raycast
   through the frozen posed occupancy (:func:`gdna_cli.model.raycast.march` over the deformer), only near the
-  scan and its posed body (:class:`gdna_cli.model.raycast.ProximityGrid`);
+  scan and its posed body (:class:`gdna_cli.model.raycast.ProximityGrid`); with ``detail.shared_mask`` only
+  the pixels of the real silhouette (grown by one pixel) are cast, as no other pixel is ever compared;
 - each hit's canonical root is the candidate of largest occupancy (as the posed occupancy itself takes);
   with it are cached the inverse-transpose of the blended bone rotation there (canonical -> posed normals)
   and the coarse canonical normal (the occupancy gradient);
@@ -81,8 +82,8 @@ class ScanCorrespondences:
 
 def correspondence_key(model_sha256: str, scan_key: str, detail: DetailConfig, seed: int) -> str:
     doc = dict(version=CORRESPONDENCE_VERSION, model=model_sha256, scan=scan_key, seed=int(seed),
-               fields={k: getattr(detail, k) for k in ("resolution", "march_steps", "secant_steps", "body_margin",
-                                                       "body_cell", "surface_points")})
+               fields={k: getattr(detail, k) for k in ("resolution", "march_steps", "secant_steps", "near_margin",
+                                                       "near_cell", "surface_points", "shared_mask")})
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
@@ -113,40 +114,59 @@ class PosedSubject:
     volume: torch.Tensor
 
 
-def posed_logits(model, subject: PosedSubject):
+def skinning_grid(model, subject: PosedSubject) -> deformer.SkinningGrid:
+    """The subject's voxelised skinning (Fast-SNARF), built once for all its queries."""
+    with torch.no_grad():
+        return deformer.build_skinning_grid(model.weights_fn(subject.betas, subject.z_shape), subject.transforms,
+                                            model.box_min, model.box_max, model.config.skinning_grid)
+
+
+def posed_query(model, subject: PosedSubject, grid: deformer.SkinningGrid,
+                x: torch.Tensor) -> tuple[torch.Tensor, deformer.Roots, torch.Tensor]:
+    """``model.posed_occupancy`` without gradients, on a prebuilt skinning grid (that call rebuilds it every time).
+
+    x: (M, 3) posed -> logits (M,) (the max over candidates), the roots (1, M, K, ...) and the candidate logits (M, K)
+    (``invalid_logit`` where a candidate has no valid root or repeats another).
+    """
+    with torch.no_grad():
+        roots = deformer.search_roots(x[None], subject.transforms, model.init_bones, deformer.grid_blended_fn(grid),
+                                      model.broyden)
+        valid = deformer.unique_roots(roots.x, roots.valid, model.config.duplicate_root_tol)[0]  # (M, K)
+        logits = torch.full(valid.shape, model.config.invalid_logit, device=x.device, dtype=x.dtype)
+        if bool(valid.any()):
+            logits[valid] = model.occupancy_logits(roots.x[0][valid][None], subject.betas, subject.volume)[0][0].to(x.dtype)
+    return logits.max(-1).values, roots, logits
+
+
+def posed_logits(model, subject: PosedSubject, grid: deformer.SkinningGrid | None = None):
     """The posed occupancy of a subject as a function points (M, 3) -> logits (M,), without gradients."""
-
-    def fn(x: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            return model.posed_occupancy(x[None], subject.transforms, subject.betas, subject.z_shape, subject.volume,
-                                         with_gradients=False).logits[0]
-
-    return fn
+    grid = skinning_grid(model, subject) if grid is None else grid
+    return lambda x: posed_query(model, subject, grid, x)[0]
 
 
-def correspond(model, subject: PosedSubject, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def correspond(model, subject: PosedSubject, x: torch.Tensor,
+               grid: deformer.SkinningGrid | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Canonical correspondences of posed points and what maps normals there.
 
     x: (M, 3) posed -> canonical (M, 3) (the candidate root of largest occupancy), valid (M,) bool, the
     inverse-transpose of the blended rotation at the root (M, 3, 3) and the coarse canonical normal (M, 3).
     """
-    outs = [_correspond_chunk(model, subject, x[s:s + POINT_CHUNK]) for s in range(0, len(x), POINT_CHUNK)]
+    grid = skinning_grid(model, subject) if grid is None else grid
+    outs = [_correspond_chunk(model, subject, grid, x[s:s + POINT_CHUNK]) for s in range(0, len(x), POINT_CHUNK)]
     if not outs:
         z = x.new_zeros(0, 3)
         return z, torch.zeros(0, dtype=torch.bool, device=x.device), x.new_zeros(0, 3, 3), z
     return tuple(torch.cat(parts) for parts in zip(*outs))
 
 
-def _correspond_chunk(model, subject: PosedSubject, x: torch.Tensor):
+def _correspond_chunk(model, subject: PosedSubject, grid: deformer.SkinningGrid, x: torch.Tensor):
     m = len(x)
     with torch.no_grad():
-        query = model.posed_occupancy(x[None], subject.transforms, subject.betas, subject.z_shape, subject.volume,
-                                      with_gradients=False)
-        logits = query.candidate_logits[0]  # (M, K)
+        _, roots, logits = posed_query(model, subject, grid, x)
         best = logits.argmax(-1)
         rows = torch.arange(m, device=x.device)
-        canonical = query.roots.x[0, rows, best]
-        valid = query.roots.valid[0, rows, best] & (logits[rows, best] > model.config.invalid_logit)
+        canonical = roots.x[0, rows, best]
+        valid = roots.valid[0, rows, best] & (logits[rows, best] > model.config.invalid_logit)
         weights = model.skinning_weights(canonical[None], subject.betas, subject.z_shape)
         rot = deformer.blend_transforms(weights, subject.transforms)[0, :, :, :3]
         inverse, info = torch.linalg.inv_ex(rot)
@@ -188,21 +208,27 @@ def ray_range(camera: OrthoCamera, points: torch.Tensor, margin: float) -> tuple
 
 
 def compute_correspondences(model, subject: PosedSubject, near_points: torch.Tensor, arrays: dict, detail: DetailConfig,
-                            seed: int, progress=None) -> ScanCorrespondences:
+                            seed: int, ray_masks: torch.Tensor | None = None, progress=None) -> ScanCorrespondences:
     """One scan's entry. near_points: (M, 3) posed points the surface lies near (the scan's and the posed body's
-    vertices); arrays: the scan cache (view_yaws_deg, view_center, view_half_extent, surface_points)."""
+    vertices); arrays: the scan cache (view_yaws_deg, view_center, view_half_extent, surface_points);
+    ray_masks: (V, R, R) bool, the pixels to raycast (None: all)."""
     device = near_points.device
-    grid = ProximityGrid.around(near_points, detail.body_margin, detail.body_cell)
-    fn = posed_logits(model, subject)
+    grid = ProximityGrid.around(near_points, detail.near_margin, detail.near_cell)
+    skinning = skinning_grid(model, subject)
+    fn = posed_logits(model, subject, skinning)
     counts, index, canonical, matrix, coarse = [], [], [], [], []
-    for yaw in np.asarray(arrays["view_yaws_deg"], np.float64):
+    for v, yaw in enumerate(np.asarray(arrays["view_yaws_deg"], np.float64)):
         camera = view_camera(yaw, arrays["view_center"], float(arrays["view_half_extent"]), detail.resolution, device)
-        _, distance, near, far = ray_range(camera, near_points, detail.body_margin)
+        _, distance, near, far = ray_range(camera, near_points, detail.near_margin)
         origins, dirs = orthographic_rays(camera, distance)
-        hits = march(fn, origins, dirs, near, far, detail.march_steps, detail.secant_steps, may_query=grid,
-                     with_normals=False)
-        rows = hits.hit.nonzero(as_tuple=True)[0]
-        c, ok, m, n = correspond(model, subject, hits.points[rows])
+        pixels = (torch.arange(len(origins), device=device) if ray_masks is None
+                  else ray_masks[v].reshape(-1).to(device).nonzero(as_tuple=True)[0])
+        hits = march(fn, origins[pixels], dirs[pixels], near, far, detail.march_steps, detail.secant_steps,
+                     may_query=grid, with_normals=False)
+        found = hits.hit.nonzero(as_tuple=True)[0]
+        hits.points = hits.points[found]
+        rows = pixels[found]
+        c, ok, m, n = correspond(model, subject, hits.points, skinning)
         rows = rows[ok]
         counts.append(len(rows))
         index.append(rows)
@@ -215,7 +241,7 @@ def compute_correspondences(model, subject: PosedSubject, near_points: torch.Ten
     rng = np.random.default_rng([int(seed), len(surface)])
     count = min(detail.surface_points, len(surface))
     surface_rows = torch.from_numpy(np.sort(rng.choice(len(surface), size=count, replace=False))).to(device)
-    sc, sv, sm, sn = correspond(model, subject, surface[surface_rows])
+    sc, sv, sm, sn = correspond(model, subject, surface[surface_rows], skinning)
     return ScanCorrespondences(
         view_counts=torch.tensor(counts, dtype=torch.int64), pixel_index=torch.cat(index).long().cpu(),
         pixel_canonical=torch.cat(canonical).float().cpu(), pixel_matrix=torch.cat(matrix).float().cpu(),
@@ -228,6 +254,14 @@ def compute_correspondences(model, subject: PosedSubject, near_points: torch.Ten
 # --------------------------------------------------------------------------------------
 # The real maps
 # --------------------------------------------------------------------------------------
+
+
+def ray_masks(real_masks: torch.Tensor, shared_mask: bool) -> torch.Tensor | None:
+    """The pixels worth raycasting: with a shared mask only the real silhouette grown by a pixel; else all (None).
+    real_masks: (V, R, R) bool -> (V, R, R) bool or None."""
+    if not shared_mask:
+        return None
+    return F.max_pool2d(real_masks.float()[:, None], 3, stride=1, padding=1)[:, 0] > 0
 
 
 def real_normal_maps(maps: np.ndarray, resolution: int) -> tuple[torch.Tensor, torch.Tensor]:

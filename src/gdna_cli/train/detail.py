@@ -360,6 +360,7 @@ def build_data(core, dataset, rows: list[int], body, config: Config, run_dir: Pa
         PosedSubject,
         compute_correspondences,
         correspondence_key,
+        ray_masks,
         read_correspondences,
         real_normal_maps,
     )
@@ -390,7 +391,9 @@ def build_data(core, dataset, rows: list[int], body, config: Config, run_dir: Pa
                     body_vertices = body.posed_vertices(dataset.betas[s:s + 1], dataset.rotvec[s:s + 1],
                                                         dataset.transl[s:s + 1])[0]
                 near = torch.cat([torch.from_numpy(np.asarray(scan_vertices, np.float32)), body_vertices.float()]).to(device)
+                real_masks = real_normal_maps(np.asarray(arrays["normal_maps"]), d.resolution)[1]
                 corr = compute_correspondences(core, subject, near, arrays, d, config.train.seed,
+                                               ray_masks(real_masks, d.shared_mask),
                                                progress=(lambda: bar.advance(task)) if bar is not None else None)
                 if path is not None and write:
                     from gdna_cli.formats.params import write_npz_deterministic

@@ -1,0 +1,100 @@
+"""Pieces of the detail stage's caches (train/correspondences.py) that need no dataset."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from gdna_cli.config import DetailConfig
+from gdna_cli.devmodels import TINY
+from gdna_cli.model.fields import GDNAModel
+from gdna_cli.render import CHANNEL_MAX, encode_normals
+from gdna_cli.train.correspondences import (
+    PosedSubject,
+    correspond,
+    correspondence_key,
+    posed_query,
+    ray_masks,
+    real_normal_maps,
+    skinning_grid,
+)
+
+BONES = ("Hips", "LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg", "LeftArm", "RightArm", "LeftForeArm", "RightForeArm")
+
+
+def subject_of(seed: int = 0):
+    torch.manual_seed(seed)
+    model = GDNAModel(TINY.model, len(BONES), 6, 1, BONES).eval()
+    transforms = torch.eye(4).repeat(1, len(BONES), 1, 1)
+    angle = torch.rand(len(BONES)) * 0.6
+    transforms[0, :, 0, 0], transforms[0, :, 0, 1] = torch.cos(angle), -torch.sin(angle)
+    transforms[0, :, 1, 0], transforms[0, :, 1, 1] = torch.sin(angle), torch.cos(angle)
+    transforms[0, :, :3, 3] = 0.05 * torch.randn(len(BONES), 3)
+    z = torch.randn(1, TINY.model.z_shape_dim) * 0.3
+    with torch.no_grad():
+        volume = model.features(z)
+    return model, PosedSubject(transforms, torch.rand(1, 6), z, volume)
+
+
+def test_posed_query_on_a_prebuilt_grid_is_the_models_posed_occupancy():
+    model, subject = subject_of()
+    x = torch.rand(3000, 3) * 0.8 - 0.4
+    logits, roots, candidates = posed_query(model, subject, skinning_grid(model, subject), x)
+    with torch.no_grad():
+        reference = model.posed_occupancy(x[None], subject.transforms, subject.betas, subject.z_shape, subject.volume,
+                                          with_gradients=False)
+    assert torch.equal(roots.x, reference.roots.x)
+    assert torch.allclose(logits, reference.logits[0], atol=1e-5)
+    assert torch.allclose(candidates, reference.candidate_logits[0], atol=1e-5)
+
+
+def test_correspond_picks_the_root_of_largest_occupancy_and_its_inverse_transpose():
+    model, subject = subject_of(1)
+    x = torch.rand(500, 3) * 0.8 - 0.4
+    grid = skinning_grid(model, subject)
+    canonical, valid, matrix, coarse = correspond(model, subject, x, grid)
+    _, roots, logits = posed_query(model, subject, grid, x)
+    best = logits.argmax(-1)
+    expect = roots.x[0, torch.arange(500), best]
+    assert valid.float().mean() > 0.5
+    assert torch.allclose(canonical[valid], expect[valid])
+    # M = R^-T: M^T R = I for the blended rotation R at the root
+    w = model.skinning_weights(canonical[None], subject.betas, subject.z_shape).detach()
+    rot = (w[0] @ subject.transforms[0, :, :3, :3].reshape(len(BONES), 9)).reshape(-1, 3, 3)
+    eye = matrix.transpose(-1, -2) @ rot
+    assert torch.allclose(eye[valid], torch.eye(3).expand(int(valid.sum()), 3, 3), atol=1e-4)
+    assert torch.allclose(coarse[valid].norm(dim=-1), torch.ones(int(valid.sum())), atol=1e-5)
+
+
+def test_real_maps_keep_fully_covered_pixels_and_average_blocks():
+    n = np.zeros((1, 8, 8, 3))
+    n[0, :, :4] = (0.0, 0.0, 1.0)  # left half faces the camera
+    n[0, :, 4:] = (0.6, 0.0, 0.8)
+    image = np.rint(encode_normals(n) * CHANNEL_MAX).astype(np.uint8)
+    image[0, :, 6:] = 0  # background on the right
+    image[0, 0, 0] = (image[0, 0, 0] * 0.5).astype(np.uint8)  # a multisampled edge pixel: half covered, darker
+    normals, mask = real_normal_maps(image, 4)
+    assert mask[0].tolist() == [[True, True, True, False]] * 4
+    assert torch.allclose(normals[0, 1, 0], torch.tensor([0.0, 0.0, 1.0]), atol=0.01)
+    assert torch.allclose(normals[0, 1, 2], torch.tensor([0.6, 0.0, 0.8]), atol=0.01)
+    assert torch.allclose(normals[0, 0, 0], torch.tensor([0.0, 0.0, 1.0]), atol=0.01)  # the dark pixel left out
+    assert float(normals[0, :, 3].abs().sum()) == 0.0
+
+
+def test_ray_masks_grow_the_silhouette_by_a_pixel():
+    m = torch.zeros(1, 5, 5, dtype=torch.bool)
+    m[0, 2, 2] = True
+    grown = ray_masks(m, shared_mask=True)
+    assert int(grown.sum()) == 9 and bool(grown[0, 1:4, 1:4].all())
+    assert ray_masks(m, shared_mask=False) is None
+
+
+def test_the_key_follows_what_shapes_an_entry():
+    d = DetailConfig()
+    key = correspondence_key("m", "s", d, 0)
+    assert key == correspondence_key("m", "s", dataclasses.replace(d, lr=1.0), 0)  # training settings do not matter
+    for other in (correspondence_key("m2", "s", d, 0), correspondence_key("m", "s2", d, 0), correspondence_key("m", "s", d, 1),
+                  correspondence_key("m", "s", dataclasses.replace(d, march_steps=64), 0)):
+        assert other != key
