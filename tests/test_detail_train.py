@@ -186,3 +186,18 @@ def test_cli_detail_stage_needs_a_model(data, tmp_path):
     code, out = run("train", data, "--out", tmp_path / "run", "--stage", "detail", "--model", tmp_path / "nope.pt")
     assert_one_line_error(code, out, "no such model file")
     assert not (tmp_path / "run").exists()
+
+
+def test_eval_detail_compares_coarse_and_detail_maps_with_the_real_ones(smoke, data, coarse_model, tmp_path):
+    from gdna_cli.evaluate.detail_command import DetailEvalRequest, run_detail_eval
+
+    out, _ = smoke
+    doc = run_detail_eval(DetailEvalRequest(heldout=data, out=tmp_path / "eval", details=[out / "detail.pt"],
+                                            model=coarse_model, views=2, resolution=32, patch=4), progress=False)
+    assert [r["model"] for r in doc["rows"]] == ["coarse", "run (adversarial)"]
+    for row in doc["rows"]:
+        assert np.isfinite(row["spectrum_distance"]) and 0.0 <= row["two_sample_accuracy"] <= 1.0 and row["patches"] > 4
+    assert (tmp_path / "eval" / "detail.json").exists() and (tmp_path / "eval" / "contact_sheet.png").exists()
+    code, text = run("eval", "detail", data, "--model", coarse_model, "--detail", tmp_path / "nope.pt", "--out",
+                     tmp_path / "e2")
+    assert_one_line_error(code, text, "no such detail file")

@@ -71,7 +71,7 @@ poses_app = typer.Typer(
 )
 app.add_typer(poses_app, name="poses")
 eval_app = typer.Typer(
-    help="Evaluate a model: generation (samples against held-out people).",
+    help="Evaluate a model: generation (samples against held-out people), detail (normal maps against held-out scans).",
     no_args_is_help=True,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
@@ -450,6 +450,34 @@ def eval_generation(
     Console().print(result_table(doc))
     typer.echo(f"wrote {out / RESULT_NAME}" + (f" and {out / doc['contact_sheet']}" if doc["contact_sheet"] else ""))
 
+
+
+@eval_app.command("detail")
+@user_errors
+def eval_detail(
+    heldout: Path = typer.Argument(..., help="Held-out dataset folder (scans with body params), never trained on."),
+    model: Path | None = typer.Option(None, "--model", "-m", help="The stage-one model file (default: the shipped one)."),
+    detail: list[Path] = typer.Option([], "--detail", "-d", help="A detail file (RUN/detail.pt of gdna train --stage "
+                                      "detail on that model); repeat for several rows (with and without --no-adversarial)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for detail.json and contact_sheet.png."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Random seed of the latent draws."),
+    views: int = typer.Option(4, "--views", min=1, help="Evenly spaced cached views per held-out scan to render."),
+    resolution: int = typer.Option(128, "--resolution", min=8, help="Map side in pixels (must divide the cached maps')."),
+    patch: int = typer.Option(16, "--patch", min=4, help="Side of the fully-foreground patches both metrics look at."),
+    device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
+    no_render: bool = typer.Option(False, "--no-render", help="Write no contact sheet."),
+) -> None:
+    """Normal maps of samples (in the held-out scans' shapes, poses and views) against the scans' real maps:
+    spectrum distance and two-sample accuracy for coarse normals and for each detail file."""
+    from rich.console import Console
+
+    from gdna_cli.evaluate.detail_command import RESULT_NAME, DetailEvalRequest, result_table, run_detail_eval
+
+    doc = run_detail_eval(DetailEvalRequest(heldout=heldout, out=out, details=list(detail), model=model, seed=seed,
+                                            views=views, resolution=resolution, patch=patch, device=device,
+                                            render=not no_render))
+    Console().print(result_table(doc))
+    typer.echo(f"wrote {out / RESULT_NAME}" + ("" if no_render else f" and {out / 'contact_sheet.png'}"))
 
 def parse_betas(text: str):
     """'0.5,0.5,0.5,0.5,0.5,0.5' -> validated (1, 6) tensor."""

@@ -208,17 +208,19 @@ def ray_range(camera: OrthoCamera, points: torch.Tensor, margin: float) -> tuple
 
 
 def compute_correspondences(model, subject: PosedSubject, near_points: torch.Tensor, arrays: dict, detail: DetailConfig,
-                            seed: int, ray_masks: torch.Tensor | None = None, progress=None) -> ScanCorrespondences:
+                            seed: int, ray_masks: torch.Tensor | None = None, progress=None,
+                            resolution: int | None = None) -> ScanCorrespondences:
     """One scan's entry. near_points: (M, 3) posed points the surface lies near (the scan's and the posed body's
     vertices); arrays: the scan cache (view_yaws_deg, view_center, view_half_extent, surface_points);
-    ray_masks: (V, R, R) bool, the pixels to raycast (None: all)."""
+    ray_masks: (V, R, R) bool, the pixels to raycast (None: all); resolution: R (default: detail.resolution)."""
+    size = detail.resolution if resolution is None else int(resolution)
     device = near_points.device
     grid = ProximityGrid.around(near_points, detail.near_margin, detail.near_cell)
     skinning = skinning_grid(model, subject)
     fn = posed_logits(model, subject, skinning)
     counts, index, canonical, matrix, coarse = [], [], [], [], []
     for v, yaw in enumerate(np.asarray(arrays["view_yaws_deg"], np.float64)):
-        camera = view_camera(yaw, arrays["view_center"], float(arrays["view_half_extent"]), detail.resolution, device)
+        camera = view_camera(yaw, arrays["view_center"], float(arrays["view_half_extent"]), size, device)
         _, distance, near, far = ray_range(camera, near_points, detail.near_margin)
         origins, dirs = orthographic_rays(camera, distance)
         pixels = (torch.arange(len(origins), device=device) if ray_masks is None
