@@ -151,13 +151,14 @@ def test_resume_is_bit_exact(data, coarse_model, tmp_path, one_thread):
 
 
 def test_no_adversarial_trains_without_a_discriminator(data, coarse_model, tmp_path):
-    cfg = dataclasses.replace(CFG, detail=dataclasses.replace(CFG.detail, adversarial=False))
+    """Also cpu-small's choices: a residual normal network (it starts at the coarse normals) on cached features."""
+    cfg = dataclasses.replace(CFG, detail=dataclasses.replace(CFG.detail, adversarial=False, normal_mode="residual",
+                                                                cache_features=True))
     metrics = train_detail(data, tmp_path / "run", cfg, coarse_model, max_steps=3, progress=False)
     log = log_of(tmp_path / "run")
     assert metrics["adversarial"] is False and all("d_loss" not in r and np.isfinite(r["normal"]) for r in log)
     assert load_detail_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)["discriminator"] == {}
-    normal = [r["normal"] for r in log]
-    assert normal[-1] < normal[0]  # the cosine loss alone falls
+    assert abs(metrics["train_angle_deg_detail"] - metrics["train_angle_deg_coarse"]) < 5.0  # near its start
 
 
 def test_bad_inputs(data, coarse_model, tmp_path, body):
@@ -201,3 +202,27 @@ def test_eval_detail_compares_coarse_and_detail_maps_with_the_real_ones(smoke, d
     code, text = run("eval", "detail", data, "--model", coarse_model, "--detail", tmp_path / "nope.pt", "--out",
                      tmp_path / "e2")
     assert_one_line_error(code, text, "no such detail file")
+
+
+def test_cli_stage_all_runs_stage_one_then_the_detail_stage_in_run_detail(tmp_path, monkeypatch):
+    import gdna_cli.train.detail as detail_module
+    import gdna_cli.train.loop as loop_module
+
+    calls = []
+    monkeypatch.setattr(loop_module, "train", lambda data, out, cfg, **kw: calls.append(("coarse", out, kw["resume"])) or {})
+    monkeypatch.setattr(detail_module, "train_detail",
+                        lambda data, out, cfg, model, **kw: calls.append(("detail", out, model, cfg.detail.adversarial,
+                                                                          kw["resume"])) or {})
+    data = tmp_path / "data"
+    data.mkdir()
+    code, text = run("train", data, "--out", tmp_path / "run", "--stage", "all", "--no-adversarial")
+    assert code == 0, text
+    assert calls == [("coarse", tmp_path / "run", False),
+                     ("detail", tmp_path / "run" / "detail", tmp_path / "run" / "model.pt", False, False)]
+    calls.clear()
+    (tmp_path / "run").mkdir()
+    for name in ("model.pt", "metrics.json"):
+        (tmp_path / "run" / name).write_text("")
+    code, text = run("train", data, "--out", tmp_path / "run", "--stage", "all", "--resume")
+    assert code == 0, text
+    assert calls == [("detail", tmp_path / "run" / "detail", tmp_path / "run" / "model.pt", True, False)]  # stage one done

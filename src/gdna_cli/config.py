@@ -240,6 +240,9 @@ class DetailConfig:
     # (the reference solves 2000 of its 100k for every step; frozen coarse networks make them cacheable).
     surface_points: int = 20_000
     surface_per_step: int = 2000  # reference: the cosine normal loss on 2000 surface points per scan
+    # Ours: keep the frozen occupancy features f at every cached point in memory (half precision, ~36 MB per
+    # scan at 128^2) instead of recomputing them every step (a fifth of a cpu-small step).
+    cache_features: bool = False
     # -- the discriminator (StyleGAN2-like residual, from GSN): channels from the input block to the 4x4 head
     disc_channels: tuple[int, ...] = (64, 128, 256, 512, 512, 512, 512)  # reference: 6 down blocks 256 -> 4
     mbstd_group: int = 4  # reference: minibatch standard deviation over groups of 4
@@ -332,15 +335,19 @@ CPU_SMALL = Config(
     sampling=dataclasses.replace(SamplingConfig(), scale=2.0),
     # The issue: 128 x 128 maps; the networks narrowed for the CPU (a 6-layer 128-wide ReLU normal net has
     # 1/3.6 of the multiply-adds per point of the reference's 8 x 256 one, and ReLU costs ~1/3 of Softplus(100)
-    # here), 6 encoding frequencies as the occupancy net's, a discriminator 1/4 as wide (5 blocks, 128 to 4).
+    # here), 6 encoding frequencies as the occupancy net's, a discriminator of 5 blocks (128 to 4) from 8
+    # channels (at 16 its convolutions were a third of a step). The normal net predicts a residual on the
+    # coarse normal: started from scratch ("direct"), 20 steps left the training maps at 60 degrees from the
+    # scans' against the coarse normals' 13; the cached features save recomputing f every step.
     # The correspondence cache queries only within 4 cm of the scan (1 cm cells), with 64 march and 6 secant
     # steps: on a side view of a default-model training scan, 0.38 of the posed queries of 0.1 / 128 / 8, and
     # 99.7 % of the same hits at the same points (0.3 % fewer; the coarse surface of a training scan lies that
     # close to the scan: silhouette IoU ~0.96).
     detail=dataclasses.replace(DetailConfig(), resolution=128, normal_width=128, normal_depth=6, normal_skip=3,
                                normal_encoding_frequencies=6, normal_activation="relu",
-                               disc_channels=(16, 32, 64, 128, 128, 128), max_steps=1500, near_margin=0.04,
-                               near_cell=0.01, march_steps=64, secant_steps=6),
+                               disc_channels=(8, 16, 32, 64, 128, 128), max_steps=1500, near_margin=0.04,
+                               near_cell=0.01, march_steps=64, secant_steps=6, cache_features=True,
+                               normal_mode="residual"),
 )
 PRESETS = {"paper": PAPER, "cpu-small": CPU_SMALL}
 DEFAULT_PRESET = "cpu-small"

@@ -133,7 +133,7 @@ def run_detail_eval(req: DetailEvalRequest, progress: bool = True) -> dict:
                 with torch.no_grad():
                     query = core.canonical_query(x[None], betas, volume)
                     for d, z in zip(details, codes):
-                        n = d.normal_net(query.neutral[0], query.features[0], z.expand(len(x), -1), coarse)
+                        n = d.normal_net(query.neutral[0], query.features[0], z.expand(len(x), -1), coarse)  # (M, 3)
                         normals.append(posed_normals(n, matrix))
                 for label, n in zip(labels, normals):
                     m, mask = predicted_map(n, index, rot, req.resolution)

@@ -68,6 +68,43 @@ class DetailNetworks(nn.Module):
 
 
 @dataclasses.dataclass
+class FrozenInputs:
+    """The frozen occupancy network at one scan's cached canonical points, computed once: the size-neutral points
+    pixel_neutral (P, 3), surface_neutral (Q, 3) and the features f pixel_features (P, F), surface_features (Q, F)
+    (stored in FEATURE_DTYPE)."""
+
+    pixel_neutral: torch.Tensor
+    pixel_features: torch.Tensor
+    surface_neutral: torch.Tensor
+    surface_features: torch.Tensor
+
+
+# Ours: cached features are kept in half precision (half the memory; the normal network reads them in float32).
+FEATURE_DTYPE = torch.float16
+# Points per occupancy-network call when caching features.
+FEATURE_CHUNK = 32768
+
+
+def frozen_inputs(core, corr: ScanCorrespondences, betas: torch.Tensor, volume: torch.Tensor) -> FrozenInputs:
+    """The occupancy network's size-neutral points and features at a scan's cached points. betas (1, 6); volume (1, ...)."""
+
+    def query(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        neutral, features = [], []
+        with torch.no_grad():
+            for s in range(0, len(x), FEATURE_CHUNK):
+                q = core.canonical_query(x[s:s + FEATURE_CHUNK][None], betas, volume)
+                neutral.append(q.neutral[0])
+                features.append(q.features[0].to(FEATURE_DTYPE))
+        if not neutral:
+            return x.new_zeros(0, 3), x.new_zeros(0, core.config.occupancy_width, dtype=FEATURE_DTYPE)
+        return torch.cat(neutral), torch.cat(features)
+
+    pn, pf = query(corr.pixel_canonical)
+    sn, sf = query(corr.surface_canonical)
+    return FrozenInputs(pn, pf, sn, sf)
+
+
+@dataclasses.dataclass
 class DetailData:
     """Everything a step reads, in memory, for S scans of V views at resolution R.
 
@@ -84,6 +121,7 @@ class DetailData:
     real_mask: torch.Tensor
     cameras: torch.Tensor
     surface_normals: list[torch.Tensor]
+    frozen: list[FrozenInputs] | None = None  # with detail.cache_features
 
     @property
     def num_scans(self) -> int:
@@ -158,12 +196,27 @@ class StepOutputs:
     codes: torch.Tensor
 
 
-def canonical_normals(core, nets: DetailNetworks, data: DetailData, scan: int, x: torch.Tensor, coarse: torch.Tensor,
-                      code: torch.Tensor) -> torch.Tensor:
-    """The normal network at canonical points of one scan. x, coarse: (M, 3); code: (Z,) -> (M, 3) canonical unit normals."""
+def network_inputs(core, data: DetailData, scan: int, pixels: slice,
+                   rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The size-neutral points (M, 3) and occupancy features (M, F) of a scan's cached pixels (and surface rows):
+    from the cache of frozen inputs when there is one, else from the frozen occupancy network now."""
+    if data.frozen is not None:
+        f = data.frozen[scan]
+        neutral, features = f.pixel_neutral[pixels], f.pixel_features[pixels]
+        if rows is not None:
+            neutral, features = torch.cat([neutral, f.surface_neutral[rows]]), torch.cat([features, f.surface_features[rows]])
+        return neutral, features.float()
+    c = data.correspondences[scan]
+    x = c.pixel_canonical[pixels] if rows is None else torch.cat([c.pixel_canonical[pixels], c.surface_canonical[rows]])
     with torch.no_grad():
         query = core.canonical_query(x[None], data.betas[scan:scan + 1], data.volumes[scan:scan + 1])
-    return nets.normal_net(query.neutral[0], query.features[0], code.expand(len(x), -1), coarse)
+    return query.neutral[0], query.features[0]
+
+
+def canonical_normals(nets: DetailNetworks, neutral: torch.Tensor, features: torch.Tensor, coarse: torch.Tensor,
+                      code: torch.Tensor) -> torch.Tensor:
+    """The normal network at canonical points. neutral, coarse: (M, 3); features: (M, F); code: (Z,) -> (M, 3) unit normals."""
+    return nets.normal_net(neutral, features, code.expand(len(neutral), -1), coarse)
 
 
 def predicted_map(normals: torch.Tensor, index: torch.Tensor, rotation: torch.Tensor,
@@ -185,11 +238,11 @@ def step_outputs(core, nets: DetailNetworks, data: DetailData, items: list[Item]
         c = data.correspondences[item.scan]
         start, stop = int(c.view_offsets[item.view]), int(c.view_offsets[item.view + 1])
         rows = torch.from_numpy(item.surface).to(device)
-        x = torch.cat([c.pixel_canonical[start:stop], c.surface_canonical[rows]])
+        neutral, features = network_inputs(core, data, item.scan, slice(start, stop), rows)
         base = torch.cat([c.pixel_coarse[start:stop], c.surface_coarse[rows]])
         matrix = torch.cat([c.pixel_matrix[start:stop], c.surface_matrix[rows]])
         code = nets.z_detail.weight[item.scan]
-        posed = posed_normals(canonical_normals(core, nets, data, item.scan, x, base, code), matrix)
+        posed = posed_normals(canonical_normals(nets, neutral, features, base, code), matrix)
         p = stop - start
         fake, fake_mask = predicted_map(posed[:p], c.pixel_index[start:stop], data.cameras[item.scan, item.view], r)
         real = data.real[item.scan, item.view].permute(2, 0, 1)
@@ -409,9 +462,10 @@ def build_data(core, dataset, rows: list[int], body, config: Config, run_dir: Pa
             cams.append(torch.from_numpy(np.stack([camera_rotation(float(y)) for y in arrays["view_yaws_deg"]])).float())
             surface_normals.append(torch.from_numpy(np.asarray(arrays["surface_normals"], np.float32)[corr.surface_rows.numpy()]))
     surface = [n.to(device) for n in surface_normals]
-    # the surface rows index the scan cache's rows; the steps index the cached correspondences' rows
+    frozen = ([frozen_inputs(core, c, betas[s:s + 1], volumes[s:s + 1]) for s, c in enumerate(corrs)]
+              if d.cache_features else None)
     return DetailData(list(dataset.ids), betas, volumes, corrs, torch.stack(reals).to(device), torch.stack(masks).to(device),
-                      torch.stack(cams).to(device), surface)
+                      torch.stack(cams).to(device), surface, frozen)
 
 
 def _to_device(corr: ScanCorrespondences, device: torch.device) -> ScanCorrespondences:
@@ -546,8 +600,9 @@ def evaluate_maps(core, nets: DetailNetworks, data: DetailData, device: torch.de
             c = data.correspondences[s]
             for v in range(data.num_views if views is None else min(views, data.num_views)):
                 start, stop = int(c.view_offsets[v]), int(c.view_offsets[v + 1])
-                x, base, matrix = c.pixel_canonical[start:stop], c.pixel_coarse[start:stop], c.pixel_matrix[start:stop]
-                detail = posed_normals(canonical_normals(core, nets, data, s, x, base, nets.z_detail.weight[s]), matrix)
+                base, matrix = c.pixel_coarse[start:stop], c.pixel_matrix[start:stop]
+                neutral, features = network_inputs(core, data, s, slice(start, stop))
+                detail = posed_normals(canonical_normals(nets, neutral, features, base, nets.z_detail.weight[s]), matrix)
                 coarse = posed_normals(base, matrix)
                 rot, index = data.cameras[s, v], c.pixel_index[start:stop]
                 fd, mask = predicted_map(detail, index, rot, data.resolution)
