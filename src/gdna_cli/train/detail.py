@@ -514,6 +514,8 @@ def train_detail(data_dir: Path, out_dir: Path, config: Config, coarse_model: Pa
     model_path = resolve_coarse_model(coarse_model)
     modelfile = load_model_file(model_path, dev)
     coarse_sha = file_sha256(model_path)
+    # The networks are the stage-one model's: its model config sizes the feature f the normal network reads.
+    config = dataclasses.replace(config, model=modelfile.config.model)
     state = open_detail_run(out_dir, config, resume, coarse_sha)
     core = modelfile.model.eval()
     core.requires_grad_(False)
