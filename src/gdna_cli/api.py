@@ -259,12 +259,12 @@ def repose(avatar: Avatar | str | Path, pose: PoseSequence | str | Path, frames:
         posed = gdna_cli.repose(avatar, "walk")
         verts0, normals0 = posed[0]          # frame 0: (V, 3) each
     """
-    from gdna_cli.formats.avatar import iter_reposed
+    from gdna_cli.formats.avatar import repose as repose_frames
 
     avatar = _as_avatar(avatar)
     seq = resolve_pose(avatar, pose, frames)
-    out = list(iter_reposed(avatar, seq.rotvec, seq.transl))
-    return PosedMeshes(np.stack([v for v, _ in out]), np.stack([n for _, n in out]), avatar.faces, float(seq.fps), seq)
+    verts, normals = repose_frames(avatar, seq.rotvec, seq.transl)
+    return PosedMeshes(verts, normals, avatar.faces, float(seq.fps), seq)
 
 
 # --------------------------------------------------------------------------------------

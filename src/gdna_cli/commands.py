@@ -52,7 +52,7 @@ def write_posed_frames(avatar, seq, folder: Path, fmt: str, *, show_progress: bo
     written = []
     with progress_bar(show_progress) as bar:
         task = bar.add_task(label, total=seq.num_frames) if bar is not None else None
-        for t, (v, n) in enumerate(iter_reposed(avatar, seq.rotvec, seq.transl)):
+        for t, (v, n) in enumerate(iter_reposed(avatar, seq.rotvec, seq.transl, reuse=True)):
             written.append(write_mesh(folder / f"frame_{t:04d}.{fmt}", v, avatar.faces, n))
             _advance(bar, task)
     return written

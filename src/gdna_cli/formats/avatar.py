@@ -43,11 +43,6 @@ MAX_HEADER_BYTES = 1 << 20
 WEIGHT_SUM_TOL = 1e-3
 # Stored normals must be unit length within this.
 NORMAL_NORM_TOL = 1e-3
-# Reposing works on frame chunks whose (frames, 3, 4, V) blended transforms stay under this many floats
-# (4 frames of a 100k-vertex avatar: measured fastest on a 2-core CPU, benchmarks/repose.py).
-REPOSE_CHUNK_FLOATS = 1 << 22
-# Smallest normal length divided by when re-normalising posed normals.
-NORMAL_EPS = 1e-12
 
 
 class AvatarError(GdnaError):
@@ -326,49 +321,66 @@ def pose_transforms(avatar: Avatar, rotvec: np.ndarray, transl: np.ndarray) -> n
 
 def skin(vertices: torch.Tensor, normals: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor
          ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Linear blend skinning of points and normals for many frames at once.
+    """Linear blend skinning of points and normals for many frames at once (:func:`gdna_cli.skinning.skin_frames`).
 
     vertices, normals: (V, 3); weights: (V, J); transforms: (T, J, 4, 4) -> posed (T, V, 3), unit normals (T, V, 3).
-    Normals turn with the blended linear part (re-normalised), as is usual for LBS. One GEMM blends
-    every frame's transforms into a (T, 3, 4, V) block whose rows run over vertices, so the rest is
-    a few contiguous multiply-adds.
+    Normals turn with the blended linear part (re-normalised), as is usual for LBS.
     """
-    t, j = transforms.shape[:2]
-    rows = transforms[:, :, :3, :].permute(0, 2, 3, 1).reshape(t * 12, j).to(weights.dtype)
-    blended = (rows @ weights.T).view(t, 3, 4, -1)  # (T, 3, 4, V)
-    x, n = vertices.T, normals.T  # (3, V)
-    pos = blended[:, :, 0] * x[0] + blended[:, :, 1] * x[1] + blended[:, :, 2] * x[2] + blended[:, :, 3]  # (T, 3, V)
-    nrm = blended[:, :, 0] * n[0] + blended[:, :, 1] * n[1] + blended[:, :, 2] * n[2]
-    length = (nrm[:, 0] * nrm[:, 0] + nrm[:, 1] * nrm[:, 1] + nrm[:, 2] * nrm[:, 2]).sqrt_().clamp_min_(NORMAL_EPS)
-    nrm = nrm / length[:, None]
-    return pos.transpose(1, 2), nrm.transpose(1, 2)
+    from gdna_cli.skinning import skin_frames
+
+    return skin_frames(vertices, normals, weights, transforms.to(weights.dtype))
 
 
-def frames_per_chunk(num_vertices: int) -> int:
-    return max(1, REPOSE_CHUNK_FLOATS // (12 * max(num_vertices, 1)))
+def _reposed_chunks(avatar: Avatar, rotvec: np.ndarray, transl: np.ndarray, chunk: int | None, out
+                    ) -> Iterator[tuple[int, torch.Tensor, torch.Tensor]]:
+    """(first frame, positions (k, V, 3), normals (k, V, 3)) per chunk of frames; out(start, k) gives the two
+    tensors to write into (None: fresh ones)."""
+    from gdna_cli.skinning import frames_per_chunk, homogeneous_pairs, skin_frames
 
-
-def iter_reposed(avatar: Avatar, rotvec: np.ndarray, transl: np.ndarray, chunk: int | None = None
-                 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """Posed (vertices (V, 3), normals (V, 3)) float32 per frame, computed in chunks of frames.
-
-    rotvec: (T, J, 3); transl: (T, 3).
-    """
     transforms = torch.from_numpy(pose_transforms(avatar, rotvec, transl)).float()
     v = torch.from_numpy(avatar.vertices)
     n = torch.from_numpy(avatar.normals)
     w = torch.from_numpy(avatar.weights)
+    pairs = homogeneous_pairs(v, n)
     step = chunk or frames_per_chunk(len(v))
     for s in range(0, len(transforms), step):
-        pos, nrm = skin(v, n, w, transforms[s:s + step])
+        part = transforms[s:s + step]
+        pos, nrm = skin_frames(v, n, w, part, pairs=pairs, out=out(s, len(part)) if out is not None else None)
+        yield s, pos, nrm
+
+
+def iter_reposed(avatar: Avatar, rotvec: np.ndarray, transl: np.ndarray, chunk: int | None = None,
+                 reuse: bool = False) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Posed (vertices (V, 3), normals (V, 3)) float32 per frame, computed in chunks of frames.
+
+    rotvec: (T, J, 3); transl: (T, 3). ``chunk``: frames per chunk (None:
+    :func:`gdna_cli.skinning.frames_per_chunk`). With ``reuse`` every chunk is written into the same memory, so a
+    frame's arrays hold only until the next chunk is computed: for a consumer that writes each frame out at once
+    (``gdna repose``), which then saves the page faults of fresh memory.
+    """
+    from gdna_cli.skinning import frames_per_chunk
+
+    step = chunk or frames_per_chunk(len(avatar.vertices))
+    buffers: list[torch.Tensor] = []
+
+    def out(_start: int, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if not buffers:
+            buffers.extend(torch.empty(2, step, len(avatar.vertices), 3).unbind(0))
+        return buffers[0][:k], buffers[1][:k]
+
+    for _s, pos, nrm in _reposed_chunks(avatar, rotvec, transl, step, out if reuse else None):
+        pos, nrm = pos.numpy(), nrm.numpy()
         for i in range(len(pos)):
-            yield pos[i].contiguous().numpy(), nrm[i].contiguous().numpy()
+            yield pos[i], nrm[i]
 
 
 def repose(avatar: Avatar, rotvec: np.ndarray, transl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """All frames at once: rotvec (T, J, 3), transl (T, 3) -> vertices (T, V, 3), normals (T, V, 3) float32."""
-    out = list(iter_reposed(avatar, rotvec, transl))
-    return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+    t, v = len(rotvec), len(avatar.vertices)
+    verts, normals = torch.empty(t, v, 3), torch.empty(t, v, 3)
+    for _ in _reposed_chunks(avatar, rotvec, transl, None, lambda s, k: (verts[s:s + k], normals[s:s + k])):
+        pass
+    return verts.numpy(), normals.numpy()
 
 
 # --------------------------------------------------------------------------------------

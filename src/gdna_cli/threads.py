@@ -1,0 +1,58 @@
+"""Work split over Python threads, each running torch operators on one intra-op thread.
+
+On a loaded machine (the 2-core development box shared by several processes) torch's OpenMP
+teams are slow: every operator ends at a barrier, and a team member that the scheduler has taken
+off its core keeps the others spinning. Measured there (load 8 on 2 cores): 400 small GEMMs took
+0.95 s on one thread, 16.6 s on an OpenMP team of two (libgomp's default wait policy) and 0.3 to
+1.1 s on two Python threads that each ran single-threaded operators (torch releases the GIL).
+So the kernels that run many small operators (reposing) split their work into contiguous ranges
+and give each range to a Python thread instead.
+
+Threads change torch's process-wide intra-op setting while they run; :func:`run_ranges`
+restores it before it returns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+
+def worker_count(requested: int | None = None) -> int:
+    """The number of workers: ``requested``, or torch's intra-op thread count (the caller's setting)."""
+    import torch
+
+    return max(1, int(requested) if requested else torch.get_num_threads())
+
+
+def split_ranges(total: int, parts: int, multiple: int = 1) -> list[tuple[int, int]]:
+    """[0, total) as at most ``parts`` contiguous (start, stop) ranges of near-equal length, every start a multiple
+    of ``multiple`` (so that tiles of that many items never straddle two ranges). Empty for total 0."""
+    units = -(-total // multiple)
+    parts = max(1, min(parts, units))
+    bounds = [min(total, (units * i // parts) * multiple) for i in range(parts + 1)]
+    return [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def run_ranges(fn: Callable[[int, int], None], total: int, workers: int, multiple: int = 1) -> None:
+    """Call fn(start, stop) over :func:`split_ranges` of [0, total), one Python thread per range, every torch operator
+    on one intra-op thread. One worker (or one range) runs in the calling thread. Exceptions propagate."""
+    import torch
+
+    ranges = split_ranges(total, workers, multiple)
+    if len(ranges) <= 1:
+        for a, b in ranges:
+            fn(a, b)
+        return
+    previous = torch.get_num_threads()
+
+    def task(span: tuple[int, int]) -> None:
+        torch.set_num_threads(1)  # this thread's OpenMP and MKL settings (and torch's process-wide count)
+        fn(*span)
+
+    try:
+        with ThreadPoolExecutor(len(ranges)) as pool:
+            for _ in pool.map(task, ranges):
+                pass
+    finally:
+        torch.set_num_threads(previous)
