@@ -37,9 +37,9 @@ def avatar(modelfile, body):
 
 
 def test_resolution_must_be_a_power_of_two_multiple_of_the_base():
-    assert mise_steps(InferenceConfig(resolution=256)) == 3
-    assert mise_steps(InferenceConfig(resolution=32)) == 0
-    for bad in (100, 16, 0, 48):
+    assert mise_steps(InferenceConfig(resolution=256)) == 5
+    assert mise_steps(InferenceConfig(resolution=8)) == 0
+    for bad in (100, 4, 0, 48):
         with pytest.raises(GdnaError, match="power of two"):
             mise_steps(InferenceConfig(resolution=bad))
 
@@ -104,14 +104,11 @@ def test_mise_gives_the_dense_mesh(modelfile):
     betas, z = modelfile.train_betas[:1], modelfile.train_latents["z_shape"][:1]
     v_mise, f_mise, stats = extract_canonical_mesh(m, betas, z, LOW)
     v_dense, f_dense, dense = extract_canonical_mesh(m, betas, z, dataclasses.replace(LOW, base_resolution=64))
-    # One step from 32^3: the Lipschitz band (issue 21) leaves 2.85x fewer queries here
-    # (over 3x with the fixed band, which missed thin parts).
-    assert dense.queries == dense.dense_queries and stats.queries < dense.queries / 2.5
-    # Values MISE never evaluated are interpolated; where the level crosses them the vertex moves a little.
+    # Three steps from 8^3 with surface tracking (issue 21): the dense grid's largest component, cell for cell.
+    assert dense.queries == dense.dense_queries and stats.queries < dense.queries / 3
     from gdna_cli.evaluate.chamfer import chamfer
 
-    assert chamfer(v_mise, f_mise, v_dense, f_dense) < 1e-4
-    assert abs(len(f_mise) - len(f_dense)) <= 0.001 * len(f_dense)
+    assert len(f_mise) == len(f_dense) and chamfer(v_mise, f_mise, v_dense, f_dense) < 1e-6
 
 
 def test_bf16_changes_the_mesh_by_under_a_millimetre(modelfile):

@@ -70,3 +70,53 @@ def test_lipschitz_band_finds_a_steep_thin_shell_the_fixed_band_misses():
     # The cell's edges underestimate the slope where a shell's crest falls between two corners: most, not all.
     assert len(f1) > 0.97 * len(fd)
     assert stats.queries < stats.dense_queries
+
+
+def _fin(p):
+    """A ball of radius 0.3 with a 10 mm fin sticking out 0.14 m along +x (steep, as occupancy logits are).
+
+    The fin lies between the planes of every grid coarser than the finest (7.8 mm) one, which cuts it.
+    """
+    ball = 0.3 - np.linalg.norm(p, axis=1)
+    fin = np.minimum(0.005 - np.abs(p[:, 2] - 0.039), np.minimum(0.07 - np.abs(p[:, 0] - 0.37), 0.1 - np.abs(p[:, 1])))
+    return 1000.0 * np.maximum(ball, fin)
+
+
+def test_tracking_gives_the_dense_largest_component_with_a_thin_fin():
+    lo, hi = [-0.5] * 3, [0.5] * 3
+    vd, fd, _, dense = extract_isosurface(_fin, lo, hi, base_spacing=1 / 128, steps=0)
+    vs, fs, _, _ = extract_isosurface(_fin, lo, hi, base_spacing=1 / 8, steps=4)  # sign changes only
+    vt, ft, _, tracked = extract_isosurface(_fin, lo, hi, base_spacing=1 / 8, steps=4, track=True)
+    vd, fd = largest_component(vd, fd)
+    vs, fs = largest_component(vs, fs)
+    vt, ft = largest_component(vt, ft)
+    _, ball_faces, _, _ = extract_isosurface(sphere, lo, hi, base_spacing=1 / 128, steps=0)
+    fin_faces = len(fd) - len(ball_faces)
+    assert fin_faces > 1000 and len(fs) < len(fd) - 0.5 * fin_faces  # the reference's MISE loses most of the fin
+    assert len(ft) == len(fd)
+    np.testing.assert_allclose(np.sort(vt, axis=0), np.sort(vd, axis=0), atol=1e-6)
+    assert tracked.queries < dense.queries / 8
+
+
+def test_tracking_splits_a_level_whole_when_the_coarse_grid_misses_the_surface():
+    def small(p):  # a 4 cm ball between the corners of 25 cm cells
+        return 0.04 - np.linalg.norm(p - 0.11, axis=1)
+
+    lo, hi = [-0.5] * 3, [0.5] * 3
+    vd, fd, _, _ = extract_isosurface(small, lo, hi, base_spacing=1 / 128, steps=0)
+    vt, ft, _, tracked = extract_isosurface(small, lo, hi, base_spacing=1 / 4, steps=5, track=True)
+    assert len(fd) > 0 and len(ft) == len(fd)
+    assert tracked.queries < 129**3 / 20
+
+
+def test_scikit_image_meshes_the_cell_below_each_mask_point():
+    """_marching_cubes relies on it: mask[c + 1] selects the cell whose lower corner is c."""
+    from skimage import measure
+
+    g = np.stack(np.meshgrid(*[np.arange(12)] * 3, indexing="ij"), -1)
+    vol = (4.3 - np.linalg.norm(g - 6.0, axis=-1)).astype(np.float32)
+    cell = np.argwhere((vol[:-1, :-1, :-1] > 0) != (vol[1:, 1:, 1:] > 0))[0]
+    mask = np.zeros(vol.shape, bool)
+    mask[tuple(cell + 1)] = True
+    v, _, _, _ = measure.marching_cubes(vol, 0, mask=mask)
+    assert len(v) and (v.min(0) >= cell).all() and (v.max(0) <= cell + 1).all()

@@ -155,7 +155,7 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
         truncation: draw the latents with |eps| <= truncation standard deviations (None: no bound).
         betas: body shape of every avatar, (6,) in [0, 1] (gender, age, muscle, weight, height,
             proportions); None: drawn from the training subjects' distribution.
-        resolution: mesh resolution along the canonical box's longest side, 32 x a power of two
+        resolution: mesh resolution along the canonical box's longest side, 8 x a power of two
             (256, the CLI's default, takes about a minute per avatar on a laptop CPU; 64 or 128 for a quick look).
         bf16: bf16 autocast for the occupancy queries; None: where the hardware has native bf16
             (the CLI's default). False gives the CLI's output with ``--no-bf16``.

@@ -184,7 +184,7 @@ def sample(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for avatar_000.ply, renders and extras."),
     seed: int = typer.Option(0, "--seed", min=0, help="Random seed (>= 0): the same seed gives the same avatars."),
     resolution: int = typer.Option(256, "--resolution", help="Mesh resolution along the canonical box's longest side "
-                                   "(32 x a power of two; MISE from 32)."),
+                                   "(8 x a power of two; MISE from 8)."),
     pose: str | None = typer.Option(None, "--pose", help="Also pose every avatar: a pose file, BVH or library name."),
     fmt: str = typer.Option("ply", "--format", help="ply|obj|glb: posed meshes with --pose (one per frame); glb "
                             "writes avatar_000.glb, rigged (animated with --pose)."),
@@ -397,7 +397,7 @@ def eval_generation(
     train_data: Path | None = typer.Option(None, "--train-data", help="The training dataset folder (gt/*.npz): its "
                                               "people against the held-out set are the real-vs-real reference row."),
     seed: int = typer.Option(0, "--seed", help="Random seed of the samples (as gdna sample) and of their surface points."),
-    resolution: int = typer.Option(256, "--resolution", help="Mesh resolution of the samples (32 x a power of two)."),
+    resolution: int = typer.Option(256, "--resolution", help="Mesh resolution of the samples (8 x a power of two)."),
     truncation: float | None = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
                                                "standard deviations, as gdna sample."),
     prior: str = typer.Option("pca", "--prior", help="pca: the Gaussian in the span of the training codes (what gdna "

@@ -28,17 +28,23 @@ class InferenceConfig:
     """How a canonical mesh is extracted and queried."""
 
     resolution: int = 256  # finest cells along the canonical box's longest side (the issue: 256^3)
-    base_resolution: int = 32  # MISE starts at 32^3 (reference)
+    # MISE starts from base_resolution^3 cells (the reference: 32). Ours: 8, since surface tracking (below) follows
+    # the surface from wherever it is found; on the default model v4 at 257^3, 8 needs 69x to 97x fewer queries than
+    # dense against 62x to 88x from 16 (benchmarks/mise.py, issue 21), with the dense mesh either way.
+    base_resolution: int = 8
     level: float = 0.0  # occupancy logit of the surface: probability 0.5 (reference)
+    # Ours (issue 21): MISE evaluates only the children its coarser values predict to hold the surface, and follows
+    # the surface across every cell face whose corners straddle the level (gdna_cli.model.mise, track=True). The
+    # largest component then is the dense grid's, cell for cell: every cell it crosses is reached from any one.
+    track: bool = True
     # Ours: MISE also refines a cell while a corner's |logit| is below logit_band x the cell diagonal (in m),
-    # on every level but the last. Sign changes alone miss parts thinner than a coarse cell (6 cm at 32^3:
-    # hands, fingers). On the shipped models (v0 and v1) 20 is the lowest band that gives the dense mesh
-    # within 0.01 mm Chamfer (benchmarks/mise.py); each +10 costs about 5% more queries.
+    # on every level but the last. 0: off (tracking needs no band for the largest component).
     logit_band: float = 0.0
     # Ours: also refine a cell while a corner's |logit| is below lipschitz_band x its largest edge difference,
-    # on every level (the cell's own Lipschitz bound; sqrt(3)/2 is exact for it). The fixed band of 20 missed
-    # thin cloth (95.7 mm max vertex distance to dense on the default model, benchmarks/mise.py, issue 21).
-    lipschitz_band: float = 0.87
+    # on every level (the cell's own Lipschitz bound; sqrt(3)/2 is exact for it). Without tracking, 0.87 was needed
+    # for thin cloth (the fixed band of 20 left 95.7 mm max vertex distance to dense on the default model); with
+    # tracking it only seeds parts not connected to the rest, which keep_largest drops: 0 (off).
+    lipschitz_band: float = 0.0
     chunk: int = 32768  # points per network call (fits caches; larger is not faster on CPU)
     bf16: bool = False  # bf16 autocast for occupancy queries (CPU or CUDA); normals and weights stay float32
     keep_largest: bool = True  # keep the largest connected component (the issue)
@@ -140,21 +146,34 @@ def _autocast(device: torch.device, enabled: bool):
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
+def _query_workers(device: torch.device) -> int:
+    """Python threads for chunked queries: torch's thread count on the CPU (gdna_cli.threads), one elsewhere."""
+    from gdna_cli.threads import worker_count
+
+    return worker_count() if device.type == "cpu" else 1
+
+
 def occupancy_field(model, betas: torch.Tensor, volume: torch.Tensor,
                     config: InferenceConfig) -> Callable[[np.ndarray], np.ndarray]:
     """The canonical occupancy logit as a numpy field for MISE. betas: (1, 6); volume: (1, C, D, H, W).
 
-    Returns fn(points (N, 3) float64) -> logits (N,) float32.
+    Returns fn(points (N, 3) float64) -> logits (N,) float32. Chunks of config.chunk points run on
+    :func:`gdna_cli.threads.run_chunks`' threads: the logits do not depend on the thread count.
     """
+    from gdna_cli.threads import run_chunks
+
     device = betas.device
 
     def field(points: np.ndarray) -> np.ndarray:
         out = np.empty(len(points), np.float32)
-        with torch.inference_mode(), _autocast(device, config.bf16):
-            for s in range(0, len(points), config.chunk):
-                x = torch.as_tensor(points[s:s + config.chunk], dtype=torch.float32, device=device)[None]
+
+        def part(s: int, e: int) -> None:
+            with torch.inference_mode(), _autocast(device, config.bf16):
+                x = torch.as_tensor(points[s:e], dtype=torch.float32, device=device)[None]
                 logit, _ = model.occupancy_logits(x, betas, volume)
-                out[s:s + config.chunk] = logit[0].float().cpu().numpy()
+                out[s:e] = logit[0].float().cpu().numpy()
+
+        run_chunks(part, len(points), config.chunk, _query_workers(device))
         return out
 
     return field
@@ -165,27 +184,36 @@ def occupancy_normals(model, x: np.ndarray, betas: torch.Tensor, volume: torch.T
 
     Points where the gradient vanishes get a zero row (the caller falls back to mesh normals).
     """
+    from gdna_cli.threads import run_chunks
+
     out = np.zeros((len(x), 3), np.float32)
-    for s in range(0, len(x), config.chunk):
-        pts = torch.as_tensor(x[s:s + config.chunk], dtype=torch.float32, device=betas.device)[None].requires_grad_(True)
+
+    def part(s: int, e: int) -> None:
+        pts = torch.as_tensor(x[s:e], dtype=torch.float32, device=betas.device)[None].requires_grad_(True)
         with torch.enable_grad():
             logit, _ = model.occupancy_logits(pts, betas, volume)
             (grad,) = torch.autograd.grad(logit.sum(), pts)
         g = -grad[0]
         norm = g.norm(dim=-1, keepdim=True)
-        out[s:s + config.chunk] = torch.where(norm > 0, g / norm.clamp_min(1e-30), torch.zeros_like(g)).cpu().numpy()
+        out[s:e] = torch.where(norm > 0, g / norm.clamp_min(1e-30), torch.zeros_like(g)).cpu().numpy()
+
+    run_chunks(part, len(x), config.chunk, _query_workers(betas.device))
     return out
 
 
 def vertex_skinning_weights(model, x: np.ndarray, betas: torch.Tensor, z_shape: torch.Tensor,
                             config: InferenceConfig) -> np.ndarray:
     """Skinning weights at canonical points. x: (V, 3); betas: (1, 6); z_shape: (1, Z) -> (V, J) float32 rows summing to 1."""
-    parts = []
-    with torch.inference_mode():
-        for s in range(0, len(x), config.chunk):
-            pts = torch.as_tensor(x[s:s + config.chunk], dtype=torch.float32, device=betas.device)[None]
-            parts.append(model.skinning_weights(pts, betas, z_shape)[0].float().cpu().numpy())
-    w = np.concatenate(parts).astype(np.float64)
+    from gdna_cli.threads import run_chunks
+
+    w = np.empty((len(x), model.skinning.mlp.out.out_features), np.float64)
+
+    def part(s: int, e: int) -> None:
+        with torch.inference_mode():
+            pts = torch.as_tensor(x[s:e], dtype=torch.float32, device=betas.device)[None]
+            w[s:e] = model.skinning_weights(pts, betas, z_shape)[0].float().cpu().numpy()
+
+    run_chunks(part, len(x), config.chunk, _query_workers(betas.device))
     return (w / w.sum(1, keepdims=True)).astype(np.float32)
 
 
@@ -226,7 +254,7 @@ def extract_canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, co
     verts, faces, _, stats = extract_isosurface(occupancy_field(model, betas, volume, config), lo, hi,
                                                 base_spacing=base, steps=steps, level=config.level,
                                                 distance_band=config.logit_band or None, band_levels=steps - 1,
-                                                lipschitz_band=config.lipschitz_band or None)
+                                                lipschitz_band=config.lipschitz_band or None, track=config.track)
     if config.keep_largest:
         verts, faces = largest_component(verts, faces)
     return verts, faces, stats

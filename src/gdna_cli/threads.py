@@ -56,3 +56,14 @@ def run_ranges(fn: Callable[[int, int], None], total: int, workers: int, multipl
                 pass
     finally:
         torch.set_num_threads(previous)
+
+
+def run_chunks(fn: Callable[[int, int], None], total: int, chunk: int, workers: int) -> None:
+    """Call fn(start, stop) on every chunk [k chunk, (k + 1) chunk) of [0, total), the chunks spread over
+    :func:`run_ranges`' threads. The chunks do not depend on the worker count, so neither do the results."""
+
+    def span(start: int, stop: int) -> None:
+        for s in range(start, stop, chunk):
+            fn(s, min(s + chunk, stop))
+
+    run_ranges(span, total, workers, multiple=chunk)

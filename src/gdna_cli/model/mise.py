@@ -9,11 +9,27 @@ A cell is subdivided when its corners straddle the level, or, for distance-like 
 level. Every point of a cell is within half a diagonal of a corner, so for a field with
 Lipschitz constant L, ``distance_band = L / 2`` finds every crossing, including parts thinner
 than the grid spacing that fall between samples.
+
+Ours (``track=True``, issue 21): two changes that bring the queries near what marching cubes needs
+(the corners of the cells the surface crosses) while keeping the dense grid's mesh:
+
+- *children by prediction*: a split cell evaluates only the corners of those of its 8 children whose
+  corner values, trilinearly predicted from the coarser grid (exact where known), straddle the level;
+  a cell split by a band alone (no sign change at its corners: a part thinner than the cell) still
+  evaluates all of them;
+- *surface tracking*: after every level, a child cell whose face shows a sign change between its
+  (exact) corners hands the surface on to the neighbour across that face, which is then evaluated too,
+  until no surface leaves the evaluated cells. A surface that a prediction missed, or that bulges into
+  a cell whose corners all agree, is so followed cell by cell as long as it is connected to one that
+  was found. Marching cubes then runs on the evaluated finest cells only (the others hold interpolated
+  values, and no surface connected to a found one). A level whose cells show no sign change at all is
+  split whole, so a coarse start finer than the thinnest body part is not needed.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import numpy as np
@@ -25,6 +41,14 @@ _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)],
 # The 12 edges of a cell as pairs of indices into _CORNERS (corners differing in one coordinate).
 _EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if (_CORNERS[a] != _CORNERS[b]).sum() == 1], dtype=np.int64)
 _SUBPOINTS = np.array([[i, j, k] for i in (0, 1, 2) for j in (0, 1, 2) for k in (0, 1, 2)], dtype=np.int64)
+# The 4 corners of a cell's low (index 0) and high (index 1) face along each axis.
+_FACES = [[_CORNERS[_CORNERS[:, axis] == side] for side in (0, 1)] for axis in range(3)]
+# Trilinear weights of a cell's 8 corners at its 27 sub-points (27, 8), and the sub-point index of every
+# corner of every child cell (8 children, 8 corners) into those 27.
+_TRILINEAR = np.prod(np.where(_CORNERS[None] == 1, _SUBPOINTS[:, None] / 2, 1 - _SUBPOINTS[:, None] / 2), axis=2)
+_CHILD_CORNERS = np.array([[int(np.dot(c + k, (9, 3, 1))) for k in _CORNERS] for c in _CORNERS], dtype=np.int64)
+# Deduplicating N points of a grid of S: a mask over the grid when N x this > S, else a sort.
+_MASK_DEDUP_RATIO = 16
 
 
 @dataclasses.dataclass
@@ -45,19 +69,22 @@ def extract_isosurface(
     distance_band: float | None = None,
     band_levels: int | None = None,
     lipschitz_band: float | None = None,
+    track: bool = False,
     batch_size: int = 262144,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, IsosurfaceStats]:
     """Extract the level set {field > level is inside} of a field over a box.
 
     field: points (N, 3) float64 -> values (N,) (larger inside); bounds: (3,) box corners;
     base_spacing: the coarse grid step; steps: subdivisions (final step = base / 2^steps).
-    band_levels: apply the distance band only when splitting the first ``band_levels`` levels (None:
-    every level). Once cells are finer than half the thinnest part, sign changes find every crossing.
+    band_levels: apply the bands only when splitting the first ``band_levels`` levels (None: every
+    level). Once cells are finer than half the thinnest part, sign changes find every crossing.
     lipschitz_band: also split a cell when a corner lies within ``lipschitz_band`` x L h of the level,
     L the cell's own Lipschitz estimate (its largest |value difference| along an edge over the edge's
     length h): every point of the cell is within sqrt(3)/2 h of a corner, so sqrt(3)/2 finds every
     crossing of a field no steeper inside the cell than along its edges (on every level: the logits of an
     occupancy net are steep, and cloth thinner than the last cells is missed by sign changes alone).
+    track: children by prediction and surface tracking (module docstring); off: every split cell
+    evaluates its 27 sub-points (the reference's MISE).
     Returns vertices (V, 3), faces (F, 3) oriented outward, the finest value grid, and stats.
     """
     bounds_min = np.asarray(bounds_min, np.float64)
@@ -74,6 +101,13 @@ def extract_isosurface(
         counter[0] += len(pts)
         return out
 
+    if track:
+        values, known, cells = _tracked_levels(evaluate, base_cells, steps, fine_step, level, distance_band, band_levels,
+                                               lipschitz_band)
+        verts, faces = _mesh_cells(values, known, cells, level)
+        verts = bounds_min + verts * fine_step
+        return verts, faces, values, IsosurfaceStats(counter[0], int(values.size), values.shape)
+
     # Level 0: the whole coarse grid.
     shape = tuple(int(n) + 1 for n in base_cells)
     grid_idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
@@ -83,13 +117,7 @@ def extract_isosurface(
     step = base_spacing
     for lvl in range(steps):
         corner_vals = values[tuple((active[:, None, :] + _CORNERS[None]).transpose(2, 0, 1))]  # (M, 8)
-        inside = corner_vals > level
-        split = inside.any(1) != inside.all(1)
-        if distance_band is not None and (band_levels is None or lvl < band_levels):
-            split |= (np.abs(corner_vals - level) < distance_band * step * np.sqrt(3.0)).any(1)
-        if lipschitz_band is not None:
-            edge_diff = np.abs(corner_vals[:, _EDGES[:, 0]] - corner_vals[:, _EDGES[:, 1]]).max(1)  # L h
-            split |= np.abs(corner_vals - level).min(1) < lipschitz_band * edge_diff
+        split, _ = _split(corner_vals, level, lvl, step, distance_band, band_levels, lipschitz_band)
         active = active[split]
         # Upsample to the next level; evaluated values overwrite the interpolation below.
         values = _upsample(values)
@@ -98,12 +126,7 @@ def extract_isosurface(
         if len(active) == 0:
             continue
         pts = (2 * active[:, None, :] + _SUBPOINTS[None]).reshape(-1, 3)
-        wanted = np.zeros(values.size, bool)
-        wanted[np.ravel_multi_index(tuple(pts.T), values.shape)] = True
-        flat = np.flatnonzero(wanted & ~known.reshape(-1))
-        idx = np.stack(np.unravel_index(flat, values.shape), -1)
-        values.reshape(-1)[flat] = evaluate(idx, step)
-        known.reshape(-1)[flat] = True
+        _evaluate_missing(values, known, pts, functools.partial(evaluate, step=step))
         active = (2 * active[:, None, :] + _CORNERS[None]).reshape(-1, 3)
 
     origin = _surface_crop(values, active, level)
@@ -117,6 +140,128 @@ def extract_isosurface(
     verts = bounds_min + verts * fine_step
     dense = int(np.prod([n * 2**steps + 1 for n in base_cells]))
     return verts, faces, values, IsosurfaceStats(counter[0], dense, values.shape)
+
+
+def _split(corner_vals: np.ndarray, level: float, lvl: int, step: float, distance_band: float | None,
+           band_levels: int | None, lipschitz_band: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Which cells to split: corner_vals (M, 8) exact corner values of cells of edge ``step`` on level ``lvl``.
+
+    Returns split (M,) and sign (M,): the corners straddle the level (the others split by a band alone).
+    """
+    inside = corner_vals > level
+    sign = inside.any(1) != inside.all(1)
+    split = sign.copy()
+    if distance_band is not None and (band_levels is None or lvl < band_levels):
+        split |= (np.abs(corner_vals - level) < distance_band * step * np.sqrt(3.0)).any(1)
+    if lipschitz_band is not None and (band_levels is None or lvl < band_levels):
+        edge_diff = np.abs(corner_vals[:, _EDGES[:, 0]] - corner_vals[:, _EDGES[:, 1]]).max(1)  # L h
+        split |= np.abs(corner_vals - level).min(1) < lipschitz_band * edge_diff
+    return split, sign
+
+
+def _unique_flat(pts: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Sorted unique flat indices of grid points pts (N, 3) in a grid of ``shape``."""
+    flat = np.ravel_multi_index(tuple(pts.T), shape)
+    size = int(np.prod(shape))
+    if len(flat) * _MASK_DEDUP_RATIO > size:  # many points: a mask over the grid is faster than sorting
+        wanted = np.zeros(size, bool)
+        wanted[flat] = True
+        return np.flatnonzero(wanted)
+    return np.unique(flat)
+
+
+def _evaluate_missing(values: np.ndarray, known: np.ndarray, pts: np.ndarray, evaluate) -> None:
+    """Evaluate the grid points pts (N, 3) (repeats allowed) not yet known, in place. evaluate(idx (K, 3)) -> (K,)."""
+    if len(pts) == 0:
+        return
+    flat = _unique_flat(pts, values.shape)
+    flat = flat[~known.reshape(-1)[flat]]
+    if len(flat) == 0:
+        return
+    values.reshape(-1)[flat] = evaluate(np.stack(np.unravel_index(flat, values.shape), -1))
+    known.reshape(-1)[flat] = True
+
+
+def _tracked_levels(evaluate, base_cells: np.ndarray, steps: int, fine_step: float, level: float,
+                    distance_band: float | None, band_levels: int | None, lipschitz_band: float | None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """MISE with children by prediction and surface tracking (module docstring), on one finest grid.
+
+    evaluate(idx (K, 3) finest-grid indices, step) -> values (K,). Every level addresses the finest grid
+    with its stride (2^(steps - lvl) points per cell edge). Returns the finest values (NaN where not
+    evaluated), the known mask and the (K, 3) evaluated finest cells (lower corners; every corner known).
+    """
+    stride = 2**steps
+    shape = tuple(int(n) * stride + 1 for n in base_cells)
+    values = np.full(shape, np.nan, np.float32)
+    known = np.zeros(shape, bool)
+    fine = functools.partial(evaluate, step=fine_step)
+    coarse = np.stack(np.meshgrid(*[np.arange(n + 1) for n in base_cells], indexing="ij"), -1).reshape(-1, 3) * stride
+    _evaluate_missing(values, known, coarse, fine)
+    cells = np.stack(np.meshgrid(*[np.arange(n) for n in base_cells], indexing="ij"), -1).reshape(-1, 3) * stride
+    for lvl in range(steps):
+        corner_vals = _at(values, cells[:, None, :] + _CORNERS[None] * stride)  # (M, 8), all known
+        split, sign = _split(corner_vals, level, lvl, stride * fine_step, distance_band, band_levels, lipschitz_band)
+        if not sign.any():  # nothing to follow yet: this level is evaluated densely (a coarse start that missed the surface)
+            split = np.ones(len(cells), bool)
+        parents, corner_vals, band_only = cells[split], corner_vals[split], ~sign[split]
+        half = stride // 2
+        # The 27 sub-points' values: exact where known, else the parent's trilinear interpolation.
+        sub = parents[:, None, :] + _SUBPOINTS[None] * half
+        predicted = np.where(known[tuple(sub.transpose(2, 0, 1))], _at(values, sub), corner_vals @ _TRILINEAR.T)
+        child_in = predicted[:, _CHILD_CORNERS] > level  # (M, 8 children, 8 corners)
+        keep = (child_in.any(2) != child_in.all(2)) | band_only[:, None]
+        frontier = (parents[:, None, :] + _CORNERS[None] * half)[keep]
+        done = np.zeros([int(n) * 2 ** (lvl + 1) for n in base_cells], bool)  # this level's cells
+        while len(frontier):
+            done[tuple((frontier // half).T)] = True
+            _evaluate_missing(values, known, (frontier[:, None, :] + _CORNERS[None] * half).reshape(-1, 3), fine)
+            frontier = _surface_neighbours(values, frontier, done, half, level)
+        cells = np.argwhere(done) * half
+        stride = half
+    return values, known, cells
+
+
+def _at(values: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """values at integer grid indices idx (..., 3) -> (...)."""
+    return values[tuple(np.moveaxis(idx, -1, 0))]
+
+
+def _surface_neighbours(values: np.ndarray, cells: np.ndarray, done: np.ndarray, size: int, level: float) -> np.ndarray:
+    """The face neighbours of cells (K, 3) (lower corners on the finest grid, edge ``size``, every corner known)
+    that are not ``done`` (indexed by cell) and share a face whose corners straddle the level. -> (L, 3) unique."""
+    found = []
+    for axis in range(3):
+        for direction, face in ((1, _FACES[axis][1]), (-1, _FACES[axis][0])):
+            nb = cells.copy()
+            nb[:, axis] += direction * size
+            ok = (nb[:, axis] >= 0) & (nb[:, axis] // size < done.shape[axis])
+            ok[ok] = ~done[tuple((nb[ok] // size).T)]
+            if not ok.any():
+                continue
+            corner = _at(values, cells[ok][:, None, :] + face[None] * size) > level  # (., 4)
+            found.append(nb[ok][corner.any(1) != corner.all(1)])
+    found = [f for f in found if len(f)]
+    if not found:
+        return np.zeros((0, 3), np.int64)
+    shape = tuple(n for n in done.shape)
+    flat = _unique_flat(np.concatenate(found) // size, shape)
+    return np.stack(np.unravel_index(flat, shape), -1) * size
+
+
+def _mesh_cells(values: np.ndarray, known: np.ndarray, cells: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes on the given finest cells (K, 3) only (their corners known), cropped to them."""
+    if len(cells) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    shape = np.array(values.shape)
+    start, stop = cells.min(0), cells.max(0) + 2  # points
+    crop = tuple(slice(a, b) for a, b in zip(start, stop))
+    mask = np.zeros(stop - start - 1, bool)
+    mask[tuple((cells - start).T)] = True
+    part = np.where(known[crop], values[crop], np.float32(level - 1.0))  # unknown points: never a meshed cell's corner
+    border = bool((start == 0).any() or (stop == shape).any())  # a surface there is closed by padding, as dense
+    verts, faces = _marching_cubes(part, level, pad=border, cells=mask, known=known[crop])
+    return verts + start, faces
 
 
 def _surface_crop(values: np.ndarray, cells: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -152,15 +297,34 @@ def _upsample_known(known: np.ndarray) -> np.ndarray:
     return out
 
 
-def _marching_cubes(values: np.ndarray, level: float, pad: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """pad: close surfaces that touch the array's border (not needed when every border value is outside)."""
+def _marching_cubes(values: np.ndarray, level: float, pad: bool = True, cells: np.ndarray | None = None,
+                    known: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """pad: close surfaces that touch the array's border (not needed when every border value is outside).
+
+    cells: (n0 - 1, n1 - 1, n2 - 1) bool, the cells to mesh (None: all); with pad, the cells of the padding
+    shell whose corners inside the array are all ``known`` are meshed too (they close a surface at the border).
+    """
     from skimage import measure
 
     if not (values.min() < level < values.max()):
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     if pad:  # pad with "outside" so surfaces touching the box are closed
         values = np.pad(values, 1, mode="constant", constant_values=min(float(values.min()), level - 1.0))
-    verts, faces, _, _ = measure.marching_cubes(values, level)
+        if cells is not None:
+            corners_known = np.pad(known, 1, constant_values=True)
+            shell = np.ones(np.array(values.shape) - 1, bool)
+            shell[1:-1, 1:-1, 1:-1] = False
+            for c in _CORNERS:
+                shell &= corners_known[c[0]:c[0] + shell.shape[0], c[1]:c[1] + shell.shape[1], c[2]:c[2] + shell.shape[2]]
+            shell[1:-1, 1:-1, 1:-1] = cells
+            cells = shell
+    mask = None
+    if cells is not None:  # scikit-image meshes the cell with lower corner c where mask[c + 1] (tests/test_mise.py)
+        mask = np.zeros(values.shape, bool)
+        mask[1:, 1:, 1:] = cells
+        if not mask.any():
+            return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    verts, faces, _, _ = measure.marching_cubes(values, level, mask=mask)
     # scikit-image winds faces for values decreasing inward; ours increase inward, so flip.
     return verts - float(pad), np.ascontiguousarray(faces[:, ::-1]).astype(np.int64)
 
