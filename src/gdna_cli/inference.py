@@ -45,7 +45,10 @@ class InferenceConfig:
     # for thin cloth (the fixed band of 20 left 95.7 mm max vertex distance to dense on the default model); with
     # tracking it only seeds parts not connected to the rest, which keep_largest drops: 0 (off).
     lipschitz_band: float = 0.0
-    chunk: int = 32768  # points per network call (fits caches; larger is not faster on CPU)
+    # Points per network call, and the unit of the work split over threads (gdna_cli.threads.run_chunks): on the
+    # 2-core CPU one thread ran the default model's occupancy at 19 us a point in chunks of 4096 to 8192, 20 at 2048
+    # and 16384, 21.5 at 32768 (issue 21).
+    chunk: int = 4096
     bf16: bool = False  # bf16 autocast for occupancy queries (CPU or CUDA); normals and weights stay float32
     keep_largest: bool = True  # keep the largest connected component (the issue)
     # A sampled body shape is clipped into [0, 1] (Anny's phenotype range).
@@ -299,7 +302,8 @@ def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: In
     normals[bad] = mesh_n[bad]
     # A pinched vertex whose face normals cancel has no mesh normal either: the field's, else any face's.
     still = ~_is_unit(normals)
-    normals[still] = np.where(_is_unit(field_n[still])[:, None], field_n[still], _any_face_normal(verts, faces)[still])
+    if still.any():
+        normals[still] = np.where(_is_unit(field_n[still])[:, None], field_n[still], _any_face_normal(verts, faces)[still])
     weights = vertex_skinning_weights(model, verts, betas, z_shape, config)
     return CanonicalMesh(verts.astype(np.float32), faces, normals, weights, stats)
 

@@ -36,14 +36,10 @@ def split_ranges(total: int, parts: int, multiple: int = 1) -> list[tuple[int, i
 
 def run_ranges(fn: Callable[[int, int], None], total: int, workers: int, multiple: int = 1) -> None:
     """Call fn(start, stop) over :func:`split_ranges` of [0, total), one Python thread per range, every torch operator
-    on one intra-op thread. One worker (or one range) runs in the calling thread. Exceptions propagate."""
+    on one intra-op thread (one range too: it runs in the calling thread). Exceptions propagate."""
     import torch
 
     ranges = split_ranges(total, workers, multiple)
-    if len(ranges) <= 1:
-        for a, b in ranges:
-            fn(a, b)
-        return
     previous = torch.get_num_threads()
 
     def task(span: tuple[int, int]) -> None:
@@ -51,9 +47,12 @@ def run_ranges(fn: Callable[[int, int], None], total: int, workers: int, multipl
         fn(*span)
 
     try:
-        with ThreadPoolExecutor(len(ranges)) as pool:
-            for _ in pool.map(task, ranges):
-                pass
+        if len(ranges) == 1:  # one range: the calling thread, on one intra-op thread all the same
+            task(ranges[0])
+        elif ranges:
+            with ThreadPoolExecutor(len(ranges)) as pool:
+                for _ in pool.map(task, ranges):
+                    pass
     finally:
         torch.set_num_threads(previous)
 

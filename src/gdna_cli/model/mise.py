@@ -41,8 +41,8 @@ _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)],
 # The 12 edges of a cell as pairs of indices into _CORNERS (corners differing in one coordinate).
 _EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if (_CORNERS[a] != _CORNERS[b]).sum() == 1], dtype=np.int64)
 _SUBPOINTS = np.array([[i, j, k] for i in (0, 1, 2) for j in (0, 1, 2) for k in (0, 1, 2)], dtype=np.int64)
-# The 4 corners of a cell's low (index 0) and high (index 1) face along each axis.
-_FACES = [[_CORNERS[_CORNERS[:, axis] == side] for side in (0, 1)] for axis in range(3)]
+# Indices into _CORNERS of the 4 corners of a cell's low (0) and high (1) face along each axis.
+_FACE_CORNERS = [[np.flatnonzero(_CORNERS[:, axis] == side) for side in (0, 1)] for axis in range(3)]
 # Trilinear weights of a cell's 8 corners at its 27 sub-points (27, 8), and the sub-point index of every
 # corner of every child cell (8 children, 8 corners) into those 27.
 _TRILINEAR = np.prod(np.where(_CORNERS[None] == 1, _SUBPOINTS[:, None] / 2, 1 - _SUBPOINTS[:, None] / 2), axis=2)
@@ -174,10 +174,10 @@ def _evaluate_missing(values: np.ndarray, known: np.ndarray, pts: np.ndarray, ev
     """Evaluate the grid points pts (N, 3) (repeats allowed) not yet known, in place. evaluate(idx (K, 3)) -> (K,)."""
     if len(pts) == 0:
         return
-    flat = _unique_flat(pts, values.shape)
-    flat = flat[~known.reshape(-1)[flat]]
-    if len(flat) == 0:
+    pts = pts[~known[tuple(pts.T)]]
+    if len(pts) == 0:
         return
+    flat = _unique_flat(pts, values.shape)
     values.reshape(-1)[flat] = evaluate(np.stack(np.unravel_index(flat, values.shape), -1))
     known.reshape(-1)[flat] = True
 
@@ -213,11 +213,13 @@ def _tracked_levels(evaluate, base_cells: np.ndarray, steps: int, fine_step: flo
         keep = (child_in.any(2) != child_in.all(2)) | band_only[:, None]
         frontier = (parents[:, None, :] + _CORNERS[None] * half)[keep]
         done = np.zeros([int(n) * 2 ** (lvl + 1) for n in base_cells], bool)  # this level's cells
+        reached = []
         while len(frontier):
             done[tuple((frontier // half).T)] = True
+            reached.append(frontier)
             _evaluate_missing(values, known, (frontier[:, None, :] + _CORNERS[None] * half).reshape(-1, 3), fine)
             frontier = _surface_neighbours(values, frontier, done, half, level)
-        cells = np.argwhere(done) * half
+        cells = np.concatenate(reached) if reached else np.zeros((0, 3), np.int64)
         stride = half
     return values, known, cells
 
@@ -230,23 +232,22 @@ def _at(values: np.ndarray, idx: np.ndarray) -> np.ndarray:
 def _surface_neighbours(values: np.ndarray, cells: np.ndarray, done: np.ndarray, size: int, level: float) -> np.ndarray:
     """The face neighbours of cells (K, 3) (lower corners on the finest grid, edge ``size``, every corner known)
     that are not ``done`` (indexed by cell) and share a face whose corners straddle the level. -> (L, 3) unique."""
+    inside = _at(values, cells[:, None, :] + _CORNERS[None] * size) > level  # (K, 8)
+    mixed = inside.any(1) != inside.all(1)  # only a cell the surface crosses has such a face
+    cells, inside = cells[mixed], inside[mixed]
     found = []
     for axis in range(3):
-        for direction, face in ((1, _FACES[axis][1]), (-1, _FACES[axis][0])):
-            nb = cells.copy()
+        for direction, corners in ((1, _FACE_CORNERS[axis][1]), (-1, _FACE_CORNERS[axis][0])):
+            face = inside[:, corners]
+            nb = cells[face.any(1) != face.all(1)]
             nb[:, axis] += direction * size
-            ok = (nb[:, axis] >= 0) & (nb[:, axis] // size < done.shape[axis])
-            ok[ok] = ~done[tuple((nb[ok] // size).T)]
-            if not ok.any():
-                continue
-            corner = _at(values, cells[ok][:, None, :] + face[None] * size) > level  # (., 4)
-            found.append(nb[ok][corner.any(1) != corner.all(1)])
-    found = [f for f in found if len(f)]
-    if not found:
-        return np.zeros((0, 3), np.int64)
-    shape = tuple(n for n in done.shape)
-    flat = _unique_flat(np.concatenate(found) // size, shape)
-    return np.stack(np.unravel_index(flat, shape), -1) * size
+            nb = nb[(nb[:, axis] >= 0) & (nb[:, axis] // size < done.shape[axis])]
+            found.append(nb[~done[tuple((nb // size).T)]])
+    found = np.concatenate(found)
+    if len(found) == 0:
+        return found
+    flat = _unique_flat(found // size, done.shape)
+    return np.stack(np.unravel_index(flat, done.shape), -1) * size
 
 
 def _mesh_cells(values: np.ndarray, known: np.ndarray, cells: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
