@@ -155,7 +155,7 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
         truncation: draw the latents with |eps| <= truncation standard deviations (None: no bound).
         betas: body shape of every avatar, (6,) in [0, 1] (gender, age, muscle, weight, height,
             proportions); None: drawn from the training subjects' distribution.
-        resolution: mesh resolution along the canonical box's longest side, 32 x a power of two
+        resolution: mesh resolution along the canonical box's longest side, 8 x a power of two
             (256, the CLI's default, takes about a minute per avatar on a laptop CPU; 64 or 128 for a quick look).
         bf16: bf16 autocast for the occupancy queries; None: where the hardware has native bf16
             (the CLI's default). False gives the CLI's output with ``--no-bf16``.
@@ -259,12 +259,12 @@ def repose(avatar: Avatar | str | Path, pose: PoseSequence | str | Path, frames:
         posed = gdna_cli.repose(avatar, "walk")
         verts0, normals0 = posed[0]          # frame 0: (V, 3) each
     """
-    from gdna_cli.formats.avatar import iter_reposed
+    from gdna_cli.formats.avatar import repose as repose_frames
 
     avatar = _as_avatar(avatar)
     seq = resolve_pose(avatar, pose, frames)
-    out = list(iter_reposed(avatar, seq.rotvec, seq.transl))
-    return PosedMeshes(np.stack([v for v, _ in out]), np.stack([n for _, n in out]), avatar.faces, float(seq.fps), seq)
+    verts, normals = repose_frames(avatar, seq.rotvec, seq.transl)
+    return PosedMeshes(verts, normals, avatar.faces, float(seq.fps), seq)
 
 
 # --------------------------------------------------------------------------------------
