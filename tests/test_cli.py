@@ -85,8 +85,8 @@ def test_train_bad_input(tmp_path):
     assert_one_line_error(*run("train", str(tmp_path / "nope"), "--out", str(tmp_path / "r")), "no such dataset folder")
     assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "fine"),
                           "choose coarse, detail or all")
-    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "detail"), "not built yet",
-                          prefix="gdna train --stage detail:")
+    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "detail"),
+                          "--stage detail needs --model")
     bad = tmp_path / "bad.toml"
     bad.write_text("[train]\nwhat = 1\n")
     assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--config", str(bad)), "unknown key 'what'")

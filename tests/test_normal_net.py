@@ -50,7 +50,10 @@ def test_normal_net_gives_unit_normals_of_the_configured_size(preset):
     assert in_features == 3 + 6 * preset.detail.normal_encoding_frequencies + preset.model.occupancy_width + 64
     if preset is PAPER:
         assert in_features == 27 + 256 + 64  # reference: encoded point (27), f and z_detail (64)
-    n = net(torch.randn(4, 10, 3), torch.randn(4, 10, preset.model.occupancy_width), torch.randn(4, 10, 64))
+    base = None
+    if preset.detail.normal_mode == "residual":  # an offset on the coarse normal, which it then needs
+        base = torch.nn.functional.normalize(torch.randn(4, 10, 3), dim=-1)
+    n = net(torch.randn(4, 10, 3), torch.randn(4, 10, preset.model.occupancy_width), torch.randn(4, 10, 64), base)
     assert n.shape == (4, 10, 3)
     assert torch.allclose(n.norm(dim=-1), torch.ones(4, 10), atol=1e-5)
 
