@@ -678,11 +678,12 @@ class HairCap:
 
     @staticmethod
     def draw(rng: np.random.Generator, frame: BodyFrame, long: bool = False, tied: bool = False) -> HairCap:
-        if tied:
+        if tied:  # part of the ponytail hairstyle, and labelled so
             return HairCap(
                 front_cos=rng.uniform(0.45, 0.65), back_cos=rng.uniform(-0.6, -0.4), thickness=rng.uniform(3, 7) * MM,
                 strands=FoldBank.draw(rng, 4, rng.uniform(0.6, 1.2) * MM, (0.004, 0.01)),
                 noise=ValueNoise.draw(rng, cell=rng.uniform(0.03, 0.06), amp=rng.uniform(0.5, 1.2) * MM),
+                label="hair-ponytail",
             )
         return HairCap(
             front_cos=rng.uniform(0.45, 0.65),
