@@ -98,6 +98,7 @@ class LegBlend:
 
     top_z: float
     full_z: float
+    hip_z: float  # canonical height of the hip joints
     knee_z: float
     knee_share: float
     axis_z: np.ndarray  # (K,) ascending canonical heights of the leg axes
@@ -117,7 +118,7 @@ class LegBlend:
         index = {n: i for i, n in enumerate(frame.bone_names)}
         hip_z = 0.5 * (j["LeftUpLeg"][2] + j["RightUpLeg"][2])
         return LegBlend(
-            top_z=float(top_z), full_z=float(min(hip_z - LEG_FULL_BELOW_HIP, top_z - 0.02)),
+            top_z=float(top_z), full_z=float(min(hip_z - LEG_FULL_BELOW_HIP, top_z - 0.02)), hip_z=float(hip_z),
             knee_z=float(0.5 * (j["LeftLeg"][2] + j["RightLeg"][2])), knee_share=float(knee_share),
             axis_z=np.asarray(zs[0], np.float64), axis_x=np.asarray(xs, np.float64),
             to_rest=frame.to_rest[[index["Hips"], index["LeftUpLeg"], index["RightUpLeg"]]],
@@ -275,7 +276,7 @@ class Tube:
         self.depths, self.centres, self.radii = depths, centres, radii
         self.d_centres = np.gradient(centres, depths, axis=0)
         self.d_radii = np.gradient(radii, depths, axis=0)
-        hip_z = float(self.blend.axis_z[3])
+        hip_z = self.blend.hip_z
         self.z_low = hip_z - max(hip_z - self.hem_z, 0.0) * self.blend.rest_depth_factor() - VOLUME_MARGIN
         return self
 
