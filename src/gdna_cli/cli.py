@@ -463,7 +463,7 @@ def eval_detail(
     seed: int = typer.Option(0, "--seed", min=0, help="Random seed of the latent draws."),
     views: int = typer.Option(4, "--views", min=1, help="Evenly spaced cached views per held-out scan to render."),
     resolution: int = typer.Option(128, "--resolution", min=8, help="Map side in pixels (must divide the cached maps')."),
-    patch: int = typer.Option(16, "--patch", min=4, help="Side of the fully-foreground patches both metrics look at."),
+    patch: int = typer.Option(8, "--patch", min=4, help="Side of the fully-foreground patches both metrics look at."),
     device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
     no_render: bool = typer.Option(False, "--no-render", help="Write no contact sheet."),
 ) -> None:

@@ -45,7 +45,7 @@ class DetailEvalRequest:
     seed: int = 0
     views: int = 4
     resolution: int = 128
-    patch: int = SpectrumConfig.patch
+    patch: int = 8  # ours: 8 px (~12 cm at 128 px): 16 px patches fit only in torsos (26 from 16 held-out maps)
     device: str | None = None
     render: bool = True
 

@@ -75,12 +75,14 @@ def orthographic_rays(camera: OrthoCamera, distance: float) -> tuple[torch.Tenso
 @dataclasses.dataclass
 class RayHits:
     """hit (R,) bool; depth (R,) ray parameter t of the hit (the far end where none); points (R, 3) posed
-    hit points (zero where none); normals (R, 3) unit normals at the hits (zero where none)."""
+    hit points (zero where none); normals (R, 3) unit normals at the hits (zero where none); inside (R,) the
+    ray parameter of the refined bracket's inside end (a sample known to be inside, just past the hit)."""
 
     hit: torch.Tensor
     depth: torch.Tensor
     points: torch.Tensor
     normals: torch.Tensor
+    inside: torch.Tensor | None = None
 
 
 def _query(fn: PosedOccupancy, points: torch.Tensor, may_query: PointTest | None, max_points: int) -> torch.Tensor:
@@ -165,22 +167,26 @@ def march(
             prev_t, prev_f = t[keep, -1], f[keep, -1]
         ids = hit.nonzero(as_tuple=True)[0]
         depth = far_t.clone()
-        depth[ids] = _secant(posed_occupancy, origins[ids], directions[ids], lo_t[ids], lo_f[ids], hi_t[ids], hi_f[ids],
-                             secant_steps, level, may_query, max_points)
+        inside_t = far_t.clone()
+        depth[ids], inside_t[ids] = _secant(posed_occupancy, origins[ids], directions[ids], lo_t[ids], lo_f[ids], hi_t[ids],
+                                            hi_f[ids], secant_steps, level, may_query, max_points)
     points = torch.zeros_like(origins)
     points[ids] = origins[ids] + depth[ids, None] * directions[ids]
     normals = torch.zeros_like(origins)
     if ids.numel() and with_normals:
         normals[ids] = (normals_fn or _gradient_normals(posed_occupancy, max_points))(points[ids]).to(dtype)
-    return RayHits(hit, depth, points, normals)
+    return RayHits(hit, depth, points, normals, inside_t)
 
 
 def _secant(fn: PosedOccupancy, origins: torch.Tensor, directions: torch.Tensor, a: torch.Tensor, fa: torch.Tensor,
             b: torch.Tensor, fb: torch.Tensor, steps: int, level: float, may_query: PointTest | None,
-            max_points: int) -> torch.Tensor:
-    """Bracketed secant steps (Illinois regula falsi) on f(t) = logit - level with f(a) <= 0 < f(b). (M,) -> t (M,)."""
+            max_points: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bracketed secant steps (Illinois regula falsi) on f(t) = logit - level with f(a) <= 0 < f(b).
+
+    (M,) -> the last estimate t (M,) and the bracket's final inside end b (M,).
+    """
     if steps == 0 or len(a) == 0:
-        return b
+        return b, b
     fa = fa.clone()
     fb = fb.clone()
     fa = torch.where(torch.isfinite(fa), fa, torch.full_like(fa, -1.0) * fb.abs().clamp_min(1.0))
@@ -199,7 +205,7 @@ def _secant(fn: PosedOccupancy, origins: torch.Tensor, directions: torch.Tensor,
         b, fb = torch.where(inside, t, b), torch.where(inside, ft, fb)
         a, fa = torch.where(inside, a, t), torch.where(inside, fa, ft)
         side = torch.where(inside, torch.ones_like(side), -torch.ones_like(side))
-    return t
+    return t, b
 
 
 def _gradient_normals(fn: PosedOccupancy, max_points: int) -> NormalsFn:

@@ -228,9 +228,14 @@ def compute_correspondences(model, subject: PosedSubject, near_points: torch.Ten
         hits = march(fn, origins[pixels], dirs[pixels], near, far, detail.march_steps, detail.secant_steps,
                      may_query=grid, with_normals=False)
         found = hits.hit.nonzero(as_tuple=True)[0]
-        hits.points = hits.points[found]
         rows = pixels[found]
-        c, ok, m, n = correspond(model, subject, hits.points, skinning)
+        c, ok, m, n = correspond(model, subject, hits.points[found], skinning)
+        retry = (~ok).nonzero(as_tuple=True)[0]
+        if len(retry):  # no valid root at the secant's estimate: the bracket's inside end has one
+            k = found[retry]
+            inside = origins[pixels[k]] + hits.inside[k, None] * dirs[pixels[k]]
+            c2, ok2, m2, n2 = correspond(model, subject, inside, skinning)
+            c[retry], ok[retry], m[retry], n[retry] = c2, ok2, m2, n2
         rows = rows[ok]
         counts.append(len(rows))
         index.append(rows)
