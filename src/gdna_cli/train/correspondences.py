@@ -41,7 +41,7 @@ from gdna_cli.config import DetailConfig
 from gdna_cli.model import deformer
 from gdna_cli.model.raycast import OrthoCamera, ProximityGrid, march, orthographic_rays
 
-CORRESPONDENCE_VERSION = 1
+CORRESPONDENCE_VERSION = 2  # 2: a hit without a valid root at the secant estimate takes the bracket's inside end
 CORRESPONDENCE_DIRNAME = "correspondences"
 # Ours: a pixel of a cached (multisampled) real map is fully covered when its decoded normal has unit length
 # within this tolerance; edge pixels blend toward the black background and come out shorter.
