@@ -255,3 +255,20 @@ def test_two_process_ddp_detail_run_ends_with_identical_weights(data, coarse_mod
     assert rank0["world_size"] == 2 and rank1["rank"] == 1
     assert rank0["weights_sha256"] == rank1["weights_sha256"]
     assert len(log_of(run_dir)) == 3 and (run_dir / "detail.pt").exists()
+
+
+def test_a_stage_one_checkpoint_without_the_detail_table_still_resumes(tmp_path):
+    """Checkpoints written before Config had its [detail] table resume; another stage-one config still does not."""
+    from gdna_cli.config import CPU_SMALL
+    from gdna_cli.train.checkpoints import checkpoint_state, open_run, save_checkpoint
+
+    net = torch.nn.Linear(2, 2)
+    opt = torch.optim.Adam(net.parameters())
+    state = checkpoint_state(CPU_SMALL, net, opt, step=1, epoch=0, position=0, seconds=1.0, ids=["a"],
+                             noise=torch.Generator())
+    del state["config"]["detail"]
+    save_checkpoint(tmp_path / "checkpoint.pt", state)
+    assert open_run(tmp_path, CPU_SMALL, resume=True)["step"] == 1
+    other = dataclasses.replace(CPU_SMALL, train=dataclasses.replace(CPU_SMALL.train, lr=1.0))
+    with pytest.raises(GdnaError, match="another config"):
+        open_run(tmp_path, other, resume=True)

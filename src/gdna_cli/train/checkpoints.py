@@ -101,11 +101,17 @@ def open_run(out_dir: Path, config: Config, resume: bool) -> dict | None:
     """
     path = out_dir / CHECKPOINT_NAME
     state = load_checkpoint(path) if resume else None
-    if state is not None and state["config"] != config.to_dict():
+    if state is not None and _stage_one_fields(state["config"]) != _stage_one_fields(config.to_dict()):
         raise GdnaError(f"{path}: was trained with another config; resume with the same --config")
     if not resume and path.exists():
         raise GdnaError(f"{out_dir}: holds a run already; pass --resume to continue it or choose another --out")
     return state
+
+
+def _stage_one_fields(config: dict) -> dict:
+    """A config dict without the detail stage's table: stage one does not read it (and checkpoints written
+    before the table existed have none)."""
+    return {k: v for k, v in config.items() if k != "detail"}
 
 
 def check_scans(state: dict | None, ids: list, path: Path, data_dir: Path) -> None:
