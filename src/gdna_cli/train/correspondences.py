@@ -41,7 +41,7 @@ from gdna_cli.config import DetailConfig
 from gdna_cli.model import deformer
 from gdna_cli.model.raycast import OrthoCamera, ProximityGrid, march, orthographic_rays
 
-CORRESPONDENCE_VERSION = 1
+CORRESPONDENCE_VERSION = 2  # 2: a hit without a valid root at the secant estimate takes the bracket's inside end
 CORRESPONDENCE_DIRNAME = "correspondences"
 # Ours: a pixel of a cached (multisampled) real map is fully covered when its decoded normal has unit length
 # within this tolerance; edge pixels blend toward the black background and come out shorter.
@@ -228,9 +228,14 @@ def compute_correspondences(model, subject: PosedSubject, near_points: torch.Ten
         hits = march(fn, origins[pixels], dirs[pixels], near, far, detail.march_steps, detail.secant_steps,
                      may_query=grid, with_normals=False)
         found = hits.hit.nonzero(as_tuple=True)[0]
-        hits.points = hits.points[found]
         rows = pixels[found]
-        c, ok, m, n = correspond(model, subject, hits.points, skinning)
+        c, ok, m, n = correspond(model, subject, hits.points[found], skinning)
+        retry = (~ok).nonzero(as_tuple=True)[0]
+        if len(retry):  # no valid root at the secant's estimate: the bracket's inside end has one
+            k = found[retry]
+            inside = origins[pixels[k]] + hits.inside[k, None] * dirs[pixels[k]]
+            c2, ok2, m2, n2 = correspond(model, subject, inside, skinning)
+            c[retry], ok[retry], m[retry], n[retry] = c2, ok2, m2, n2
         rows = rows[ok]
         counts.append(len(rows))
         index.append(rows)
