@@ -36,6 +36,7 @@ if TYPE_CHECKING:  # heavy modules: imported inside the functions
 
     from gdna_cli.body import BodyModel
     from gdna_cli.fit.command import Registration
+    from gdna_cli.fit.full import FittedScan
     from gdna_cli.formats.avatar import Avatar
     from gdna_cli.formats.modelfile import ModelFile
     from gdna_cli.formats.sequence import PoseSequence
@@ -349,50 +350,71 @@ def render(mesh, views: int | Sequence[float] = 2, size: int = 512) -> list[np.n
 # --------------------------------------------------------------------------------------
 
 
-def fit(scan, body_only: bool = True, *, units: str = "auto", up: str = "auto", front: str = "auto", config=None,
-        verbose: bool = True) -> Registration:
-    """Register the body model to a raw scan (``gdna fit --body-only``): betas, pose, orientation and units.
+def _as_scan(scan, config):
+    """A RawScan from what :func:`fit` takes (a file, an (N, 3) cloud, (vertices, faces), a mesh object)."""
+    from gdna_cli.fit.scan import load_scan, scan_from_arrays
+
+    if isinstance(scan, (str, Path)):
+        return load_scan(scan, config)
+    if isinstance(scan, (tuple, list)) and len(scan) == 2:
+        return scan_from_arrays(scan[0], scan[1], config)
+    if hasattr(scan, "vertices"):
+        return scan_from_arrays(scan.vertices, getattr(scan, "faces", None), config)
+    return scan_from_arrays(scan, None, config)
+
+
+def fit(scan, body_only: bool = True, *, model: Model | str | Path | None = None, units: str = "auto",
+        up: str = "auto", front: str = "auto", config=None, latent_config=None, verbose: bool = True
+        ) -> Registration | FittedScan:
+    """Fit a raw scan: the body registration (``gdna fit --body-only``), or with ``body_only=False`` the
+    model's shape code, betas and pose on top of it (``gdna fit``).
 
     Args:
         scan: a scan file (ply, obj, glb, off, stl, xyz), a point cloud (N, 3), a (vertices (V, 3), faces (F, 3))
             tuple, or an object with ``vertices`` (and ``faces``), such as a trimesh.Trimesh. Any units,
             up axis and facing.
-        body_only: must be True: fitting the generative model's latents is not built yet.
+        body_only: True: the registration alone; False: the full fit.
+        model: for the full fit, a :class:`Model`, a model file, or None (the shipped model).
         units: auto|m|cm|mm|in|free (auto: from the extent; free: a fitted scale).
         up, front: auto|x|y|z|-x|-y|-z: the scan's up axis and the axis the person faces.
         config: a :class:`gdna_cli.fit.config.RegistrationConfig` (None: the defaults the CLI uses).
-        verbose: print the guesses (units, axes, notices) on stderr as the CLI does.
+        latent_config: a :class:`gdna_cli.fit.latent.LatentFitConfig` for the full fit (None: the defaults).
+        verbose: print the guesses (units, axes, notices, a poor fit) on stderr as the CLI does.
 
     Returns:
-        a :class:`gdna_cli.fit.command.Registration`: body_scan (V, 3) the fitted body in the scan's frame and
-        units, body_norm (V, 3) in the normalised frame, faces (F, 3), betas (6,), rotvec (J, 3), transl (3,),
-        scan_to_normalised (4, 4) and metrics (what metrics.json holds). ``write_registration(reg, out)``
-        (same module) writes the CLI's files.
+        body_only: a :class:`gdna_cli.fit.command.Registration`: body_scan (V, 3) the fitted body in the scan's
+        frame and units, body_norm (V, 3) in the normalised frame, faces (F, 3), betas (6,), rotvec (J, 3),
+        transl (3,), scan_to_normalised (4, 4) and metrics (what metrics.json holds); ``write_registration(reg,
+        out)`` (same module) writes the CLI's files.
+        Otherwise a :class:`gdna_cli.fit.full.FittedScan`: registration (as above), avatar (the canonical rigged
+        :class:`~gdna_cli.formats.avatar.Avatar`), fitted_scan (V, 3) the posed fitted surface in the scan's frame
+        and units, faces, latent (code, betas, pose), metrics (distances, F-score, seconds, ``poor_fit``);
+        ``write_fit(result, out)`` (same module) writes the CLI's files.
 
     Example::
 
         reg = gdna_cli.api.fit("scan.obj", units="cm")
         print(reg.metrics["scan_to_body_mean_m"], reg.betas)
+        full = gdna_cli.api.fit("scan.obj", body_only=False)
+        print(full.metrics["fit"]["scan_to_fit_mean_m"], full.poor)
     """
-    if not body_only:
-        raise GdnaError("fit: latent fitting (body_only=False) is not built yet; use body_only=True for body "
-                        "registration")
     import time
 
     from gdna_cli.fit.command import check_choices, register_loaded
     from gdna_cli.fit.config import RegistrationConfig
-    from gdna_cli.fit.scan import load_scan, notice, scan_from_arrays
+    from gdna_cli.fit.scan import notice
 
     config = RegistrationConfig() if config is None else config
     check_choices(units, up, front)
     start = time.perf_counter()
-    if isinstance(scan, (str, Path)):
-        raw = load_scan(scan, config)
-    elif isinstance(scan, (tuple, list)) and len(scan) == 2:
-        raw = scan_from_arrays(scan[0], scan[1], config)
-    elif hasattr(scan, "vertices"):
-        raw = scan_from_arrays(scan.vertices, getattr(scan, "faces", None), config)
-    else:
-        raw = scan_from_arrays(scan, None, config)
-    return register_loaded(raw, units=units, up=up, front=front, config=config,
-                           log=notice if verbose else (lambda message: None), start=start)
+    raw = _as_scan(scan, config)
+    log = notice if verbose else (lambda message: None)
+    if body_only:
+        return register_loaded(raw, units=units, up=up, front=front, config=config, log=log, start=start)
+    from gdna_cli.fit.full import fit_loaded
+    from gdna_cli.fit.latent import LatentFitConfig
+
+    loaded = _as_model(model)
+    return fit_loaded(raw, loaded.modelfile, loaded.model_id, units=units, up=up, front=front,
+                      registration_config=config, config=LatentFitConfig() if latent_config is None else latent_config,
+                      log=log, start=start)

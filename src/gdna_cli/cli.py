@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -71,7 +72,7 @@ poses_app = typer.Typer(
 )
 app.add_typer(poses_app, name="poses")
 eval_app = typer.Typer(
-    help="Evaluate a model: generation (samples against held-out people).",
+    help="Evaluate a model: generation (samples against held-out people), fit (scans fitted, against --body-only).",
     no_args_is_help=True,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
@@ -246,18 +247,56 @@ def fit(
     scan: Path = typer.Argument(..., help="A scan (ply, obj, glb, off, stl, xyz; mesh or point cloud, any units and "
                                 "orientation), or a folder of scans (FOLDER/scans/* or FOLDER/*)."),
     body_only: bool = typer.Option(False, "--body-only", help="Register the body model only (betas, pose, "
-                                   "orientation, units). Fitting the generative model is not built yet."),
-    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for body.ply, body.npz, metrics.json, "
-                                       "overlay.png (one scan). A folder of scans gets <id>.npz next to each scan."),
+                                   "orientation, units), without fitting the generative model."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for fitted.ply, avatar.ply, body.ply, body.npz, "
+                                       "metrics.json, overlay.png (with --body-only: body.* , metrics.json, "
+                                       "overlay.png). A folder of scans: OUT/<id>/ per scan (resumable); with "
+                                       "--body-only <id>.npz next to each scan instead."),
+    model: Path | None = typer.Option(None, "--model", "-m", help="Model file (RUN/model.pt). Default: the shipped "
+                                         "model."),
     units: str = typer.Option("auto", "--units", help="auto|m|cm|mm|in|free: scan units (auto: from the extent, "
                               "a person 0.5-2.5 m tall; free: a fitted scale)."),
     up: str = typer.Option("auto", "--up", help="auto|x|y|z|-x|-y|-z: the scan's up axis."),
     front: str = typer.Option("auto", "--front", help="auto|x|y|z|-x|-y|-z: the axis the person faces."),
     no_overlay: bool = typer.Option(False, "--no-overlay", help="Write no overlay.png (no renderer needed)."),
+    device: str | None = typer.Option(None, "--device", help="cpu or cuda for the latent fit (default: cuda when "
+                                         "present); the registration runs on the CPU."),
 ) -> None:
-    """Fit the body model to a raw scan (--body-only); fitting the generative model comes later."""
-    if not body_only:
-        not_built("fit (latent fitting; use --body-only for body registration)", "the latent-fitting issue")
+    """Fit the model to a raw scan: the body registration, then the shape code, betas and pose (--body-only: the
+    registration alone)."""
+    if body_only:
+        return _fit_body_only(scan, out, units, up, front, no_overlay)
+    from gdna_cli.api import load_model
+    from gdna_cli.fit.command import check_choices, check_output_dir
+    from gdna_cli.fit.full import StageBars, fit_folder, fit_loaded, summary_line, write_fit
+    from gdna_cli.fit.scan import load_scan
+    from gdna_cli.progress import progress_bar
+
+    check_choices(units, up, front)
+    if out is None:
+        fail("--out DIR is required")
+    check_output_dir(out)
+    start = time.perf_counter()
+    raw = None if scan.is_dir() else load_scan(scan)  # a bad scan is refused before the model loads
+    loaded = load_model(model, device)
+    if raw is None:
+        counts = fit_folder(scan, out, loaded.modelfile, loaded.model_id, units=units, up=up, front=front,
+                            overlay=not no_overlay)
+        poor = sum(bool(m.get("poor_fit")) for m in counts["metrics"].values())
+        typer.echo(f"fitted {counts['fitted']} of {counts['total']} scans in {scan} into {out}/<id>/ "
+                   f"({counts['already']} already fitted, {counts['skipped']} skipped, {poor} poor fits)")
+        return
+    with progress_bar(True, transient=True) as bar:
+        result = fit_loaded(raw, loaded.modelfile, loaded.model_id, units=units, up=up, front=front,
+                            bars=StageBars(bar), start=start)
+    written = write_fit(result, out, overlay=not no_overlay)
+    m = result.metrics
+    typer.echo(f"wrote {', '.join(p.name for p in written)} to {out}: units {m['units']}, up {m['up']}, "
+               f"front {m['front']}; {summary_line(m)}")
+
+
+def _fit_body_only(scan: Path, out: Path | None, units: str, up: str, front: str, no_overlay: bool) -> None:
+    """gdna fit --body-only: the registration alone."""
     import torch
 
     # The registration is bound by KD-tree queries and small batched tensors: one thread is as
@@ -419,6 +458,30 @@ def eval_generation(
                                            device=device, bf16=bf16, render=not no_render, size=size))
     Console().print(result_table(doc))
     typer.echo(f"wrote {out / RESULT_NAME}" + (f" and {out / doc['contact_sheet']}" if doc["contact_sheet"] else ""))
+
+
+@eval_app.command("fit")
+@user_errors
+def eval_fit(
+    data: Path = typer.Argument(..., help="Dataset folder (DATA/scans/*, as gdna synth writes it); the params next to "
+                                "the scans are not read."),
+    model: Path | None = typer.Option(None, "--model", "-m", help="Model file (RUN/model.pt). Default: the shipped model."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for each scan's fit (OUT/<id>/, kept on re-runs) "
+                                       "and fit_eval.json. Without it nothing is written."),
+    limit: int | None = typer.Option(None, "--limit", "-n", help="Fit only the first N scans (by name)."),
+    device: str | None = typer.Option(None, "--device", help="cpu or cuda for the latent fit (default: cuda when present)."),
+    no_overlay: bool = typer.Option(False, "--no-overlay", help="Write no overlay.png per scan."),
+) -> None:
+    """Fit every scan of a dataset and compare the full fit with --body-only: mean and median of each metric."""
+    from rich.console import Console
+
+    from gdna_cli.evaluate.fit_command import RESULT_NAME, FitEvalRequest, result_table, run_fit_eval
+
+    doc = run_fit_eval(FitEvalRequest(data=data, out=out, model=model, limit=limit, device=device,
+                                      overlay=not no_overlay))
+    Console().print(result_table(doc))
+    if out is not None:
+        typer.echo(f"wrote {out / RESULT_NAME} and {doc['scans']} fits in {out}/<id>/")
 
 
 def parse_betas(text: str):

@@ -81,10 +81,12 @@ def check_choices(units: str, up: str, front: str) -> None:
 
 def register_loaded(scan: RawScan, *, units: str = "auto", up: str = "auto", front: str = "auto",
                     config: RegistrationConfig = RegistrationConfig(), log: Callable[[str], None] = notice,
-                    start: float | None = None) -> Registration:
+                    start: float | None = None, progress: Callable[[str, float, str], None] | None = None
+                    ) -> Registration:
     """Register the body model to a loaded scan (:func:`load_scan`, :func:`scan_from_arrays`).
 
-    ``start``: the :func:`time.perf_counter` the reported seconds count from (default: now).
+    ``start``: the :func:`time.perf_counter` the reported seconds count from (default: now);
+    ``progress(stage name, best loss, best start)`` after each stage of the optimisation.
     """
     from gdna_cli.body import load_body_model
     from gdna_cli.fit import register as reg
@@ -100,7 +102,7 @@ def register_loaded(scan: RawScan, *, units: str = "auto", up: str = "auto", fro
     log(f"{path.name}: units {problem.units} ({problem.scale:g} m per unit{', fitted' if problem.units == 'free' else ''}"
         f"{', guessed' if units == 'auto' else ''}); {len(problem.hyp_labels)} starts; "
         f"{problem.outliers} stray points set aside")
-    fit = reg.register(body, problem, config)
+    fit = reg.register(body, problem, config, progress)
     verts_w = reg.fitted_vertices(body, fit).numpy()
     up_axis = up if up != "auto" else nearest_axis(fit.rot[:, 2].numpy())
     front_axis = front if front != "auto" else perpendicular_axis(-fit.rot[:, 1].numpy(), up_axis)

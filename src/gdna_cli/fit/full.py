@@ -1,0 +1,406 @@
+"""The work behind ``gdna fit SCAN --out DIR`` (without ``--body-only``): the body registration, then
+the latent fit (:mod:`gdna_cli.fit.latent`), the fitted avatar meshed and posed, metrics and files.
+
+Outputs of one scan (all or none):
+
+- ``fitted.ply``: the posed fitted surface in the scan's own frame and units (the canonical avatar
+  meshed by MISE and reposed by its skinning weights, mapped back through the registration's
+  normalisation);
+- ``avatar.ply``: the canonical rigged avatar (``gdna repose DIR/avatar.ply --pose walk`` works on it);
+- ``body.ply``, ``body.npz``: the registration, as ``--body-only`` writes them;
+- ``overlay.png``: scan, fit and fit over scan, front and side;
+- ``metrics.json`` (written last): distances each way in metres and scan units, normal
+  consistency and F-score at 1 cm for the fit and for the registered body alone, seconds per
+  stage, and ``poor_fit`` with its reasons.
+
+A folder of scans fits each into ``DIR/<id>/``; a scan whose ``metrics.json`` exists is kept.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gdna_cli.errors import GdnaError
+from gdna_cli.fit.command import Registration, register_loaded
+from gdna_cli.fit.config import RegistrationConfig
+from gdna_cli.fit.latent import LatentFit, LatentFitConfig
+from gdna_cli.fit.scan import RawScan, inlier_mask, notice
+
+FIT_FORMAT_VERSION = 1
+METRICS_NAME = "metrics.json"
+# The files of one fitted scan; metrics.json last (a folder's fits are resumed by it).
+FIT_FILES = ("fitted.ply", "avatar.ply", "body.ply", "body.npz", "overlay.png", METRICS_NAME)
+
+
+@dataclasses.dataclass
+class FittedScan:
+    """A finished full fit, nothing written yet.
+
+    fitted_scan, fitted_normals_scan: (V, 3) posed fitted surface in the scan's frame and units;
+    fitted_norm: (V, 3) the same in the normalised frame (metres, Z up, facing -Y); faces: (F, 3);
+    avatar: the canonical rigged avatar; metrics: what metrics.json holds.
+    """
+
+    registration: Registration
+    latent: LatentFit
+    avatar: object
+    fitted_norm: np.ndarray
+    fitted_scan: np.ndarray
+    fitted_normals_scan: np.ndarray
+    faces: np.ndarray
+    metrics: dict
+
+    @property
+    def poor(self) -> bool:
+        return bool(self.metrics["poor_fit"])
+
+
+class StageBars:
+    """One rich progress task per stage on a shared bar (``bar`` None: silent)."""
+
+    def __init__(self, bar):
+        self.bar = bar
+        self.tasks: dict[str, int] = {}
+
+    def start(self, name: str, total: int) -> None:
+        if self.bar is not None:
+            self.tasks[name] = self.bar.add_task(name, total=total)
+
+    def advance(self, name: str, steps: int = 1) -> None:
+        if self.bar is not None and name in self.tasks:
+            self.bar.advance(self.tasks[name], steps)
+
+
+@contextlib.contextmanager
+def torch_threads(count: int):
+    """Run a block with ``count`` torch threads, then restore the previous count."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+# --------------------------------------------------------------------------------------
+# Frames
+# --------------------------------------------------------------------------------------
+
+
+def to_normalised(reg: Registration, points: np.ndarray) -> np.ndarray:
+    """Scan-frame points (N, 3) -> the normalised frame: x_n = M x (M = s P, no translation)."""
+    return points @ reg.scan_to_normalised[:3, :3].astype(np.float64).T
+
+
+def to_scan(reg: Registration, points: np.ndarray, normals: np.ndarray | None = None
+            ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Normalised points (N, 3) (and unit normals) -> the scan's frame and units."""
+    m = reg.scan_to_normalised[:3, :3].astype(np.float64)
+    pts = points @ np.linalg.inv(m).T
+    if normals is None:
+        return pts, None
+    rot = m / np.cbrt(np.linalg.det(m))  # the signed permutation P (det +1)
+    return pts, normals @ rot  # P^T n, row-wise
+
+
+# --------------------------------------------------------------------------------------
+# Stages
+# --------------------------------------------------------------------------------------
+
+
+def labelled_points(reg: Registration, config: LatentFitConfig, registration_config: RegistrationConfig,
+                    rng: np.random.Generator):
+    """The scan's labelled points in the normalised frame (:func:`gdna_cli.fit.targets.scan_targets`),
+    less those farther than ``config.max_body_distance`` from the registered body."""
+    from scipy.spatial import cKDTree
+
+    from gdna_cli.fit.targets import LabelledPoints, scan_targets
+
+    vertices = to_normalised(reg, reg.scan.vertices)
+    body = reg.body_norm.astype(np.float64)
+    labelled, _ = scan_targets(vertices, reg.scan.faces, body, config, rng)
+    near = cKDTree(body).query(labelled.points, workers=1)[0] <= config.max_body_distance
+    if near.mean() < config.poor_found:
+        notice(f"{reg.scan.path.name}: {100 * (1 - near.mean()):.0f}% of the scan lies farther than "
+               f"{config.max_body_distance:g} m from the registered body; left out of the fit")
+    if near.sum() < registration_config.min_points:
+        raise GdnaError(f"{reg.scan.path.name}: almost nothing of the scan lies near the registered body; "
+                        f"is it a person?")
+    return LabelledPoints(labelled.points[near], labelled.labels[near], labelled.kind)
+
+
+def make_fitted_avatar(modelfile, body, fit: LatentFit, config: LatentFitConfig, model_id: str, scan_name: str):
+    """The canonical rigged avatar of a latent fit (MISE at ``config.resolution``; as ``gdna sample`` makes them)."""
+    from gdna_cli import __version__
+    from gdna_cli.formats.avatar import make_avatar
+    from gdna_cli.inference import InferenceConfig, canonical_mesh, mise_steps
+
+    inference = InferenceConfig(resolution=config.resolution)
+    mise_steps(inference)
+    device = modelfile.model.box_min.device
+    betas = torch.as_tensor(fit.betas, dtype=torch.float32)[None]
+    mesh = canonical_mesh(modelfile.model, betas.to(device), torch.as_tensor(fit.z_shape, dtype=torch.float32,
+                                                                          device=device)[None], inference)
+    with torch.no_grad():
+        rest = body.rest(betas)
+        a_c = body.canonical_transforms(rest.joints)
+    z_detail = np.asarray(modelfile.prior("pca")["z_detail"]["mean"], np.float32)
+    return make_avatar(
+        mesh.vertices, mesh.faces, mesh.normals, mesh.weights, bone_names=body.bone_names, parents=body.parents,
+        rest_joints=rest.joints[0].numpy(), canonical_transforms=a_c[0].numpy(), betas=fit.betas, z_shape=fit.z_shape,
+        z_detail=z_detail, model_id=model_id, rig=modelfile.rig,
+        provenance={"gdna_cli": __version__, "fitted_to": scan_name, "start": fit.label, "loss": round(fit.loss, 6),
+                    "resolution": config.resolution, "mise_queries": int(mesh.stats.queries),
+                    "normals": "occupancy gradient (no detail network yet)", "body_model": modelfile.body_model},
+        name=f"fit of {scan_name}",
+    )
+
+
+def scan_samples(reg: Registration, count: int, registration_config: RegistrationConfig, rng: np.random.Generator):
+    """Inlier area-uniform samples of the scan (meshes) or a subset of its points (clouds), normalised frame."""
+    from gdna_cli.evaluate.surface import SurfaceSamples, mesh_samples
+    from gdna_cli.fit.targets import point_cloud_normals
+
+    vertices = to_normalised(reg, reg.scan.vertices)
+    if reg.scan.faces is not None:
+        samples = mesh_samples(vertices, reg.scan.faces, count, rng)
+    else:
+        pick = rng.choice(len(vertices), min(count, len(vertices)), replace=False)
+        normals = point_cloud_normals(vertices, LatentFitConfig.normal_neighbours)
+        samples = SurfaceSamples(vertices[pick], normals[pick])
+    keep = inlier_mask(samples.points, registration_config.outlier_neighbours, registration_config.outlier_factor)
+    return SurfaceSamples(samples.points[keep], samples.normals[keep]), vertices
+
+
+def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConfig, prior_dims: int) -> list[str]:
+    """Why a fit is poor (empty: it is not), one short clause each."""
+    reasons = []
+    for key, what in (("scan_to_fit_mean_m", "scan-to-fit"), ("fit_to_scan_mean_m", "fit-to-scan")):
+        if fit_metrics[key] > config.poor_distance_m:
+            reasons.append(f"{what} distance {fit_metrics[key] * 1000:.1f} mm > {config.poor_distance_m * 1000:g} mm")
+    if fit_metrics["fscore"] < config.poor_fscore:
+        reasons.append(f"F-score at 1 cm {fit_metrics['fscore']:.2f} < {config.poor_fscore:g}")
+    found = latent.history[-1]["found"][0] if latent.history else 1.0
+    if found < config.poor_found:
+        reasons.append(f"only {100 * found:.0f}% of the scan's points have a correspondence in the model")
+    if prior_dims and latent.code_sd > config.poor_code_sd:
+        reasons.append(f"the shape code lies {latent.code_sd:.1f} prior sd from the mean (> {config.poor_code_sd:g}): "
+                       f"unlike the people the model was trained on")
+    return reasons
+
+
+def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", up: str = "auto", front: str = "auto",
+               registration_config: RegistrationConfig = RegistrationConfig(),
+               config: LatentFitConfig = LatentFitConfig(), log: Callable[[str], None] = notice,
+               bars: StageBars | None = None, start: float | None = None) -> FittedScan:
+    """Register, fit the latent code, mesh and measure one loaded scan (see the module docstring)."""
+    from gdna_cli.body import load_body_model
+    from gdna_cli.evaluate.surface import compare_surfaces
+    from gdna_cli.fit.latent import fit_latent
+    from gdna_cli.formats.avatar import repose
+
+    start = time.perf_counter() if start is None else start
+    bars = bars or StageBars(None)
+    seconds: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[name] = round(now - clock, 2)
+        clock = now
+
+    bars.start("register", len(registration_config.stages))
+    with torch_threads(1):  # KD-tree bound: one thread is as fast (fit.command)
+        reg = register_loaded(scan, units=units, up=up, front=front, config=registration_config, log=log, start=start,
+                              progress=lambda *a: bars.advance("register"))
+    lap("register")
+    rng = np.random.default_rng(config.seed)
+    body = load_body_model("cpu")
+    labelled = labelled_points(reg, config, registration_config, rng)
+    lap("targets")
+    bars.start("fit latent", config.rounds)
+    latent = fit_latent(modelfile, body, labelled.points, labelled.labels, reg.betas, reg.rotvec, reg.transl, config,
+                        progress=lambda r, n, loss: bars.advance("fit latent"))
+    lap("latent")
+    bars.start("mesh", 1)
+    avatar = make_fitted_avatar(modelfile, body, latent, config, model_id, scan.path.name)
+    posed_v, posed_n = repose(avatar, latent.rotvec[None], latent.transl[None])
+    fitted_norm, normals_norm = posed_v[0].astype(np.float64), posed_n[0].astype(np.float64)
+    fitted_scan, normals_scan = to_scan(reg, fitted_norm, normals_norm)
+    bars.advance("mesh")
+    lap("mesh")
+    bars.start("metrics", 1)
+    samples, scan_norm = scan_samples(reg, config.metric_samples, registration_config, rng)
+    scan_mesh = None if reg.scan.faces is None else (scan_norm, reg.scan.faces)
+    mpu = float(reg.metrics["metres_per_unit"])
+    fit_m = compare_surfaces(samples, scan_mesh, fitted_norm, avatar.faces, config.metric_samples, rng, mpu)
+    body_m = compare_surfaces(samples, scan_mesh, reg.body_norm.astype(np.float64), reg.faces,
+                              config.metric_samples, rng, mpu)
+    bars.advance("metrics")
+    lap("metrics")
+    prior_dims = int(modelfile.prior("pca")["z_shape"]["scale"].numel())
+    reasons = poor_fit_reasons(fit_m, latent, config, prior_dims)
+    seconds["total"] = round(time.perf_counter() - start, 2)
+    metrics = {
+        "format_version": FIT_FORMAT_VERSION,
+        "scan": str(scan.path),
+        "model": model_id,
+        "units": reg.metrics["units"],
+        "metres_per_unit": mpu,
+        "up": reg.metrics["up"],
+        "front": reg.metrics["front"],
+        "targets": labelled.kind,
+        "fit": fit_m,
+        "body_only": body_m,
+        "poor_fit": bool(reasons),
+        "poor_fit_reasons": reasons,
+        "seconds": seconds,
+        "latent": {"start": latent.label, "loss": round(latent.loss, 6), "code_sd": round(latent.code_sd, 3),
+                   "points": int(len(labelled.points)), "rounds": latent.history},
+        "registration": reg.metrics,
+        "notices": list(scan.notices),
+    }
+    if reasons:
+        log(f"{scan.path.name}: poor fit: {'; '.join(reasons)}")
+    return FittedScan(reg, latent, avatar, fitted_norm.astype(np.float32), fitted_scan.astype(np.float32),
+                      normals_scan.astype(np.float32), avatar.faces, metrics)
+
+
+def fit_scan(path: Path, modelfile, model_id: str, *, units: str = "auto", up: str = "auto", front: str = "auto",
+             registration_config: RegistrationConfig = RegistrationConfig(),
+             config: LatentFitConfig = LatentFitConfig(), log: Callable[[str], None] = notice,
+             bars: StageBars | None = None) -> FittedScan:
+    """:func:`fit_loaded` of a scan file (bad input: one-line ScanError before any work)."""
+    from gdna_cli.fit.command import check_choices
+    from gdna_cli.fit.scan import load_scan
+
+    check_choices(units, up, front)
+    start = time.perf_counter()
+    return fit_loaded(load_scan(path, registration_config), modelfile, model_id, units=units, up=up, front=front,
+                      registration_config=registration_config, config=config, log=log, bars=bars, start=start)
+
+
+# --------------------------------------------------------------------------------------
+# Files
+# --------------------------------------------------------------------------------------
+
+
+def write_fit(result: FittedScan, out: Path, *, overlay: bool = True) -> list[Path]:
+    """Write the files of the module docstring to ``out``; all or none (metrics.json last)."""
+    from gdna_cli.fileio import atomic_output, ensure_output_dir
+    from gdna_cli.fit.command import params_arrays
+    from gdna_cli.formats.avatar import write_avatar
+    from gdna_cli.formats.meshes import write_mesh
+    from gdna_cli.formats.params import write_npz_deterministic
+    from gdna_cli.render import save_png
+
+    reg = result.registration
+    image = None
+    if overlay:
+        from gdna_cli.fit.overlay import overlay_image
+
+        clock = time.perf_counter()
+        image = overlay_image(to_normalised(reg, reg.scan.vertices), reg.scan.faces, result.fitted_norm, result.faces,
+                              name="fit", alone=True)
+        result.metrics["seconds"]["overlay"] = round(time.perf_counter() - clock, 2)
+    ensure_output_dir(out)
+    written: list[Path] = []
+    try:
+        written.append(write_mesh(out / "fitted.ply", result.fitted_scan, result.faces, result.fitted_normals_scan))
+        written.append(write_avatar(out / "avatar.ply", result.avatar))
+        written.append(write_mesh(out / "body.ply", reg.body_scan, reg.faces))
+        written.append(write_npz_deterministic(out / "body.npz", params_arrays(reg)))
+        if image is not None:
+            written.append(save_png(out / "overlay.png", image))
+        with atomic_output(out / METRICS_NAME) as tmp:
+            tmp.write_text(json.dumps(result.metrics, indent=2) + "\n")
+        written.append(out / METRICS_NAME)
+    except BaseException:
+        for p in written:
+            p.unlink(missing_ok=True)
+        raise
+    return written
+
+
+def summary_line(metrics: dict) -> str:
+    """One line of a fit's figures (mm in metres; the body-only figures in brackets)."""
+    f, b = metrics["fit"], metrics["body_only"]
+    line = (f"scan-to-fit {f['scan_to_fit_mean_m'] * 1000:.1f} mm ({b['scan_to_fit_mean_m'] * 1000:.1f} body only), "
+            f"fit-to-scan {f['fit_to_scan_mean_m'] * 1000:.1f} mm ({b['fit_to_scan_mean_m'] * 1000:.1f}), "
+            f"F-score@1cm {f['fscore']:.2f} ({b['fscore']:.2f}), {metrics['seconds']['total']:.0f} s")
+    if metrics["poor_fit"]:
+        line += "; POOR FIT: " + "; ".join(metrics["poor_fit_reasons"])
+    return line
+
+
+# --------------------------------------------------------------------------------------
+# Folders
+# --------------------------------------------------------------------------------------
+
+
+def fit_folder(folder: Path, out: Path, modelfile, model_id: str, *, units: str = "auto", up: str = "auto",
+               front: str = "auto", registration_config: RegistrationConfig = RegistrationConfig(),
+               config: LatentFitConfig = LatentFitConfig(), overlay: bool = True, show_progress: bool = True,
+               limit: int | None = None, on_done: Callable[[str, dict], None] | None = None) -> dict:
+    """Fit every scan of a folder (``FOLDER/scans/*`` or ``FOLDER/*``) into ``out/<id>/``.
+
+    A scan whose ``out/<id>/metrics.json`` exists is kept (resumable); a scan that cannot be fitted
+    is skipped with a line. ``on_done(id, metrics)`` for every fitted or kept scan. Returns counts
+    and {"metrics": {id: metrics}}.
+    """
+    from gdna_cli.fit.command import folder_scans
+    from gdna_cli.fit.scan import SCAN_EXTENSIONS
+    from gdna_cli.progress import progress_bar
+
+    scans = folder_scans(folder)
+    if not scans:
+        raise GdnaError(f"{folder}: no scan files ({', '.join(SCAN_EXTENSIONS)})")
+    scans = scans[:limit] if limit is not None else scans
+    stems = [p.stem for p in scans]
+    dup = next((s for s in stems if stems.count(s) > 1), None)
+    if dup is not None:
+        raise GdnaError(f"{folder}: two scans are named {dup!r}; their fits would share {out / dup}")
+    done = kept = skipped = 0
+    messages: list[str] = []
+    results: dict[str, dict] = {}
+    with progress_bar(show_progress, transient=True) as bar:
+        task = bar.add_task("fit scans", total=len(scans)) if bar is not None else None
+        for path in scans:
+            target = out / path.stem
+            if (target / METRICS_NAME).is_file():
+                try:
+                    results[path.stem] = json.loads((target / METRICS_NAME).read_text())
+                    kept += 1
+                except (OSError, ValueError):
+                    (target / METRICS_NAME).unlink(missing_ok=True)
+            if path.stem not in results:
+                bars = StageBars(bar)
+                try:
+                    result = fit_scan(path, modelfile, model_id, units=units, up=up, front=front,
+                                      registration_config=registration_config, config=config, log=lambda m: None,
+                                      bars=bars)
+                    write_fit(result, target, overlay=overlay)
+                    results[path.stem] = result.metrics
+                    done += 1
+                except GdnaError as exc:
+                    skipped += 1
+                    messages.append(f"{path.name}: {exc}" if path.name not in str(exc) else str(exc))
+                finally:
+                    for t in bars.tasks.values():
+                        bar.remove_task(t)
+            if path.stem in results and on_done is not None:
+                on_done(path.stem, results[path.stem])
+            if bar is not None:
+                bar.advance(task)
+    for m in messages:
+        notice(f"skipped: {m}")
+    return {"fitted": done, "already": kept, "skipped": skipped, "total": len(scans), "metrics": results}

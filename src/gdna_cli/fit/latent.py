@@ -1,0 +1,489 @@
+"""Latent fitting: the model's shape code, with betas, pose and the global transform, fitted so that the
+model's posed occupancy explains a scan (``gdna fit`` without ``--body-only``; issue 18).
+
+The fit starts from the body registration (:mod:`gdna_cli.fit.register`) in the normalised frame
+(metres, Z up, facing -Y: the model's posed frame) and optimises, per candidate start,
+
+- the shape code in the span of the training codes, ``z = mean + (eps * scale) @ basis`` (the PCA
+  latent prior of :mod:`gdna_cli.model.prior`), whose Mahalanobis term ``|eps|^2`` keeps the code
+  where the model has seen people;
+- the betas (through the rest joints, linearised as the registration does, and the size warp);
+- the local rotations, a rotation of the whole body about its root and a translation.
+
+Data term: binary cross-entropy of the posed occupancy (max over the canonical correspondences
+found by the deformer) against the labels of :mod:`gdna_cli.fit.targets`. The correspondences are
+searched once per round (the Fast-SNARF grid search) and then *tracked*: at every step each root
+takes one Newton step ``x <- x - J^-1 (d(x) - x')`` with the search's inverse Jacobian, which is
+also what carries the implicit gradient of the root to the pose, betas and code. So a step costs
+the skinning and occupancy networks on the tracked roots and the generator, not a new search.
+
+Candidates: the prior mean and the training codes that explain the scan best at the registered
+pose (``nearest_codes``), batched; after ``prune_round`` rounds only the one with the lowest loss
+goes on. Shapes: B candidates, N points, M tracked roots, J bones, K prior directions, Z code size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from gdna_cli.body import BodyModel, forward_kinematics
+from gdna_cli.model import deformer
+from gdna_cli.rotations import matrix_to_rotvec, rotvec_to_matrix
+
+
+@dataclasses.dataclass(frozen=True)
+class LatentFitConfig:
+    """Every setting of the latent fit, each with its origin (measured on synth seed 777: docs/fitting.md)."""
+
+    # -- labelled points (gdna_cli.fit.targets) ----------------------------------------
+    surface_samples: int = 40_000  # ours: ~7 mm between area-weighted samples on a clothed 1.8 m person
+    # ours: a mesh with at most this share of open edges is closed (winding-number labels); debris
+    # triangles (each 3 open edges) of 1% of the faces make it open.
+    max_open_edges: float = 1e-3
+    # gDNA's training samples are N(0, 1 cm) around the surface; ours: half at 5 mm (the surface's
+    # position) and half at 2 cm (the clothes' extent).
+    near_sigmas: tuple[float, ...] = (0.005, 0.02)
+    box_samples: int = 4_000  # ours: points uniform in the scan's box (gDNA trains on 1:8 uniform:near)
+    box_padding: float = 0.1  # as SamplingConfig.uniform_padding (m)
+    outside_offsets: tuple[float, ...] = (0.01, 0.03)  # ours: free space along the normal of open scans (m)
+    inside_offset: float = 0.005  # ours: just inside the surface of open scans (m): thin cloth has ~1 cm
+    normal_neighbours: int = 12  # ours: point-cloud normals from the 12 nearest samples (~1 cm around)
+    # ours: samples farther than this from the registered body are no part of the person (debris)
+    max_body_distance: float = 0.3
+    # -- candidates ---------------------------------------------------------------------
+    nearest_codes: int = 3  # ours: the training codes of lowest loss at the registered pose, next to the mean
+    score_points: int = 4_000  # ours: labelled points that rank the training codes
+    prune_round: int = 1  # ours: rounds all candidates run before only the best goes on
+    # -- optimisation --------------------------------------------------------------------
+    rounds: int = 6  # ours: a correspondence search per round
+    steps_per_round: int = 15  # ours: tracked Adam steps between searches
+    points_per_round: int = 4_000  # ours: labelled points per round (fresh each round)
+    lr_latent: float = 0.1  # ours: Adam step of eps (prior standard deviations)
+    lr_betas: float = 0.01  # ours: as the registration's refine stage
+    lr_pose: float = 0.01  # ours: as the registration's refine stage (rad)
+    lr_rot: float = 0.005  # ours: as the registration's refine stage (rad)
+    lr_transl: float = 0.003  # ours: as the registration's refine stage (m)
+    lr_decay: float = 0.8  # ours: every round's rates are this times the previous round's
+    weight_prior: float = 1e-3  # ours: weight of the code's Mahalanobis term |eps|^2
+    # ours: standard deviation of the code off the training codes' span (0: the code stays in the span);
+    # its Mahalanobis term |off / off_span_sd|^2 has weight_prior too.
+    off_span_sd: float = 0.0
+    lr_off_span: float = 0.01  # ours: Adam step of the off-span part (code units)
+    # ours: the generator linear in eps around each round's start (forward differences of linear_step sd,
+    # one batch of K + 1 codes per round) instead of its exact value and gradient at every step
+    linear_generator: bool = False
+    linear_step: float = 0.25
+    weight_pose: float = 1.0  # ours: squared change (rad^2) of the local rotations from the registration's
+    weight_betas: float = 0.1  # ours: squared change of the betas from the registration's
+    betas_fd_step: float = 0.05  # as RegistrationConfig.betas_fd_step
+    # ours: a tracked root whose residual |d(x) - x'| exceeds this (m) is dropped until the next search
+    track_tolerance: float = 0.02
+    # -- output ----------------------------------------------------------------------------
+    resolution: int = 128  # ours: MISE resolution of the fitted avatar (32 x a power of two)
+    # -- metrics and the poor-fit flag ------------------------------------------------------
+    metric_samples: int = 30_000  # ours: area-uniform samples of the scan and of the fit (~8 mm apart)
+    # ours: a fit is poor when either mean distance exceeds this (m): on synth seed 777 the body alone
+    # is 10-15 mm off a clothed scan and the full fit less; a person fitted to a cube is ~100 mm off.
+    poor_distance_m: float = 0.025
+    poor_fscore: float = 0.3  # ours: ... or fewer than this share of both surfaces lie within 1 cm of the other
+    # ours: ... or fewer than this share of the labelled points have a canonical correspondence (off the body)
+    poor_found: float = 0.9
+    # ours: ... or the code is farther than this many prior standard deviations from the mean, on average per
+    # direction (sqrt(|eps|^2 / K)): the training codes themselves lie at about 1.
+    poor_code_sd: float = 3.0
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class LatentState:
+    """Per candidate (B): eps (B, K) code coordinates; betas (B, 6); pose (B, J, 3) local rotations
+    (root entry unused); rot0 (B, 3, 3) and delta (B, 3): the root rotation exp(delta) rot0; transl (B, 3)."""
+
+    eps: torch.Tensor
+    off: torch.Tensor
+    betas: torch.Tensor
+    pose: torch.Tensor
+    rot0: torch.Tensor
+    delta: torch.Tensor
+    transl: torch.Tensor
+    labels: list[str]
+
+    def select(self, idx: list[int]) -> LatentState:
+        t = lambda x: x.detach()[idx].clone()  # noqa: E731
+        return LatentState(t(self.eps), t(self.off), t(self.betas), t(self.pose), t(self.rot0), t(self.delta),
+                           t(self.transl), [self.labels[i] for i in idx])
+
+    def rotvec(self) -> torch.Tensor:
+        """(B, J, 3): the pose with the root's rotation vector (the pose-file convention)."""
+        root = matrix_to_rotvec(rotvec_to_matrix(self.delta) @ self.rot0)
+        return torch.cat([root[:, None], self.pose[:, 1:]], 1)
+
+
+@dataclasses.dataclass
+class LatentFit:
+    """The result: z_shape (Z,), betas (6,), rotvec (J, 3) with the root, transl (3,) (normalised frame),
+    loss, the candidate that won, code_sd (sqrt(|eps|^2 / K): the code's distance from the prior mean in
+    standard deviations per direction), and per-round history [{"round", "labels", "loss" (B,), "data" (B,),
+    "found" (B,), ...}]."""
+
+    z_shape: np.ndarray
+    betas: np.ndarray
+    rotvec: np.ndarray
+    transl: np.ndarray
+    loss: float
+    label: str
+    code_sd: float
+    history: list[dict]
+    seconds: float
+
+
+# --------------------------------------------------------------------------------------
+# The code, the body and the transforms
+# --------------------------------------------------------------------------------------
+
+
+def code_from_eps(prior: dict, eps: torch.Tensor, off: torch.Tensor | None = None) -> torch.Tensor:
+    """z (B, Z) = mean + (eps * scale) @ basis (+ the part of off (B, Z) orthogonal to the basis). eps: (B, K)."""
+    z = prior["mean"] + (eps * prior["scale"]) @ prior["basis"]
+    return z if off is None else z + off_span(prior, off)
+
+
+def off_span(prior: dict, off: torch.Tensor) -> torch.Tensor:
+    """The part (B, Z) of off (B, Z) orthogonal to the prior's span."""
+    return off - (off @ prior["basis"].T) @ prior["basis"]
+
+
+def eps_from_code(prior: dict, z: torch.Tensor) -> torch.Tensor:
+    """Coordinates (B, K) of codes z (B, Z) in the prior's span (the rest is dropped)."""
+    return ((z - prior["mean"]) @ prior["basis"].T) / prior["scale"]
+
+
+def canonical_to_posed(body: BodyModel, joints: torch.Tensor, rotvec: torch.Tensor, transl: torch.Tensor) -> torch.Tensor:
+    """Bone transforms (B, J, 4, 4) from the canonical pose to a pose. joints: (B, J, 3) rest joints;
+    rotvec: (B, J, 3) with the root; transl: (B, 3)."""
+    posed = forward_kinematics(rotvec, transl, joints, body.parents)
+    canon = forward_kinematics(body.canonical_rotvec().to(joints).expand(joints.shape[0], -1, -1),
+                               torch.zeros_like(transl), joints, body.parents)
+    return posed @ rigid_inverse(canon)
+
+
+def rigid_inverse(m: torch.Tensor) -> torch.Tensor:
+    """Inverses (..., 4, 4) of rigid transforms (..., 4, 4)."""
+    rt = m[..., :3, :3].transpose(-1, -2)
+    out = torch.zeros_like(m)
+    out[..., :3, :3] = rt
+    out[..., :3, 3] = -(rt @ m[..., :3, 3:])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Correspondences: searched per round, tracked per step
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TrackedRoots:
+    """Canonical roots of posed points, one row per distinct valid candidate.
+
+    x: (M, 3); jac_inv: (M, 3, 3); subject, point, candidate: (M,) long; target: (M, 3) the posed points.
+    """
+
+    x: torch.Tensor
+    jac_inv: torch.Tensor
+    subject: torch.Tensor
+    point: torch.Tensor
+    candidate: torch.Tensor
+    target: torch.Tensor
+
+
+@torch.no_grad()
+def search(model, x_posed: torch.Tensor, transforms: torch.Tensor, betas: torch.Tensor, z: torch.Tensor) -> TrackedRoots:
+    """The deformer's grid search for posed points (B, N, 3); transforms (B, J, 4, 4); betas (B, 6); z (B, Z)."""
+    weights_fn = model.weights_fn(betas, z)
+    grid = deformer.build_skinning_grid(weights_fn, transforms, model.box_min, model.box_max, model.config.skinning_grid)
+    roots = deformer.search_roots(x_posed, transforms, model.init_bones, deformer.grid_blended_fn(grid), model.broyden)
+    keep = deformer.unique_roots(roots.x, roots.valid, model.config.duplicate_root_tol)
+    b, n, k = keep.nonzero(as_tuple=True)
+    return TrackedRoots(roots.x[b, n, k], roots.jac_inv[b, n, k], b, n, k, x_posed[b, n])
+
+
+def track(model, roots: TrackedRoots, transforms: torch.Tensor, betas: torch.Tensor, z: torch.Tensor
+          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One Newton step of every root at the current transforms, betas and codes (differentiable in them).
+
+    Returns the new roots (M, 3) and their residuals |d(x) - x'| (M,) before the step.
+    """
+    w = model.weights_fn(betas, z)(roots.x, roots.subject)
+    d = deformer.apply_affine(deformer.blend_rows(w, transforms, roots.subject), roots.x)
+    residual = d - roots.target
+    return roots.x - deformer.matvec(roots.jac_inv, residual), residual.detach().norm(dim=-1)
+
+
+def row_logits(model, x: torch.Tensor, subject: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
+    """Canonical occupancy logits (M,) of rows x (M, 3) of subjects (M,) with betas (B, 6), volumes (B, C, D, H, W)."""
+    out = x.new_zeros(len(x))
+    for s, rows in deformer.per_subject(subject):
+        logit, _ = model.occupancy_logits(x[rows][None], betas[s:s + 1], volume[s:s + 1])
+        out = out.index_put((rows,), logit[0])
+    return out
+
+
+def point_logits(model, roots: TrackedRoots, x: torch.Tensor, keep: torch.Tensor, betas: torch.Tensor,
+                 volume: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+    """(B, N) posed logits: the max over each point's kept roots (``invalid_logit`` where none).
+
+    x: (M, 3) roots; keep: (M,) bool; shape: (B, N, K) of the search.
+    """
+    b, n, k = shape
+    flat = (roots.subject * n + roots.point) * k + roots.candidate
+    rows = keep.nonzero(as_tuple=True)[0]
+    logits = x.new_full((b * n * k,), model.config.invalid_logit)
+    logits = logits.index_put((flat[rows],), row_logits(model, x[rows], roots.subject[rows], betas, volume))
+    return logits.reshape(b, n, k).max(-1).values
+
+
+def data_loss(logits: torch.Tensor, labels: torch.Tensor, invalid: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B,) mean BCE over the points with a root, and (B,) the share of such points. logits: (B, N); labels: (N,)."""
+    found = logits > invalid
+    bce = F.binary_cross_entropy_with_logits(logits, labels.expand_as(logits), reduction="none")
+    count = found.sum(1).clamp_min(1)
+    return (bce * found).sum(1) / count, found.float().mean(1)
+
+
+# --------------------------------------------------------------------------------------
+# Candidates
+# --------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def rank_codes(model, codes: torch.Tensor, x: torch.Tensor, labels: torch.Tensor, transforms: torch.Tensor,
+               betas: torch.Tensor, search_code: torch.Tensor) -> torch.Tensor:
+    """(C,) data loss of each code (C, Z) at one pose: roots searched once with ``search_code`` (1, Z).
+
+    x: (1, N, 3) posed points; labels: (N,); transforms: (1, J, 4, 4); betas: (1, 6).
+    """
+    roots = search(model, x, transforms, betas, search_code)
+    n, k = x.shape[1], model.init_bones.numel()
+    out = []
+    for c in range(len(codes)):
+        volume = model.features(codes[c:c + 1])
+        keep = torch.ones(len(roots.x), dtype=torch.bool)
+        logits = point_logits(model, roots, roots.x, keep, betas, volume, (1, n, k))
+        out.append(data_loss(logits, labels, model.config.invalid_logit)[0][0])
+    return torch.stack(out)
+
+
+def start_candidates(modelfile, model, x: torch.Tensor, labels: torch.Tensor, transforms: torch.Tensor,
+                     betas: torch.Tensor, count: int) -> tuple[torch.Tensor, list[str]]:
+    """The prior mean and the ``count`` training codes of lowest loss: eps (B, K) and labels."""
+    prior = tensor_prior(modelfile, x.device)
+    mean = prior["mean"][None]
+    codes = modelfile.train_latents["z_shape"].to(x.device)
+    names = ["prior mean"]
+    eps = [torch.zeros(1, prior["scale"].numel(), device=x.device)]
+    if count > 0 and prior["scale"].numel() > 0:
+        losses = rank_codes(model, codes, x, labels, transforms, betas, mean)
+        for i in torch.argsort(losses)[:count].tolist():
+            eps.append(eps_from_code(prior, codes[i:i + 1]))
+            names.append(f"training code {i} ({modelfile.train_ids[i]})")
+    return torch.cat(eps), names
+
+
+def tensor_prior(modelfile, device) -> dict:
+    """The model file's PCA prior of z_shape as float32 tensors on ``device``."""
+    p = modelfile.prior("pca")["z_shape"]
+    return {k: torch.as_tensor(p[k], dtype=torch.float32, device=device) for k in ("mean", "basis", "scale")}
+
+
+# --------------------------------------------------------------------------------------
+# The generator, exact or linear in the code
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class LinearVolume:
+    """The feature volume linear in eps around eps0 (B, K): v0 (B, C, D, H, W) + (eps - eps0) . dv (B, K, C, D, H, W)."""
+
+    eps0: torch.Tensor
+    v0: torch.Tensor
+    dv: torch.Tensor
+
+    def __call__(self, eps: torch.Tensor) -> torch.Tensor:
+        return self.v0 + torch.einsum("bk,bkcdhw->bcdhw", eps - self.eps0, self.dv)
+
+
+@torch.no_grad()
+def linear_volume(model, prior: dict, eps: torch.Tensor, off: torch.Tensor, step: float) -> LinearVolume:
+    """Forward differences of the generator along each prior direction (``step`` sd), one batch of B (K + 1) codes."""
+    b, k = eps.shape
+    shifted = eps[:, None] + step * torch.eye(k, device=eps.device)[None]  # (B, K, K)
+    codes = code_from_eps(prior, torch.cat([eps[:, None], shifted], 1).reshape(-1, k),
+                          off.repeat_interleave(k + 1, 0))
+    vol = torch.cat([model.features(codes[i:i + GENERATOR_CHUNK]) for i in range(0, len(codes), GENERATOR_CHUNK)])
+    vol = vol.reshape(b, k + 1, *vol.shape[1:])
+    return LinearVolume(eps.detach().clone(), vol[:, 0], (vol[:, 1:] - vol[:, :1]) / step)
+
+
+# Codes per generator call when linearising (a (16, 32, 16, 32) float volume is 1 MB).
+GENERATOR_CHUNK = 16
+
+
+# --------------------------------------------------------------------------------------
+# The fit
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Context:
+    """What every step of a fit shares: the model, the body, the prior (mean (Z,), basis (K, Z), scale (K,)),
+    the registration's betas0 (1, 6), rotvec0 (1, J, 3), and the rest joints linear in betas: joints0
+    (1, J, 3), djoints (1, 6, J, 3)."""
+
+    model: torch.nn.Module
+    body: BodyModel
+    prior: dict
+    betas0: torch.Tensor
+    rotvec0: torch.Tensor
+    joints0: torch.Tensor
+    djoints: torch.Tensor
+    config: LatentFitConfig
+
+    def joints(self, betas: torch.Tensor) -> torch.Tensor:
+        """Rest joints (B, J, 3) of betas (B, 6)."""
+        return self.joints0 + torch.einsum("bk,bkjc->bjc", betas - self.betas0,
+                                           self.djoints.expand(len(betas), -1, -1, -1))
+
+    def transforms(self, state: LatentState) -> torch.Tensor:
+        return canonical_to_posed(self.body, self.joints(state.betas), state.rotvec(), state.transl)
+
+    def code(self, state: LatentState) -> torch.Tensor:
+        return code_from_eps(self.prior, state.eps, state.off if self.config.off_span_sd > 0 else None)
+
+    def regularisers(self, state: LatentState) -> torch.Tensor:
+        """(B,) the code's Mahalanobis term, the pose and betas terms, weighted."""
+        c = self.config
+        mahalanobis = (state.eps ** 2).sum(1)
+        if c.off_span_sd > 0:
+            mahalanobis = mahalanobis + (off_span(self.prior, state.off) ** 2).sum(1) / c.off_span_sd ** 2
+        return (c.weight_prior * mahalanobis
+                + c.weight_pose * ((state.pose[:, 1:] - self.rotvec0[:, 1:]) ** 2).sum((1, 2))
+                + c.weight_betas * ((state.betas - self.betas0) ** 2).sum(1))
+
+
+def step_losses(ctx: Context, state: LatentState, roots: TrackedRoots, labels: torch.Tensor, shape: tuple[int, int, int],
+                volume: Callable[[torch.Tensor], torch.Tensor] | None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B,) total and data losses, the tracked roots (M, 3) and (B,) the share of points with a root.
+
+    labels: (N,); shape: (B, N, K) of the round's search; volume: eps -> (B, C, D, H, W) (a
+    :class:`LinearVolume`) or None for the exact generator.
+    """
+    model = ctx.model
+    transforms = ctx.transforms(state)
+    z = ctx.code(state)
+    new_x, residual = track(model, roots, transforms, state.betas, z)
+    keep = residual < ctx.config.track_tolerance
+    vol = model.features(z) if volume is None else volume(state.eps)
+    logits = point_logits(model, roots, new_x, keep, state.betas, vol, shape)
+    data, found = data_loss(logits, labels, model.config.invalid_logit)
+    return data + ctx.regularisers(state), data, new_x, found
+
+
+def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.Tensor, lr_scale: float
+              ) -> tuple[dict, torch.Tensor]:
+    """One correspondence search and ``config.steps_per_round`` tracked Adam steps of every candidate.
+
+    x: (B, N, 3) posed points; labels: (N,). Returns the round's record and (B,) its final total losses.
+    """
+    c = ctx.config
+    groups = [(state.eps, c.lr_latent), (state.betas, c.lr_betas), (state.pose, c.lr_pose), (state.delta, c.lr_rot),
+              (state.transl, c.lr_transl)]
+    if c.off_span_sd > 0:
+        groups.append((state.off, c.lr_off_span))
+    with torch.no_grad():
+        roots = search(ctx.model, x, ctx.transforms(state), state.betas, ctx.code(state))
+        volume = (linear_volume(ctx.model, ctx.prior, state.eps, state.off, c.linear_step)
+                  if c.linear_generator and state.eps.shape[1] > 0 else None)
+    shape = (x.shape[0], x.shape[1], ctx.model.init_bones.numel())
+    for p, _ in groups:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [p], "lr": lr * lr_scale} for p, lr in groups])
+    first = None
+    for _ in range(c.steps_per_round):
+        opt.zero_grad()
+        total, data, new_x, _ = step_losses(ctx, state, roots, labels, shape, volume)
+        if first is None:
+            first = (total.detach().clone(), data.detach().clone())
+        total.sum().backward()
+        opt.step()
+        with torch.no_grad():
+            state.betas.clamp_(0.0, 1.0)
+        roots.x = new_x.detach()
+    for p, _ in groups:
+        p.requires_grad_(False)
+    with torch.no_grad():
+        total, data, _, found = step_losses(ctx, state, roots, labels, shape, None)
+    record = {"labels": list(state.labels), "loss_start": first[0].tolist(), "loss": total.tolist(),
+              "data_start": first[1].tolist(), "data": data.tolist(), "found": found.tolist()}
+    return record, total
+
+
+def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarray, betas: np.ndarray,
+               rotvec: np.ndarray, transl: np.ndarray, config: LatentFitConfig = LatentFitConfig(),
+               progress: Callable[[int, int, float], None] | None = None) -> LatentFit:
+    """Fit code, betas, pose and transform to labelled points (P, 3) / labels (P,) in the normalised frame.
+
+    betas (6,), rotvec (J, 3) with the root, transl (3,): the registration's, in the same frame.
+    ``progress(round, rounds, loss)`` after every round. Runs on the model's device.
+    """
+    from gdna_cli.fit.register import linearise
+
+    start = time.perf_counter()
+    model = modelfile.model
+    device = model.box_min.device
+    gen = torch.Generator().manual_seed(config.seed)
+    pool = torch.as_tensor(points, dtype=torch.float32, device=device)
+    pool_labels = torch.as_tensor(labels, dtype=torch.float32, device=device)
+    betas0 = torch.as_tensor(betas, dtype=torch.float32, device=device)[None]
+    rotvec0 = torch.as_tensor(rotvec, dtype=torch.float32, device=device)[None]
+    transl0 = torch.as_tensor(transl, dtype=torch.float32, device=device)[None]
+    lin = linearise(body, betas0.cpu(), config.betas_fd_step)
+    ctx = Context(model, body, tensor_prior(modelfile, device), betas0, rotvec0, lin.joints0.to(device),
+                  lin.djoints.to(device), config)
+    pick = torch.randperm(len(pool), generator=gen)[: config.score_points].to(device)
+    t0 = canonical_to_posed(body, ctx.joints(betas0), rotvec0, transl0)
+    eps, names = start_candidates(modelfile, model, pool[pick][None], pool_labels[pick], t0, betas0,
+                                  config.nearest_codes)
+    n = len(eps)
+    state = LatentState(eps=eps, off=torch.zeros(n, ctx.prior["mean"].numel(), device=device),
+                        betas=betas0.expand(n, -1).clone(), pose=rotvec0.expand(n, -1, -1).clone(),
+                        rot0=rotvec_to_matrix(rotvec0[:, 0]).expand(n, -1, -1).clone(),
+                        delta=torch.zeros(n, 3, device=device), transl=transl0.expand(n, -1).clone(), labels=names)
+    history: list[dict] = []
+    for r in range(config.rounds):
+        pick = torch.randperm(len(pool), generator=gen)[: config.points_per_round].to(device)
+        x = pool[pick][None].expand(len(state.labels), -1, -1).contiguous()
+        record, total = run_round(ctx, state, x, pool_labels[pick], config.lr_decay ** r)
+        history.append({"round": r, **record})
+        if progress is not None:
+            progress(r + 1, config.rounds, float(total.min()))
+        if r + 1 == config.prune_round and len(state.labels) > 1:
+            state = state.select([int(torch.argmin(total))])
+            total = total[int(torch.argmin(total))][None]
+    best = int(torch.argmin(total))
+    with torch.no_grad():
+        z = ctx.code(state)[best]
+        rv = state.rotvec()[best]
+        dims = state.eps.shape[1]
+        code_sd = float((state.eps[best] ** 2).sum() / dims) ** 0.5 if dims else 0.0
+    return LatentFit(z_shape=z.cpu().numpy(), betas=state.betas[best].detach().cpu().numpy(),
+                     rotvec=rv.cpu().numpy(), transl=state.transl[best].detach().cpu().numpy(),
+                     loss=float(total[best]), label=state.labels[best], code_sd=code_sd, history=history,
+                     seconds=time.perf_counter() - start)
