@@ -126,8 +126,8 @@ def test_render_returns_images_of_the_requested_size(avatars, cli_samples, tmp_p
         api.render(avatars[0], views=0)
 
 
-def test_fit_without_body_only_says_latent_fitting_is_not_built():
-    with pytest.raises(GdnaError, match="not built yet"):
+def test_fit_refuses_bad_scans_and_flags():
+    with pytest.raises(GdnaError, match="no such scan file"):
         api.fit("scan.ply", body_only=False)
     with pytest.raises(GdnaError, match="only 10 points"):
         api.fit(np.random.default_rng(0).normal(size=(10, 3)))

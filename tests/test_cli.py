@@ -25,9 +25,9 @@ def test_console_script_help():
     assert out.returncode == 0 and "repose" in out.stdout
 
 
-def test_fit_without_body_only_says_not_built_and_exits_2(tmp_path):
+def test_fit_of_a_missing_scan_is_one_line_and_writes_nothing(tmp_path):
     code, out = run("fit", str(tmp_path / "scan.ply"), "--out", str(tmp_path / "o"))
-    assert_one_line_error(code, out, "not built yet", prefix="gdna fit (latent fitting;")
+    assert_one_line_error(code, out, "no such scan file")
     assert not (tmp_path / "o").exists()
 
 

@@ -38,8 +38,8 @@ class FitEvalRequest:
 
 
 def summarise(per_scan: dict[str, dict]) -> dict:
-    """{"fit": {key: {"mean", "median"}}, "body_only": {...}, "seconds": {stage: {"mean", "median", "max"}}}
-    over the metrics.json documents of the scans (id -> document)."""
+    """{"fit": {key: {"mean", "median"}}, "body_only": {...}, "seconds": {stage: {"mean", "median", "max"}},
+    "cpu_seconds": {...}} over the metrics.json documents of the scans (id -> document)."""
     docs = list(per_scan.values())
     out: dict = {}
     for side in ("fit", "body_only"):
@@ -47,11 +47,14 @@ def summarise(per_scan: dict[str, dict]) -> dict:
         for key, _, _ in METRICS:
             values = np.array([d[side][key] for d in docs], np.float64)
             out[side][key] = {"mean": round(float(values.mean()), 6), "median": round(float(np.median(values)), 6)}
-    stages = sorted({k for d in docs for k in d["seconds"]})
-    out["seconds"] = {}
-    for stage in stages:
-        values = np.array([d["seconds"][stage] for d in docs if stage in d["seconds"]], np.float64)
-        out["seconds"][stage] = {"mean": round(float(values.mean()), 2), "median": round(float(np.median(values)), 2),
+    for clock in ("seconds", "cpu_seconds"):
+        stages = sorted({k for d in docs for k in d.get(clock, {})})
+        if not stages:
+            continue
+        out[clock] = {}
+        for stage in stages:
+            values = np.array([d[clock][stage] for d in docs if stage in d.get(clock, {})], np.float64)
+            out[clock][stage] = {"mean": round(float(values.mean()), 2), "median": round(float(np.median(values)), 2),
                                  "max": round(float(values.max()), 2)}
     return out
 
@@ -87,7 +90,8 @@ def run_fit_eval(req: FitEvalRequest, show_progress: bool = True) -> dict:
         "skipped": counts["skipped"],
         "poor_fits": sorted(k for k, d in per_scan.items() if d["poor_fit"]),
         "summary": summarise(per_scan),
-        "per_scan": {k: {"fit": d["fit"], "body_only": d["body_only"], "seconds": d["seconds"], "poor_fit": d["poor_fit"],
+        "per_scan": {k: {"fit": d["fit"], "body_only": d["body_only"], "seconds": d["seconds"],
+                         "cpu_seconds": d.get("cpu_seconds", {}), "poor_fit": d["poor_fit"],
                          "poor_fit_reasons": d["poor_fit_reasons"]} for k, d in sorted(per_scan.items())},
     }
     if req.out is not None:
@@ -113,6 +117,9 @@ def result_table(doc: dict):
     total = s["seconds"].get("total")
     if total is not None:
         table.add_row("seconds per scan (both)", f"{total['mean']:.1f}", f"{total['median']:.1f}", "", "")
+    cpu = s.get("cpu_seconds", {}).get("total")
+    if cpu is not None:
+        table.add_row("CPU seconds per scan (both)", f"{cpu['mean']:.1f}", f"{cpu['median']:.1f}", "", "")
     reg = s["seconds"].get("register")
     if reg is not None:
         table.add_row("seconds of the registration", "", "", f"{reg['mean']:.1f}", f"{reg['median']:.1f}")

@@ -119,14 +119,21 @@ def to_scan(reg: Registration, points: np.ndarray, normals: np.ndarray | None = 
 def labelled_points(reg: Registration, config: LatentFitConfig, registration_config: RegistrationConfig,
                     rng: np.random.Generator):
     """The scan's labelled points in the normalised frame (:func:`gdna_cli.fit.targets.scan_targets`),
-    less those farther than ``config.max_body_distance`` from the registered body."""
+    less those farther than ``config.max_body_distance`` from the registered body, and the labels of
+    space away from the scan (:class:`gdna_cli.fit.targets.SpaceLabels`; None without probes)."""
     from scipy.spatial import cKDTree
 
-    from gdna_cli.fit.targets import LabelledPoints, scan_targets
+    from gdna_cli.fit.targets import LabelledPoints, SpaceLabels, is_closed, scan_targets
 
     vertices = to_normalised(reg, reg.scan.vertices)
     body = reg.body_norm.astype(np.float64)
-    labelled, _ = scan_targets(vertices, reg.scan.faces, body, config, rng)
+    labelled, surface = scan_targets(vertices, reg.scan.faces, body, reg.faces, config, rng)
+    space = None
+    if config.probe_points > 0:
+        space = SpaceLabels(vertices, reg.scan.faces, is_closed(reg.scan.faces, config),
+                            surface[cKDTree(body).query(surface, workers=1)[0] <= config.max_body_distance],
+                            body, reg.faces, config.probe_free_distance, config.probe_label_spacing,
+                            config.box_padding)
     near = cKDTree(body).query(labelled.points, workers=1)[0] <= config.max_body_distance
     if near.mean() < config.poor_found:
         notice(f"{reg.scan.path.name}: {100 * (1 - near.mean()):.0f}% of the scan lies farther than "
@@ -134,7 +141,7 @@ def labelled_points(reg: Registration, config: LatentFitConfig, registration_con
     if near.sum() < registration_config.min_points:
         raise GdnaError(f"{reg.scan.path.name}: almost nothing of the scan lies near the registered body; "
                         f"is it a person?")
-    return LabelledPoints(labelled.points[near], labelled.labels[near], labelled.kind)
+    return LabelledPoints(labelled.points[near], labelled.labels[near], labelled.kind), space
 
 
 def make_fitted_avatar(modelfile, body, fit: LatentFit, config: LatentFitConfig, model_id: str, scan_name: str):
@@ -210,13 +217,15 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
     start = time.perf_counter() if start is None else start
     bars = bars or StageBars(None)
     seconds: dict[str, float] = {}
-    clock = time.perf_counter()
+    cpu: dict[str, float] = {}
+    clock, cpu_clock, cpu_start = time.perf_counter(), time.process_time(), time.process_time()
 
     def lap(name: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
+        nonlocal clock, cpu_clock
+        now, cpu_now = time.perf_counter(), time.process_time()
         seconds[name] = round(now - clock, 2)
-        clock = now
+        cpu[name] = round(cpu_now - cpu_clock, 2)
+        clock, cpu_clock = now, cpu_now
 
     bars.start("register", len(registration_config.stages))
     with torch_threads(1):  # KD-tree bound: one thread is as fast (fit.command)
@@ -225,11 +234,11 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
     lap("register")
     rng = np.random.default_rng(config.seed)
     body = load_body_model("cpu")
-    labelled = labelled_points(reg, config, registration_config, rng)
+    labelled, space = labelled_points(reg, config, registration_config, rng)
     lap("targets")
     bars.start("fit latent", config.rounds)
     latent = fit_latent(modelfile, body, labelled.points, labelled.labels, reg.betas, reg.rotvec, reg.transl, config,
-                        progress=lambda r, n, loss: bars.advance("fit latent"))
+                        progress=lambda r, n, loss: bars.advance("fit latent"), space=space)
     lap("latent")
     bars.start("mesh", 1)
     avatar = make_fitted_avatar(modelfile, body, latent, config, model_id, scan.path.name)
@@ -250,6 +259,7 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
     prior_dims = int(modelfile.prior("pca")["z_shape"]["scale"].numel())
     reasons = poor_fit_reasons(fit_m, latent, config, prior_dims)
     seconds["total"] = round(time.perf_counter() - start, 2)
+    cpu["total"] = round(time.process_time() - cpu_start, 2)
     metrics = {
         "format_version": FIT_FORMAT_VERSION,
         "scan": str(scan.path),
@@ -264,6 +274,9 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         "poor_fit": bool(reasons),
         "poor_fit_reasons": reasons,
         "seconds": seconds,
+        # CPU seconds of this process per stage (all threads): the wall time of an otherwise idle machine at
+        # one thread; on a loaded machine the wall seconds above grow, these do not.
+        "cpu_seconds": cpu,
         "latent": {"start": latent.label, "loss": round(latent.loss, 6), "code_sd": round(latent.code_sd, 3),
                    "points": int(len(labelled.points)), "rounds": latent.history},
         "registration": reg.metrics,

@@ -60,6 +60,7 @@ class LatentFitConfig:
     nearest_codes: int = 3  # ours: the training codes of lowest loss at the registered pose, next to the mean
     score_points: int = 4_000  # ours: labelled points that rank the training codes
     prune_round: int = 1  # ours: rounds all candidates run before only the best goes on
+    candidate_steps: int = 6  # ours: tracked steps per round while several candidates run (steps_per_round after)
     # -- optimisation --------------------------------------------------------------------
     rounds: int = 6  # ours: a correspondence search per round
     steps_per_round: int = 15  # ours: tracked Adam steps between searches
@@ -84,6 +85,16 @@ class LatentFitConfig:
     betas_fd_step: float = 0.05  # as RegistrationConfig.betas_fd_step
     # ours: a tracked root whose residual |d(x) - x'| exceeds this (m) is dropped until the next search
     track_tolerance: float = 0.02
+    # -- probes of the model's own shape (gdna_cli.fit.targets.SpaceLabels) ----------------------
+    # ours: canonical points where the model is inside or near its surface, posed by its skinning and
+    # labelled by the scan away from its surface: the fit-to-scan side (shards, sheets between the
+    # legs, bulk the scan does not have), which points near the scan do not see.
+    probe_points: int = 1500  # per candidate and round
+    probe_spacing: float = 0.05  # ours: the canonical lattice the probes are drawn from (m), jittered in its cells
+    probe_min_logit: float = -2.0  # ours: lattice nodes at or above this logit are inside or near the surface
+    probe_free_distance: float = 0.02  # ours: probes nearer the scan than this (m) get no label
+    probe_label_spacing: float = 0.025  # as RegistrationConfig.grid_spacing: the winding lattice of the labels
+    weight_probe: float = 1.0  # ours: weight of the probes' BCE next to the near-surface BCE
     # -- output ----------------------------------------------------------------------------
     resolution: int = 128  # ours: MISE resolution of the fitted avatar (32 x a power of two)
     # -- metrics and the poor-fit flag ------------------------------------------------------
@@ -377,13 +388,70 @@ class Context:
                 + c.weight_betas * ((state.betas - self.betas0) ** 2).sum(1))
 
 
+@dataclasses.dataclass
+class Probes:
+    """Canonical probe points (B, P, 3) of each candidate and their labels (B, P) (mask (B, P): labelled)."""
+
+    x: torch.Tensor
+    labels: torch.Tensor
+    mask: torch.Tensor
+
+
+def probe_lattice(model, spacing: float) -> torch.Tensor:
+    """(G, 3) nodes of a lattice of ``spacing`` (m) over the model's canonical box."""
+    lo, hi = model.box_min, model.box_max
+    axes = [torch.arange(float(lo[i]), float(hi[i]) + 1e-9, spacing, device=lo.device) for i in range(3)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+@torch.no_grad()
+def draw_probes(ctx: Context, state: LatentState, lattice: torch.Tensor, space: Callable[[np.ndarray], np.ndarray],
+                gen: torch.Generator) -> Probes:
+    """Probes of every candidate: lattice nodes (G, 3) inside or near its canonical surface, jittered within
+    their cells, posed by its skinning at its pose and labelled by ``space`` (posed points (P, 3) -> (P,),
+    NaN: no label)."""
+    c, model = ctx.config, ctx.model
+    z = ctx.code(state)
+    volume = model.features(z)
+    b, p = len(z), c.probe_points
+    xs = []
+    for i in range(b):
+        logits = torch.cat([model.occupancy_logits(lattice[s:s + PROBE_CHUNK][None], state.betas[i:i + 1],
+                                                   volume[i:i + 1])[0][0] for s in range(0, len(lattice), PROBE_CHUNK)])
+        near = lattice[logits >= c.probe_min_logit]
+        near = lattice if len(near) == 0 else near
+        pick = torch.randint(len(near), (p,), generator=gen).to(near.device)
+        jitter = (torch.rand(p, 3, generator=gen).to(near.device) - 0.5) * c.probe_spacing
+        xs.append(near[pick] + jitter)
+    x = torch.stack(xs)  # (B, P, 3)
+    subject = torch.arange(b, device=x.device).repeat_interleave(p)
+    rows = x.reshape(-1, 3)
+    w = model.weights_fn(state.betas, z)(rows, subject)
+    posed = deformer.apply_affine(deformer.blend_rows(w, ctx.transforms(state), subject), rows)
+    labels = torch.as_tensor(space(posed.cpu().double().numpy()), dtype=torch.float32, device=x.device).reshape(b, p)
+    mask = torch.isfinite(labels)
+    return Probes(x, torch.where(mask, labels, torch.zeros_like(labels)), mask)
+
+
+# Canonical lattice nodes per occupancy call when drawing probes.
+PROBE_CHUNK = 32768
+
+
+def probe_loss(model, probes: Probes, betas: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
+    """(B,) mean BCE of the canonical occupancy at the labelled probes."""
+    logits, _ = model.occupancy_logits(probes.x, betas, volume)
+    bce = F.binary_cross_entropy_with_logits(logits, probes.labels, reduction="none")
+    return (bce * probes.mask).sum(1) / probes.mask.sum(1).clamp_min(1)
+
+
 def step_losses(ctx: Context, state: LatentState, roots: TrackedRoots, labels: torch.Tensor, shape: tuple[int, int, int],
-                volume: Callable[[torch.Tensor], torch.Tensor] | None
+                volume: Callable[[torch.Tensor], torch.Tensor] | None, probes: Probes | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(B,) total and data losses, the tracked roots (M, 3) and (B,) the share of points with a root.
 
     labels: (N,); shape: (B, N, K) of the round's search; volume: eps -> (B, C, D, H, W) (a
-    :class:`LinearVolume`) or None for the exact generator.
+    :class:`LinearVolume`) or None for the exact generator; probes: the round's probes or None.
+    The data loss is the near-surface BCE plus ``weight_probe`` x the probes' BCE.
     """
     model = ctx.model
     transforms = ctx.transforms(state)
@@ -393,14 +461,17 @@ def step_losses(ctx: Context, state: LatentState, roots: TrackedRoots, labels: t
     vol = model.features(z) if volume is None else volume(state.eps)
     logits = point_logits(model, roots, new_x, keep, state.betas, vol, shape)
     data, found = data_loss(logits, labels, model.config.invalid_logit)
+    if probes is not None:
+        data = data + ctx.config.weight_probe * probe_loss(model, probes, state.betas, vol)
     return data + ctx.regularisers(state), data, new_x, found
 
 
-def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.Tensor, lr_scale: float
-              ) -> tuple[dict, torch.Tensor]:
-    """One correspondence search and ``config.steps_per_round`` tracked Adam steps of every candidate.
+def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.Tensor, lr_scale: float,
+              steps: int, probes: Probes | None = None) -> tuple[dict, torch.Tensor]:
+    """One correspondence search and ``steps`` tracked Adam steps of every candidate.
 
-    x: (B, N, 3) posed points; labels: (N,). Returns the round's record and (B,) its final total losses.
+    x: (B, N, 3) posed points; labels: (N,); probes: the round's probes or None. Returns the round's
+    record and (B,) its final total losses.
     """
     c = ctx.config
     groups = [(state.eps, c.lr_latent), (state.betas, c.lr_betas), (state.pose, c.lr_pose), (state.delta, c.lr_rot),
@@ -416,9 +487,9 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
         p.requires_grad_(True)
     opt = torch.optim.Adam([{"params": [p], "lr": lr * lr_scale} for p, lr in groups])
     first = None
-    for _ in range(c.steps_per_round):
+    for _ in range(steps):
         opt.zero_grad()
-        total, data, new_x, _ = step_losses(ctx, state, roots, labels, shape, volume)
+        total, data, new_x, _ = step_losses(ctx, state, roots, labels, shape, volume, probes)
         if first is None:
             first = (total.detach().clone(), data.detach().clone())
         total.sum().backward()
@@ -429,7 +500,7 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
     for p, _ in groups:
         p.requires_grad_(False)
     with torch.no_grad():
-        total, data, _, found = step_losses(ctx, state, roots, labels, shape, None)
+        total, data, _, found = step_losses(ctx, state, roots, labels, shape, None, probes)
     record = {"labels": list(state.labels), "loss_start": first[0].tolist(), "loss": total.tolist(),
               "data_start": first[1].tolist(), "data": data.tolist(), "found": found.tolist()}
     return record, total
@@ -437,11 +508,14 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
 
 def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarray, betas: np.ndarray,
                rotvec: np.ndarray, transl: np.ndarray, config: LatentFitConfig = LatentFitConfig(),
-               progress: Callable[[int, int, float], None] | None = None) -> LatentFit:
+               progress: Callable[[int, int, float], None] | None = None,
+               space: Callable[[np.ndarray], np.ndarray] | None = None) -> LatentFit:
     """Fit code, betas, pose and transform to labelled points (P, 3) / labels (P,) in the normalised frame.
 
     betas (6,), rotvec (J, 3) with the root, transl (3,): the registration's, in the same frame.
-    ``progress(round, rounds, loss)`` after every round. Runs on the model's device.
+    ``progress(round, rounds, loss)`` after every round. ``space``: labels of posed points away from the
+    scan (:class:`gdna_cli.fit.targets.SpaceLabels`) for the probe term (None, or ``config.probe_points``
+    0: no probes). Runs on the model's device.
     """
     from gdna_cli.fit.register import linearise
 
@@ -467,10 +541,15 @@ def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarra
                         rot0=rotvec_to_matrix(rotvec0[:, 0]).expand(n, -1, -1).clone(),
                         delta=torch.zeros(n, 3, device=device), transl=transl0.expand(n, -1).clone(), labels=names)
     history: list[dict] = []
+    lattice = probe_lattice(model, config.probe_spacing) if space is not None and config.probe_points > 0 else None
     for r in range(config.rounds):
         pick = torch.randperm(len(pool), generator=gen)[: config.points_per_round].to(device)
         x = pool[pick][None].expand(len(state.labels), -1, -1).contiguous()
-        record, total = run_round(ctx, state, x, pool_labels[pick], config.lr_decay ** r)
+        probes = None if lattice is None else draw_probes(ctx, state, lattice, space, gen)
+        steps = config.candidate_steps if len(state.labels) > 1 else config.steps_per_round
+        record, total = run_round(ctx, state, x, pool_labels[pick], config.lr_decay ** r, steps, probes)
+        if probes is not None:
+            record["probes_labelled"] = probes.mask.float().mean(1).tolist()
         history.append({"round": r, **record})
         if progress is not None:
             progress(r + 1, config.rounds, float(total.min()))

@@ -9,9 +9,9 @@ Two kinds of scan, two kinds of label (in the normalised frame: metres, Z up, fa
   free-space samples along the outward normal (outside, 0) and samples slightly inside (1). A
   sample along the normal is dropped when it lies nearer to another part of the scan than to its
   own surface point (an arm next to the torso). Normals are the faces' (meshes) or the principal
-  direction of least spread of the nearest neighbours (point clouds), turned away from the
-  registered body wherever they point into it, so inconsistent windings and unoriented points
-  get the same outward side.
+  direction of least spread of the nearest neighbours (point clouds), flipped wherever they
+  oppose the normal of the nearest vertex of the registered body, so inconsistent windings and
+  unoriented points get the same outward side.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import dataclasses
 
 import numpy as np
 
-from gdna_cli.geometry import face_cross_products, sample_surface, unit_rows
+from gdna_cli.geometry import face_cross_products, sample_surface, unit_rows, vertex_normals
 
 
 @dataclasses.dataclass
@@ -37,6 +37,11 @@ def open_edge_fraction(faces: np.ndarray) -> float:
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
     _, counts = np.unique(edges, axis=0, return_counts=True)
     return float((counts != 2).sum() / max(len(counts), 1))
+
+
+def is_closed(faces: np.ndarray | None, config) -> bool:
+    """Whether a scan gets winding-number labels: a mesh with at most ``config.max_open_edges`` open edges."""
+    return faces is not None and open_edge_fraction(faces) <= config.max_open_edges
 
 
 def closed_targets(vertices: np.ndarray, faces: np.ndarray, surface: np.ndarray, near_sigmas: tuple[float, ...],
@@ -67,13 +72,14 @@ def point_cloud_normals(points: np.ndarray, neighbours: int) -> np.ndarray:
     return vecs[:, :, 0]
 
 
-def orient_outward(points: np.ndarray, normals: np.ndarray, body_vertices: np.ndarray) -> np.ndarray:
-    """Normals (N, 3) at points (N, 3) flipped where they point toward the nearest body vertex (Vb, 3)."""
+def orient_outward(points: np.ndarray, normals: np.ndarray, body_vertices: np.ndarray, body_normals: np.ndarray
+                   ) -> np.ndarray:
+    """Normals (N, 3) at points (N, 3) flipped where they oppose the outward normal (Vb, 3) of the nearest
+    body vertex (Vb, 3): clothes and skin face the way the body under them does."""
     from scipy.spatial import cKDTree
 
     _, nearest = cKDTree(body_vertices).query(points, workers=1)
-    away = points - body_vertices[nearest]
-    return np.where(((normals * away).sum(1) < 0)[:, None], -normals, normals)
+    return np.where(((normals * body_normals[nearest]).sum(1) < 0)[:, None], -normals, normals)
 
 
 def open_targets(surface: np.ndarray, normals: np.ndarray, outside_offsets: tuple[float, ...], inside_offset: float,
@@ -95,16 +101,16 @@ def open_targets(surface: np.ndarray, normals: np.ndarray, outside_offsets: tupl
     return LabelledPoints(pts, labels.astype(np.float32), "open")
 
 
-def scan_targets(vertices: np.ndarray, faces: np.ndarray | None, body_vertices: np.ndarray, config,
-                 rng: np.random.Generator) -> tuple[LabelledPoints, np.ndarray]:
+def scan_targets(vertices: np.ndarray, faces: np.ndarray | None, body_vertices: np.ndarray, body_faces: np.ndarray,
+                 config, rng: np.random.Generator) -> tuple[LabelledPoints, np.ndarray]:
     """The labelled points of a scan (normalised frame) and its surface samples (S, 3) used for them.
 
-    vertices (V, 3), faces (F, 3) or None (a point cloud); body_vertices (Vb, 3): the registered
-    body in the same frame; config: a :class:`gdna_cli.fit.latent.LatentFitConfig`.
+    vertices (V, 3), faces (F, 3) or None (a point cloud); body_vertices (Vb, 3), body_faces: the
+    registered body in the same frame; config: a :class:`gdna_cli.fit.latent.LatentFitConfig`.
     """
     if faces is not None:
         surface, face, _ = sample_surface(vertices, faces, config.surface_samples, rng)
-        if open_edge_fraction(faces) <= config.max_open_edges:
+        if is_closed(faces, config):
             return (closed_targets(vertices, faces, surface, config.near_sigmas, config.box_samples,
                                    config.box_padding, rng), surface)
         normals = unit_rows(face_cross_products(vertices, faces)[face])
@@ -112,5 +118,50 @@ def scan_targets(vertices: np.ndarray, faces: np.ndarray | None, body_vertices: 
         pick = rng.choice(len(vertices), min(config.surface_samples, len(vertices)), replace=False)
         surface = vertices[pick]
         normals = point_cloud_normals(vertices, config.normal_neighbours)[pick]
-    normals = orient_outward(surface, normals, body_vertices)
+    normals = orient_outward(surface, normals, body_vertices, vertex_normals(body_vertices, body_faces))
     return open_targets(surface, normals, config.outside_offsets, config.inside_offset, rng), surface
+
+
+class SpaceLabels:
+    """Inside/outside labels anywhere away from a scan's surface: what a probe of the model's own shape is
+    compared with (:mod:`gdna_cli.fit.latent`, the probe term).
+
+    A point within ``free_distance`` (m) of a surface sample gets no label (NaN: the near-surface
+    labels cover it). Farther away, closed scans label by the scan's winding number (1 inside, 0
+    outside); open scans and point clouds only label outside (0), where the point is also outside the
+    registered body; elsewhere no label. Winding numbers come from a lattice of ``spacing`` (m) over
+    the box, trilinear between nodes.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray | None, closed: bool, surface: np.ndarray,
+                 body_vertices: np.ndarray, body_faces: np.ndarray, free_distance: float, spacing: float,
+                 padding: float):
+        from scipy.spatial import cKDTree
+
+        from gdna_cli.geometry import winding_numbers
+
+        self.closed = closed
+        self.free_distance = free_distance
+        self.tree = cKDTree(surface)
+        self.lo = np.minimum(surface.min(0), body_vertices.min(0)) - padding
+        hi = np.maximum(surface.max(0), body_vertices.max(0)) + padding
+        self.spacing = spacing
+        n = np.maximum(np.ceil((hi - self.lo) / spacing).astype(int) + 1, 2)
+        axes = [self.lo[i] + spacing * np.arange(n[i]) for i in range(3)]
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        mesh_v, mesh_f = (vertices, faces) if closed else (body_vertices, body_faces)
+        self.grid = np.clip(winding_numbers(mesh_v, mesh_f, nodes), 0.0, 1.0).reshape(tuple(n))
+
+    def winding(self, points: np.ndarray) -> np.ndarray:
+        """(P,) trilinear winding numbers at points (P, 3); 0 outside the lattice."""
+        from scipy.ndimage import map_coordinates
+
+        return map_coordinates(self.grid, ((points - self.lo) / self.spacing).T, order=1, mode="constant", cval=0.0)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """(P,) labels in {0, 1} or NaN (no label) at points (P, 3)."""
+        far = self.tree.query(points, workers=1)[0] > self.free_distance
+        inside = self.winding(points) > 0.5
+        if self.closed:
+            return np.where(far, inside.astype(np.float64), np.nan)
+        return np.where(far & ~inside, 0.0, np.nan)

@@ -1,0 +1,339 @@
+"""The full fit (`gdna fit` without --body-only): labelled points, surface metrics, correspondence tracking,
+the latent fit on the tiny dev model end to end, its files, the poor-fit flag, `gdna eval fit`, bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from cli_helpers import assert_one_line_error, run
+
+from gdna_cli.fit.config import DEFAULT_STAGES, RegistrationConfig
+from gdna_cli.fit.latent import LatentFitConfig
+
+
+def write_ply(path, v, f):
+    import trimesh
+
+    trimesh.Trimesh(np.asarray(v), np.asarray(f), process=False).export(path)
+    return path
+
+
+def fast_registration() -> RegistrationConfig:
+    """Half the steps and one start pose (the benchmark measures the defaults)."""
+    stages = tuple(dataclasses.replace(s, steps=s.steps // 2) for s in DEFAULT_STAGES)
+    return dataclasses.replace(RegistrationConfig(), stages=stages, start_poses=("a-pose",), library_starts=0,
+                               yaws_deg=(0.0, 90.0, 180.0, 270.0))
+
+
+FAST_LATENT = LatentFitConfig(surface_samples=6000, box_samples=1000, score_points=1000, rounds=3, steps_per_round=5,
+                              points_per_round=1500, resolution=64, metric_samples=5000)
+
+
+@pytest.fixture(scope="module")
+def naked(body):
+    """A posed naked body (V, 3) in metres and its faces."""
+    betas = torch.tensor([[0.45, 0.6, 0.5, 0.55, 0.5, 0.5]])
+    rotvec = torch.zeros(1, body.num_bones, 3)
+    rotvec[0, 0, 2] = 0.3
+    rotvec[0, body.bone_index("LeftArm"), 1] = 0.4
+    verts = body.posed_vertices(betas, rotvec, torch.tensor([[0.05, -0.1, 0.0]]))[0].numpy()
+    return verts.astype(np.float64), body.faces.numpy()
+
+
+@pytest.fixture(scope="module")
+def model(dev_model_file):
+    from gdna_cli import api
+
+    return api.load_model(dev_model_file, device="cpu")
+
+
+@pytest.fixture(scope="module")
+def full(naked, model, tmp_path_factory):
+    """The naked body in centimetres, fitted with fast settings, and its files."""
+    from gdna_cli.fit.full import fit_loaded, write_fit
+    from gdna_cli.fit.scan import scan_from_arrays
+
+    v, f = naked
+    scan = scan_from_arrays(100.0 * v, f, fast_registration(), name="person.ply")
+    result = fit_loaded(scan, model.modelfile, model.model_id, registration_config=fast_registration(),
+                        config=FAST_LATENT, log=lambda m: None)
+    out = tmp_path_factory.mktemp("fit") / "out"
+    return result, write_fit(result, out), out
+
+
+# --------------------------------------------------------------------------------------
+# Labelled points
+# --------------------------------------------------------------------------------------
+
+
+def test_closed_targets_label_inside_and_outside_by_winding_numbers(naked):
+    from gdna_cli.fit.targets import open_edge_fraction, scan_targets
+
+    v, f = naked
+    assert open_edge_fraction(f) == 0.0
+    lp, surface = scan_targets(v, f, v, f, FAST_LATENT, np.random.default_rng(0))
+    assert lp.kind == "closed" and len(lp.points) == FAST_LATENT.surface_samples + FAST_LATENT.box_samples
+    assert set(np.unique(lp.labels)) == {0.0, 1.0}
+    near = lp.labels[: len(surface)]
+    assert 0.3 < near.mean() < 0.7  # offsets on both sides of the surface
+    assert lp.labels[len(surface):].mean() < 0.2  # most of the box is outside a body
+    # a point 2 cm inside along the inward normal of the belly is inside, 2 cm out is not
+    from gdna_cli.geometry import inside
+
+    belly = v[np.argmin(v[:, 1] + 10 * np.abs(v[:, 2] - np.median(v[:, 2])))]
+    assert inside(v, f, belly[None] + [[0, 0.02, 0]])[0] and not inside(v, f, belly[None] - [[0, 0.02, 0]])[0]
+
+
+def test_open_scans_get_surface_free_space_and_inside_labels(naked):
+    from gdna_cli.fit.targets import open_edge_fraction, scan_targets
+
+    v, f = naked
+    holed = f[np.random.default_rng(1).random(len(f)) > 0.02]  # 2% of the faces gone
+    assert open_edge_fraction(holed) > FAST_LATENT.max_open_edges
+    lp, surface = scan_targets(v, holed, v, f, FAST_LATENT, np.random.default_rng(0))
+    assert lp.kind == "open"
+    assert set(np.unique(lp.labels)) == {0.0, 0.5, 1.0}
+    assert (lp.labels == 0.5).sum() == len(surface)
+    from gdna_cli.geometry import inside
+
+    outside_pts = lp.points[lp.labels == 0.0]
+    inside_pts = lp.points[lp.labels == 1.0]
+    assert inside(v, f, outside_pts).mean() < 0.05  # free space along the outward normal is outside
+    assert inside(v, f, inside_pts).mean() > 0.9
+
+
+def test_point_cloud_normals_are_turned_the_way_the_body_faces():
+    from gdna_cli.fit.targets import orient_outward, point_cloud_normals
+
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(3000, 3))
+    radial = d / np.linalg.norm(d, axis=1, keepdims=True)
+    sphere = 0.3 * radial
+    n = orient_outward(sphere, point_cloud_normals(sphere, 12), 0.29 * radial, radial)  # a "body" just inside
+    assert ((n * radial).sum(1) > 0.9).mean() > 0.98
+
+
+# --------------------------------------------------------------------------------------
+# Surface metrics
+# --------------------------------------------------------------------------------------
+
+
+def test_surface_metrics_of_a_mesh_against_itself_and_a_shifted_copy(naked):
+    from gdna_cli.evaluate.surface import compare_surfaces, mesh_samples
+
+    v, f = naked
+    rng = np.random.default_rng(0)
+    scan = mesh_samples(v, f, 4000, rng)
+    same = compare_surfaces(scan, (v, f), v, f, 4000, rng, metres_per_unit=0.01)
+    assert same["scan_to_fit_mean_m"] < 1e-6 and same["fit_to_scan_mean_m"] < 1e-6
+    assert same["fscore"] == 1.0 and same["normal_consistency"] > 0.999
+    shifted = compare_surfaces(scan, (v, f), v + [0.0, 0.0, 0.005], f, 4000, rng, metres_per_unit=0.01)
+    assert 0.001 < shifted["scan_to_fit_mean_m"] < 0.005  # at most the shift, less where the surface is not flat
+    assert shifted["scan_to_fit_mean_units"] == pytest.approx(shifted["scan_to_fit_mean_m"] / 0.01, rel=1e-3)
+    far = compare_surfaces(scan, (v, f), v + [0.05, 0.05, 0.05], f, 4000, rng)
+    assert far["fscore"] < 0.3 < 0.5 < shifted["fscore"]
+
+
+def test_poor_fit_reasons_name_each_failed_check():
+    from gdna_cli.fit.full import poor_fit_reasons
+    from gdna_cli.fit.latent import LatentFit
+
+    config = LatentFitConfig()
+    good = {"scan_to_fit_mean_m": 0.008, "fit_to_scan_mean_m": 0.009, "fscore": 0.7}
+    latent = LatentFit(np.zeros(4), np.zeros(6), np.zeros((31, 3)), np.zeros(3), 0.1, "prior mean", 1.0,
+                       [{"found": [0.99]}], 1.0)
+    assert poor_fit_reasons(good, latent, config, 15) == []
+    bad = {"scan_to_fit_mean_m": 0.1, "fit_to_scan_mean_m": 0.009, "fscore": 0.1}
+    far = dataclasses.replace(latent, code_sd=5.0, history=[{"found": [0.5]}])
+    reasons = poor_fit_reasons(bad, far, config, 15)
+    assert len(reasons) == 4 and "scan-to-fit distance 100.0 mm" in reasons[0] and "F-score" in reasons[1]
+    assert "50%" in reasons[2] and "5.0 prior sd" in reasons[3]
+
+
+# --------------------------------------------------------------------------------------
+# Correspondences and the code
+# --------------------------------------------------------------------------------------
+
+
+def test_code_coordinates_round_trip_and_off_span_part_is_orthogonal(model):
+    from gdna_cli.fit.latent import code_from_eps, eps_from_code, off_span, tensor_prior
+
+    prior = tensor_prior(model.modelfile, "cpu")
+    codes = model.modelfile.train_latents["z_shape"]
+    eps = eps_from_code(prior, codes)
+    assert torch.allclose(code_from_eps(prior, eps), codes, atol=1e-5)  # training codes lie in the span
+    off = off_span(prior, torch.randn(3, codes.shape[1]))
+    assert torch.allclose(off @ prior["basis"].T, torch.zeros(3, len(prior["scale"])), atol=1e-5)
+
+
+def test_canonical_to_posed_is_the_training_transform(body):
+    from gdna_cli.fit.latent import canonical_to_posed
+
+    betas = torch.tensor([[0.3, 0.6, 0.5, 0.5, 0.7, 0.4]])
+    rotvec = 0.2 * torch.randn(1, body.num_bones, 3, generator=torch.Generator().manual_seed(0))
+    transl = torch.tensor([[0.1, 0.2, -0.3]])
+    rest = body.rest(betas)
+    expected = body.bone_transforms(rest.joints, rotvec, transl) @ torch.linalg.inv(body.canonical_transforms(rest.joints))
+    assert torch.allclose(canonical_to_posed(body, rest.joints, rotvec, transl), expected, atol=1e-5)
+
+
+def test_tracked_roots_follow_a_pose_change_to_the_new_search(model, body):
+    """Newton steps from the roots of one pose converge to the roots a fresh search finds at a nearby pose."""
+    from gdna_cli.fit.latent import canonical_to_posed, search, track
+
+    m = model.modelfile.model
+    betas = torch.full((1, 6), 0.5)
+    z = model.modelfile.train_latents["z_shape"][:1]
+    rest = body.rest(betas)
+    rotvec = torch.zeros(1, body.num_bones, 3)
+    verts = body.posed_vertices(betas, rotvec)[0]
+    x = verts[torch.randperm(len(verts), generator=torch.Generator().manual_seed(0))[:300]][None]
+    t0 = canonical_to_posed(body, rest.joints, rotvec, torch.zeros(1, 3))
+    roots = search(m, x, t0, betas, z)
+    moved = rotvec.clone()
+    moved[0, body.bone_index("LeftArm"), 1] = 0.05
+    moved[0, 0, 2] = 0.03
+    t1 = canonical_to_posed(body, rest.joints, moved, torch.tensor([[0.01, 0.0, 0.0]]))
+    with torch.no_grad():
+        first_residual = track(m, roots, t1, betas, z)[1]
+        for _ in range(4):
+            roots.x = track(m, roots, t1, betas, z)[0]
+        residual = track(m, roots, t1, betas, z)[1]
+    assert first_residual.median() > 5e-3  # the pose change moved the points ~1 cm
+    # most rows converge; the few that run off (a second candidate near a bone boundary) are dropped by the fit
+    assert residual.median() < 1e-4 and (residual < 1e-3).float().mean() > 0.9
+
+
+# --------------------------------------------------------------------------------------
+# End to end on the dev model
+# --------------------------------------------------------------------------------------
+
+
+def test_full_fit_writes_every_output_with_sane_metrics(full):
+    from gdna_cli.formats.avatar import read_avatar
+    from gdna_cli.formats.meshes import read_mesh
+
+    result, written, out = full
+    assert [p.name for p in written] == ["fitted.ply", "avatar.ply", "body.ply", "body.npz", "overlay.png",
+                                         "metrics.json"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["units"] == "cm" and m["metres_per_unit"] == pytest.approx(0.01) and m["targets"] == "closed"
+    for side in ("fit", "body_only"):
+        s = m[side]
+        assert all(np.isfinite(v) for v in s.values())
+        assert 0 <= s["fscore"] <= 1 and 0 <= s["normal_consistency"] <= 1
+        assert s["scan_to_fit_mean_units"] == pytest.approx(s["scan_to_fit_mean_m"] * 100, rel=1e-3)
+    assert m["body_only"]["scan_to_fit_mean_m"] < 0.02  # the registration of a naked body
+    assert m["fit"]["scan_to_fit_mean_m"] < 0.15  # the dev model is coarse, but a person
+    for stage in ("register", "targets", "latent", "mesh", "metrics", "overlay", "total"):
+        assert m["seconds"][stage] >= 0
+    assert isinstance(m["poor_fit"], bool) and isinstance(m["poor_fit_reasons"], list)
+    # fitted.ply is in the scan's frame and units (centimetres): it overlaps the scan
+    v, _, _ = read_mesh(out / "fitted.ply")
+    scan_v = result.registration.scan.vertices
+    centre = lambda x: (x.min(0) + x.max(0)) / 2  # noqa: E731
+    assert np.abs(centre(v) - centre(scan_v)).max() < 15.0  # within 15 cm (the dev model is a coarse blob)
+    assert 120 < np.ptp(v[:, 2]) < 220
+    avatar = read_avatar(out / "avatar.ply")
+    assert avatar.weights.shape == (len(avatar.vertices), 31) and np.allclose(avatar.z_shape, result.latent.z_shape)
+
+
+def test_latent_loss_decreases(full):
+    result, *_ = full
+    history = result.latent.history
+    winner = history[0]["labels"].index(result.latent.label)
+    assert result.latent.loss < history[0]["loss_start"][winner]
+    assert all(r["data"][0] < r["data_start"][0] + 0.05 for r in history[1:])
+
+
+def test_fitted_avatar_reposes_to_a_library_pose_as_a_valid_glb(full, tmp_path):
+    result, _, out = full
+    code, text = run("repose", out / "avatar.ply", "--pose", "walk", "--format", "glb", "--out", tmp_path / "walk")
+    assert code == 0, text
+    glb = tmp_path / "walk" / "avatar_walk.glb"
+    assert glb.is_file() and glb.stat().st_size > 1000
+    from test_gltf import khronos_validate
+
+    issues = khronos_validate(glb)
+    assert issues["numErrors"] == 0, issues["messages"][:5]
+
+
+def test_a_cube_is_fitted_but_said_to_be_poor(model, capsys):
+    import trimesh
+
+    from gdna_cli.fit.full import fit_loaded
+    from gdna_cli.fit.scan import notice, scan_from_arrays
+
+    cube = trimesh.creation.box((0.8, 0.8, 1.7)).subdivide().subdivide().subdivide()
+    scan = scan_from_arrays(cube.vertices, cube.faces, fast_registration(), name="cube.ply")
+    result = fit_loaded(scan, model.modelfile, model.model_id, registration_config=fast_registration(),
+                        config=FAST_LATENT, log=notice)
+    assert result.poor and result.metrics["poor_fit"]
+    assert any("distance" in r for r in result.metrics["poor_fit_reasons"])
+    assert "poor fit:" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------
+# Bad input and the CLI
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("content, needle", [
+    (b"", "the file is empty"),
+    (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+     b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
+     "only 3 points"),
+    (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+     b"element face 1\nproperty list uchar int vertex_indices\nend_header\nnan 0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
+     "NaN"),
+])
+def test_bad_scans_are_one_line_and_exit_2_before_any_work(tmp_path, content, needle, dev_model_file):
+    path = tmp_path / "scan.ply"
+    path.write_bytes(content)
+    code, out = run("fit", path, "--out", tmp_path / "o", "--model", dev_model_file)
+    assert_one_line_error(code, out, needle)
+    assert not (tmp_path / "o").exists()
+
+
+def test_fit_needs_out_and_a_valid_model(tmp_path, naked):
+    path = write_ply(tmp_path / "s.ply", *naked)
+    assert_one_line_error(*run("fit", path), "--out DIR is required")
+    assert_one_line_error(*run("fit", path, "--out", tmp_path / "o", "--model", tmp_path / "none.pt"),
+                          "no such model file")
+    assert_one_line_error(*run("fit", path, "--out", tmp_path / "o", "--units", "furlong"), "--units")
+
+
+def test_eval_fit_refuses_a_folder_without_scans(tmp_path, dev_model_file):
+    assert_one_line_error(*run("eval", "fit", tmp_path / "nothing", "--model", dev_model_file), "no such dataset folder")
+    assert_one_line_error(*run("eval", "fit", tmp_path, "--model", dev_model_file), "no scans/ folder")
+
+
+def test_summary_gives_mean_and_median_per_metric():
+    from gdna_cli.evaluate.fit_command import METRICS, summarise
+
+    def doc(d):
+        side = {key: d for key, _, _ in METRICS}
+        return {"fit": side, "body_only": {k: 2 * v for k, v in side.items()}, "seconds": {"total": 10 * d}}
+
+    s = summarise({"a": doc(1.0), "b": doc(2.0), "c": doc(6.0)})
+    assert s["fit"]["chamfer_m"] == {"mean": 3.0, "median": 2.0}
+    assert s["body_only"]["fscore"] == {"mean": 6.0, "median": 4.0}
+    assert s["seconds"]["total"] == {"mean": 30.0, "median": 20.0, "max": 60.0}
+
+
+@pytest.mark.slow
+def test_cli_fit_and_eval_fit_on_a_dataset_folder(tmp_path, naked, dev_model_file):
+    """The defaults, end to end: gdna eval fit fits the folder (resumable) and writes fit_eval.json."""
+    (tmp_path / "data" / "scans").mkdir(parents=True)
+    write_ply(tmp_path / "data" / "scans" / "a.ply", *naked)
+    code, out = run("eval", "fit", tmp_path / "data", "--model", dev_model_file, "--out", tmp_path / "e")
+    assert code == 0, out
+    doc = json.loads((tmp_path / "e" / "fit_eval.json").read_text())
+    assert doc["scans"] == 1 and set(doc["summary"]) == {"fit", "body_only", "seconds"}
+    assert (tmp_path / "e" / "a" / "fitted.ply").is_file()
+    again = run("eval", "fit", tmp_path / "data", "--model", dev_model_file, "--out", tmp_path / "e")
+    assert again[0] == 0 and "body only" in again[1]
