@@ -171,7 +171,8 @@ def test_code_coordinates_round_trip_and_off_span_part_is_orthogonal(model):
 
 
 def test_canonical_to_posed_is_the_training_transform(body):
-    from gdna_cli.fit.latent import canonical_to_posed
+    from gdna_cli.fit.latent import canonical_to_posed, canonical_to_posed_root
+    from gdna_cli.rotations import rotvec_to_matrix
 
     betas = torch.tensor([[0.3, 0.6, 0.5, 0.5, 0.7, 0.4]])
     rotvec = 0.2 * torch.randn(1, body.num_bones, 3, generator=torch.Generator().manual_seed(0))
@@ -179,6 +180,14 @@ def test_canonical_to_posed_is_the_training_transform(body):
     rest = body.rest(betas)
     expected = body.bone_transforms(rest.joints, rotvec, transl) @ torch.linalg.inv(body.canonical_transforms(rest.joints))
     assert torch.allclose(canonical_to_posed(body, rest.joints, rotvec, transl), expected, atol=1e-5)
+    root = rotvec_to_matrix(rotvec[:, 0])
+    assert torch.allclose(canonical_to_posed_root(body, rest.joints, root, rotvec, transl), expected, atol=1e-5)
+    # the root rotation's gradient is finite at any angle, the identity and a half turn included
+    for angle in (0.0, 3.14159):
+        delta = torch.zeros(1, 3, requires_grad=True)
+        r0 = rotvec_to_matrix(torch.tensor([[0.0, 0.0, angle]]))
+        canonical_to_posed_root(body, rest.joints, rotvec_to_matrix(delta) @ r0, rotvec, transl).sum().backward()
+        assert torch.isfinite(delta.grad).all()
 
 
 def test_tracked_roots_follow_a_pose_change_to_the_new_search(model, body):

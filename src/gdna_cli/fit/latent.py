@@ -66,7 +66,9 @@ class LatentFitConfig:
     steps_per_round: int = 15  # ours: tracked Adam steps between searches
     points_per_round: int = 4_000  # ours: labelled points per round (fresh each round)
     lr_latent: float = 0.1  # ours: Adam step of eps (prior standard deviations)
-    lr_betas: float = 0.01  # ours: as the registration's refine stage
+    # ours: a third of the registration's refine stage: 0.01 moved the height value of tune scans by 0.17 (the
+    # size warp taken for a shape control) where the registration had it right
+    lr_betas: float = 0.003
     lr_pose: float = 0.01  # ours: as the registration's refine stage (rad)
     lr_rot: float = 0.005  # ours: as the registration's refine stage (rad)
     lr_transl: float = 0.003  # ours: as the registration's refine stage (m)
@@ -130,9 +132,14 @@ class LatentState:
         return LatentState(t(self.eps), t(self.off), t(self.betas), t(self.pose), t(self.rot0), t(self.delta),
                            t(self.transl), [self.labels[i] for i in idx])
 
+    def root(self) -> torch.Tensor:
+        """(B, 3, 3) the root rotation exp(delta) rot0."""
+        return rotvec_to_matrix(self.delta) @ self.rot0
+
     def rotvec(self) -> torch.Tensor:
-        """(B, J, 3): the pose with the root's rotation vector (the pose-file convention)."""
-        root = matrix_to_rotvec(rotvec_to_matrix(self.delta) @ self.rot0)
+        """(B, J, 3): the pose with the root's rotation vector (the pose-file convention; not for gradients:
+        the rotation-to-vector map has none that are safe everywhere)."""
+        root = matrix_to_rotvec(self.root())
         return torch.cat([root[:, None], self.pose[:, 1:]], 1)
 
 
@@ -184,6 +191,24 @@ def canonical_to_posed(body: BodyModel, joints: torch.Tensor, rotvec: torch.Tens
     return posed @ rigid_inverse(canon)
 
 
+def canonical_to_posed_root(body: BodyModel, joints: torch.Tensor, root: torch.Tensor, pose: torch.Tensor,
+                            transl: torch.Tensor) -> torch.Tensor:
+    """:func:`canonical_to_posed` with the root rotation as a matrix root (B, 3, 3) (differentiable everywhere);
+    pose: (B, J, 3) local rotations (the root entry is ignored).
+
+    The root turns the whole posed body about the posed root head h0 + t: A = G A', A' the transforms
+    with no root rotation, G = [R | c - R c], c = h0 + t.
+    """
+    pose0 = torch.cat([torch.zeros_like(pose[:, :1]), pose[:, 1:]], 1)
+    unrooted = canonical_to_posed(body, joints, pose0, transl)
+    c = joints[:, 0] + transl
+    g = torch.zeros_like(unrooted[:, 0])
+    g[:, :3, :3] = root
+    g[:, :3, 3] = c - (root @ c[..., None])[..., 0]
+    g[:, 3, 3] = 1.0
+    return g[:, None] @ unrooted
+
+
 def rigid_inverse(m: torch.Tensor) -> torch.Tensor:
     """Inverses (..., 4, 4) of rigid transforms (..., 4, 4)."""
     rt = m[..., :3, :3].transpose(-1, -2)
@@ -221,6 +246,8 @@ def search(model, x_posed: torch.Tensor, transforms: torch.Tensor, betas: torch.
     grid = deformer.build_skinning_grid(weights_fn, transforms, model.box_min, model.box_max, model.config.skinning_grid)
     roots = deformer.search_roots(x_posed, transforms, model.init_bones, deformer.grid_blended_fn(grid), model.broyden)
     keep = deformer.unique_roots(roots.x, roots.valid, model.config.duplicate_root_tol)
+    # a singular Broyden estimate (inf) would turn the tracked step and, through 0 * inf, every gradient to NaN
+    keep &= torch.isfinite(roots.jac_inv).flatten(-2).all(-1) & torch.isfinite(roots.x).all(-1)
     b, n, k = keep.nonzero(as_tuple=True)
     return TrackedRoots(roots.x[b, n, k], roots.jac_inv[b, n, k], b, n, k, x_posed[b, n])
 
@@ -354,25 +381,33 @@ GENERATOR_CHUNK = 16
 @dataclasses.dataclass
 class Context:
     """What every step of a fit shares: the model, the body, the prior (mean (Z,), basis (K, Z), scale (K,)),
-    the registration's betas0 (1, 6), rotvec0 (1, J, 3), and the rest joints linear in betas: joints0
-    (1, J, 3), djoints (1, 6, J, 3)."""
+    the registration's betas0 (1, 6) and rotvec0 (1, J, 3), and the rest joints linear in betas around
+    each round's start (:meth:`linearise`): lin_betas (B, 6), joints0 (B, J, 3), djoints (B, 6, J, 3)."""
 
     model: torch.nn.Module
     body: BodyModel
     prior: dict
     betas0: torch.Tensor
     rotvec0: torch.Tensor
-    joints0: torch.Tensor
-    djoints: torch.Tensor
     config: LatentFitConfig
+    lin_betas: torch.Tensor | None = None
+    joints0: torch.Tensor | None = None
+    djoints: torch.Tensor | None = None
+
+    def linearise(self, betas: torch.Tensor) -> None:
+        """Re-take the rest joints' linearisation at betas (B, 6) (Anny's exact joints there)."""
+        from gdna_cli.fit.register import linearise
+
+        lin = linearise(self.body, betas.detach().cpu(), self.config.betas_fd_step)
+        device = betas.device
+        self.lin_betas, self.joints0, self.djoints = betas.detach().clone(), lin.joints0.to(device), lin.djoints.to(device)
 
     def joints(self, betas: torch.Tensor) -> torch.Tensor:
         """Rest joints (B, J, 3) of betas (B, 6)."""
-        return self.joints0 + torch.einsum("bk,bkjc->bjc", betas - self.betas0,
-                                           self.djoints.expand(len(betas), -1, -1, -1))
+        return self.joints0 + torch.einsum("bk,bkjc->bjc", betas - self.lin_betas, self.djoints)
 
     def transforms(self, state: LatentState) -> torch.Tensor:
-        return canonical_to_posed(self.body, self.joints(state.betas), state.rotvec(), state.transl)
+        return canonical_to_posed_root(self.body, self.joints(state.betas), state.root(), state.pose, state.transl)
 
     def code(self, state: LatentState) -> torch.Tensor:
         return code_from_eps(self.prior, state.eps, state.off if self.config.off_span_sd > 0 else None)
@@ -496,7 +531,7 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
         opt.step()
         with torch.no_grad():
             state.betas.clamp_(0.0, 1.0)
-        roots.x = new_x.detach()
+        roots.x = torch.where(torch.isfinite(new_x).all(-1, keepdim=True), new_x.detach(), roots.x)
     for p, _ in groups:
         p.requires_grad_(False)
     with torch.no_grad():
@@ -517,8 +552,6 @@ def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarra
     scan (:class:`gdna_cli.fit.targets.SpaceLabels`) for the probe term (None, or ``config.probe_points``
     0: no probes). Runs on the model's device.
     """
-    from gdna_cli.fit.register import linearise
-
     start = time.perf_counter()
     model = modelfile.model
     device = model.box_min.device
@@ -528,9 +561,8 @@ def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarra
     betas0 = torch.as_tensor(betas, dtype=torch.float32, device=device)[None]
     rotvec0 = torch.as_tensor(rotvec, dtype=torch.float32, device=device)[None]
     transl0 = torch.as_tensor(transl, dtype=torch.float32, device=device)[None]
-    lin = linearise(body, betas0.cpu(), config.betas_fd_step)
-    ctx = Context(model, body, tensor_prior(modelfile, device), betas0, rotvec0, lin.joints0.to(device),
-                  lin.djoints.to(device), config)
+    ctx = Context(model, body, tensor_prior(modelfile, device), betas0, rotvec0, config)
+    ctx.linearise(betas0)
     pick = torch.randperm(len(pool), generator=gen)[: config.score_points].to(device)
     t0 = canonical_to_posed(body, ctx.joints(betas0), rotvec0, transl0)
     eps, names = start_candidates(modelfile, model, pool[pick][None], pool_labels[pick], t0, betas0,
@@ -545,6 +577,7 @@ def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarra
     for r in range(config.rounds):
         pick = torch.randperm(len(pool), generator=gen)[: config.points_per_round].to(device)
         x = pool[pick][None].expand(len(state.labels), -1, -1).contiguous()
+        ctx.linearise(state.betas)
         probes = None if lattice is None else draw_probes(ctx, state, lattice, space, gen)
         steps = config.candidate_steps if len(state.labels) > 1 else config.steps_per_round
         record, total = run_round(ctx, state, x, pool_labels[pick], config.lr_decay ** r, steps, probes)
