@@ -53,14 +53,14 @@ def model(dev_model_file):
 
 @pytest.fixture(scope="module")
 def full(naked, model, tmp_path_factory):
-    """The naked body in centimetres, fitted with fast settings, and its files."""
-    from gdna_cli.fit.full import fit_loaded, write_fit
-    from gdna_cli.fit.scan import scan_from_arrays
+    """The naked body in centimetres, fitted through the API with fast settings, and its files."""
+    from gdna_cli import api
+    from gdna_cli.fit.full import FittedScan, write_fit
 
     v, f = naked
-    scan = scan_from_arrays(100.0 * v, f, fast_registration(), name="person.ply")
-    result = fit_loaded(scan, model.modelfile, model.model_id, registration_config=fast_registration(),
-                        config=FAST_LATENT, log=lambda m: None)
+    result = api.fit((100.0 * v, f), body_only=False, model=model, config=fast_registration(), latent_config=FAST_LATENT,
+                     verbose=False)
+    assert isinstance(result, FittedScan)
     out = tmp_path_factory.mktemp("fit") / "out"
     return result, write_fit(result, out), out
 

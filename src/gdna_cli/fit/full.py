@@ -117,7 +117,7 @@ def to_scan(reg: Registration, points: np.ndarray, normals: np.ndarray | None = 
 
 
 def labelled_points(reg: Registration, config: LatentFitConfig, registration_config: RegistrationConfig,
-                    rng: np.random.Generator):
+                    rng: np.random.Generator, log: Callable[[str], None] = notice):
     """The scan's labelled points in the normalised frame (:func:`gdna_cli.fit.targets.scan_targets`),
     less those farther than ``config.max_body_distance`` from the registered body, and the labels of
     space away from the scan (:class:`gdna_cli.fit.targets.SpaceLabels`; None without probes)."""
@@ -136,7 +136,7 @@ def labelled_points(reg: Registration, config: LatentFitConfig, registration_con
                             config.box_padding)
     near = cKDTree(body).query(labelled.points, workers=1)[0] <= config.max_body_distance
     if near.mean() < config.poor_found:
-        notice(f"{reg.scan.path.name}: {100 * (1 - near.mean()):.0f}% of the scan lies farther than "
+        log(f"{reg.scan.path.name}: {100 * (1 - near.mean()):.0f}% of the scan lies farther than "
                f"{config.max_body_distance:g} m from the registered body; left out of the fit")
     if near.sum() < registration_config.min_points:
         raise GdnaError(f"{reg.scan.path.name}: almost nothing of the scan lies near the registered body; "
@@ -234,7 +234,7 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
     lap("register")
     rng = np.random.default_rng(config.seed)
     body = load_body_model("cpu")
-    labelled, space = labelled_points(reg, config, registration_config, rng)
+    labelled, space = labelled_points(reg, config, registration_config, rng, log)
     lap("targets")
     bars.start("fit latent", config.rounds)
     latent = fit_latent(modelfile, body, labelled.points, labelled.labels, reg.betas, reg.rotvec, reg.transl, config,

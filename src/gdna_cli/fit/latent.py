@@ -4,22 +4,28 @@ model's posed occupancy explains a scan (``gdna fit`` without ``--body-only``; i
 The fit starts from the body registration (:mod:`gdna_cli.fit.register`) in the normalised frame
 (metres, Z up, facing -Y: the model's posed frame) and optimises, per candidate start,
 
-- the shape code in the span of the training codes, ``z = mean + (eps * scale) @ basis`` (the PCA
-  latent prior of :mod:`gdna_cli.model.prior`), whose Mahalanobis term ``|eps|^2`` keeps the code
-  where the model has seen people;
-- the betas (through the rest joints, linearised as the registration does, and the size warp);
+- the shape code ``z = mean + (eps * scale) @ basis + off``: eps in the span of the training codes
+  (the PCA latent prior of :mod:`gdna_cli.model.prior`), off orthogonal to it; the Mahalanobis term
+  ``|eps|^2 + |off / off_span_sd|^2`` keeps the code where the model has seen people;
+- the betas (through the rest joints, linear in betas around each round's start, and the size warp);
 - the local rotations, a rotation of the whole body about its root and a translation.
 
-Data term: binary cross-entropy of the posed occupancy (max over the canonical correspondences
-found by the deformer) against the labels of :mod:`gdna_cli.fit.targets`. The correspondences are
-searched once per round (the Fast-SNARF grid search) and then *tracked*: at every step each root
-takes one Newton step ``x <- x - J^-1 (d(x) - x')`` with the search's inverse Jacobian, which is
-also what carries the implicit gradient of the root to the pose, betas and code. So a step costs
-the skinning and occupancy networks on the tracked roots and the generator, not a new search.
+Data terms: the binary cross-entropy of the posed occupancy (the max over the canonical
+correspondences the deformer finds) at the labelled points of :mod:`gdna_cli.fit.targets`, and of
+the canonical occupancy at *probes*: canonical points where the model is inside or near its own
+surface, posed by its skinning, labelled by the scan away from its surface
+(:class:`gdna_cli.fit.targets.SpaceLabels`). The first sees where the scan is, the second where the
+model has material the scan has not.
+
+The correspondences are searched once per round (the Fast-SNARF grid search) and then *tracked*:
+at every step each root takes one Newton step ``x <- x - J^-1 (d(x) - x')`` with the search's
+inverse Jacobian, which is also what carries the implicit gradient of the root to the pose, betas
+and code. So a step costs the skinning and occupancy networks on the tracked roots and the
+generator, not a new search.
 
 Candidates: the prior mean and the training codes that explain the scan best at the registered
-pose (``nearest_codes``), batched; after ``prune_round`` rounds only the one with the lowest loss
-goes on. Shapes: B candidates, N points, M tracked roots, J bones, K prior directions, Z code size.
+pose (``nearest_codes``), batched for ``prune_round`` short rounds; then only the one with the lowest
+loss goes on. Shapes: B candidates, N points, M tracked roots, J bones, K prior directions, Z code size.
 """
 
 from __future__ import annotations
@@ -78,10 +84,6 @@ class LatentFitConfig:
     # its Mahalanobis term |off / off_span_sd|^2 has weight_prior too.
     off_span_sd: float = 0.0
     lr_off_span: float = 0.01  # ours: Adam step of the off-span part (code units)
-    # ours: the generator linear in eps around each round's start (forward differences of linear_step sd,
-    # one batch of K + 1 codes per round) instead of its exact value and gradient at every step
-    linear_generator: bool = False
-    linear_step: float = 0.25
     weight_pose: float = 1.0  # ours: squared change (rad^2) of the local rotations from the registration's
     weight_betas: float = 0.1  # ours: squared change of the betas from the registration's
     betas_fd_step: float = 0.05  # as RegistrationConfig.betas_fd_step
@@ -341,39 +343,6 @@ def tensor_prior(modelfile, device) -> dict:
 
 
 # --------------------------------------------------------------------------------------
-# The generator, exact or linear in the code
-# --------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class LinearVolume:
-    """The feature volume linear in eps around eps0 (B, K): v0 (B, C, D, H, W) + (eps - eps0) . dv (B, K, C, D, H, W)."""
-
-    eps0: torch.Tensor
-    v0: torch.Tensor
-    dv: torch.Tensor
-
-    def __call__(self, eps: torch.Tensor) -> torch.Tensor:
-        return self.v0 + torch.einsum("bk,bkcdhw->bcdhw", eps - self.eps0, self.dv)
-
-
-@torch.no_grad()
-def linear_volume(model, prior: dict, eps: torch.Tensor, off: torch.Tensor, step: float) -> LinearVolume:
-    """Forward differences of the generator along each prior direction (``step`` sd), one batch of B (K + 1) codes."""
-    b, k = eps.shape
-    shifted = eps[:, None] + step * torch.eye(k, device=eps.device)[None]  # (B, K, K)
-    codes = code_from_eps(prior, torch.cat([eps[:, None], shifted], 1).reshape(-1, k),
-                          off.repeat_interleave(k + 1, 0))
-    vol = torch.cat([model.features(codes[i:i + GENERATOR_CHUNK]) for i in range(0, len(codes), GENERATOR_CHUNK)])
-    vol = vol.reshape(b, k + 1, *vol.shape[1:])
-    return LinearVolume(eps.detach().clone(), vol[:, 0], (vol[:, 1:] - vol[:, :1]) / step)
-
-
-# Codes per generator call when linearising (a (16, 32, 16, 32) float volume is 1 MB).
-GENERATOR_CHUNK = 16
-
-
-# --------------------------------------------------------------------------------------
 # The fit
 # --------------------------------------------------------------------------------------
 
@@ -396,11 +365,12 @@ class Context:
 
     def linearise(self, betas: torch.Tensor) -> None:
         """Re-take the rest joints' linearisation at betas (B, 6) (Anny's exact joints there)."""
-        from gdna_cli.fit.register import linearise
+        from gdna_cli.fit.register import linearise_unique
 
-        lin = linearise(self.body, betas.detach().cpu(), self.config.betas_fd_step)
+        lin = linearise_unique(self.body, betas.detach().cpu(), self.config.betas_fd_step)
         device = betas.device
-        self.lin_betas, self.joints0, self.djoints = betas.detach().clone(), lin.joints0.to(device), lin.djoints.to(device)
+        self.lin_betas = betas.detach().clone()
+        self.joints0, self.djoints = lin.joints0.contiguous().to(device), lin.djoints.contiguous().to(device)
 
     def joints(self, betas: torch.Tensor) -> torch.Tensor:
         """Rest joints (B, J, 3) of betas (B, 6)."""
@@ -480,20 +450,18 @@ def probe_loss(model, probes: Probes, betas: torch.Tensor, volume: torch.Tensor)
 
 
 def step_losses(ctx: Context, state: LatentState, roots: TrackedRoots, labels: torch.Tensor, shape: tuple[int, int, int],
-                volume: Callable[[torch.Tensor], torch.Tensor] | None, probes: Probes | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                probes: Probes | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(B,) total and data losses, the tracked roots (M, 3) and (B,) the share of points with a root.
 
-    labels: (N,); shape: (B, N, K) of the round's search; volume: eps -> (B, C, D, H, W) (a
-    :class:`LinearVolume`) or None for the exact generator; probes: the round's probes or None.
-    The data loss is the near-surface BCE plus ``weight_probe`` x the probes' BCE.
+    labels: (N,); shape: (B, N, K) of the round's search; probes: the round's probes or None. The data
+    loss is the near-surface BCE plus ``weight_probe`` x the probes' BCE.
     """
     model = ctx.model
     transforms = ctx.transforms(state)
     z = ctx.code(state)
     new_x, residual = track(model, roots, transforms, state.betas, z)
     keep = residual < ctx.config.track_tolerance
-    vol = model.features(z) if volume is None else volume(state.eps)
+    vol = model.features(z)
     logits = point_logits(model, roots, new_x, keep, state.betas, vol, shape)
     data, found = data_loss(logits, labels, model.config.invalid_logit)
     if probes is not None:
@@ -515,8 +483,6 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
         groups.append((state.off, c.lr_off_span))
     with torch.no_grad():
         roots = search(ctx.model, x, ctx.transforms(state), state.betas, ctx.code(state))
-        volume = (linear_volume(ctx.model, ctx.prior, state.eps, state.off, c.linear_step)
-                  if c.linear_generator and state.eps.shape[1] > 0 else None)
     shape = (x.shape[0], x.shape[1], ctx.model.init_bones.numel())
     for p, _ in groups:
         p.requires_grad_(True)
@@ -524,7 +490,7 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
     first = None
     for _ in range(steps):
         opt.zero_grad()
-        total, data, new_x, _ = step_losses(ctx, state, roots, labels, shape, volume, probes)
+        total, data, new_x, _ = step_losses(ctx, state, roots, labels, shape, probes)
         if first is None:
             first = (total.detach().clone(), data.detach().clone())
         total.sum().backward()
@@ -535,7 +501,7 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
     for p, _ in groups:
         p.requires_grad_(False)
     with torch.no_grad():
-        total, data, _, found = step_losses(ctx, state, roots, labels, shape, None, probes)
+        total, data, _, found = step_losses(ctx, state, roots, labels, shape, probes)
     record = {"labels": list(state.labels), "loss_start": first[0].tolist(), "loss": total.tolist(),
               "data_start": first[1].tolist(), "data": data.tolist(), "found": found.tolist()}
     return record, total
