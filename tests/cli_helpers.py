@@ -5,7 +5,7 @@ from typer.testing import CliRunner
 from gdna_cli.cli import app
 
 runner = CliRunner()
-ERROR_PREFIX = "gdna: error:"  # cli.fail; commands not built yet print "gdna <command>: not built yet ..."
+ERROR_PREFIX = "gdna: error:"  # cli.fail
 
 
 def run(*args):

@@ -25,9 +25,9 @@ def test_console_script_help():
     assert out.returncode == 0 and "repose" in out.stdout
 
 
-def test_fit_without_body_only_says_not_built_and_exits_2(tmp_path):
+def test_fit_of_a_missing_scan_is_one_line_and_writes_nothing(tmp_path):
     code, out = run("fit", str(tmp_path / "scan.ply"), "--out", str(tmp_path / "o"))
-    assert_one_line_error(code, out, "not built yet", prefix="gdna fit (latent fitting;")
+    assert_one_line_error(code, out, "no such scan file")
     assert not (tmp_path / "o").exists()
 
 
@@ -85,8 +85,8 @@ def test_train_bad_input(tmp_path):
     assert_one_line_error(*run("train", str(tmp_path / "nope"), "--out", str(tmp_path / "r")), "no such dataset folder")
     assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "fine"),
                           "choose coarse, detail or all")
-    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "detail"), "not built yet",
-                          prefix="gdna train --stage detail:")
+    assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--stage", "detail"),
+                          "--stage detail needs --model")
     bad = tmp_path / "bad.toml"
     bad.write_text("[train]\nwhat = 1\n")
     assert_one_line_error(*run("train", str(tmp_path), "--out", str(tmp_path / "r"), "--config", str(bad)), "unknown key 'what'")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -71,7 +72,8 @@ poses_app = typer.Typer(
 )
 app.add_typer(poses_app, name="poses")
 eval_app = typer.Typer(
-    help="Evaluate a model: generation (samples against held-out people).",
+    help="Evaluate a model: generation (samples against held-out people), detail (normal maps against held-out "
+    "scans), fit (scans fitted, against --body-only).",
     no_args_is_help=True,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
@@ -110,14 +112,6 @@ def user_errors(func: Callable) -> Callable:
     return wrapper
 
 
-def not_built(command: str, issue: str) -> None:
-    typer.echo(f"gdna {command}: not built yet (lands with {issue}); nothing was done.", err=True)
-    raise typer.Exit(EXIT_USER_ERROR)
-
-
-_PENDING = {"context_settings": {"allow_extra_args": True, "ignore_unknown_options": True}}
-
-
 @app.command()
 @user_errors
 def synth(
@@ -144,14 +138,20 @@ def synth(
 @user_errors
 def train(
     data: Path = typer.Argument(..., help="Dataset folder (scans/ with params; see docs/formats.md)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Run folder: checkpoint, logs, loss plot, model.pt, metrics.json."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: checkpoint, logs, loss plot, model.pt, metrics.json "
+                             "(the detail stage: detail.pt; with --stage all in RUN/detail)."),
     config: str = typer.Option("cpu-small", "--config", "-c", help="Preset (cpu-small, paper) or a TOML file."),
-    stage: str = typer.Option("coarse", "--stage", help="coarse (shape, skinning, warp), detail or all."),
-    max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Stop after this many steps (default: the config's)."),
+    stage: str = typer.Option("coarse", "--stage", help="coarse (shape, skinning, warp), detail (the normal network, "
+                              "from a stage-one --model) or all (both, the detail stage in OUT/detail)."),
+    max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Stop after this many steps (default: the "
+                                         "config's; with --stage all, each stage's)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its checkpoint."),
     device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
+    model: Path | None = typer.Option(None, "--model", "-m", help="--stage detail: the stage-one model file (or its "
+                                      "run folder) whose frozen coarse networks the detail stage starts from."),
+    no_adversarial: bool = typer.Option(False, "--no-adversarial", help="Detail stage without the GAN loss (the ablation)."),
 ) -> None:
-    """Train the model on a dataset folder (stage one: coarse shape, skinning and body-size warp)."""
+    """Train the model on a dataset folder: stage one (coarse shape, skinning, body-size warp), the detail stage, or both."""
     from gdna_cli.config import load_config
 
     if device is not None:
@@ -161,17 +161,41 @@ def train(
 
     if stage not in ("coarse", "detail", "all"):
         fail(f"--stage {stage!r}: choose coarse, detail or all")
-    if stage != "coarse":
-        not_built("train --stage detail", "the detail-stage issue")
+    if stage == "detail" and model is None:
+        fail("--stage detail needs --model: the stage-one model file (RUN/model.pt) or its run folder")
+    if stage != "detail" and model is not None:
+        fail(f"--model is for --stage detail (--stage {stage} trains stage one itself)")
+    if stage == "coarse" and no_adversarial:
+        fail("--no-adversarial is for --stage detail or all")
     if not data.is_dir():
         fail(f"{data}: no such dataset folder")
     cfg = load_config(config)
-    from gdna_cli.train.loop import train as run_training
+    if no_adversarial:
+        import dataclasses
 
-    metrics = run_training(data, out, cfg, max_steps=max_steps, resume=resume, device=device)
-    if metrics and "rank" not in metrics:  # other ranks of a distributed run return only their digest
-        typer.echo(f"wrote {out}/model.pt, metrics.json, log.jsonl, loss.png: " + ", ".join(
-            f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items()))
+        cfg = dataclasses.replace(cfg, detail=dataclasses.replace(cfg.detail, adversarial=False))
+    if stage in ("coarse", "all"):
+        from gdna_cli.train.loop import train as run_training
+
+        coarse_done = stage == "all" and resume and (out / "metrics.json").is_file() and (out / "model.pt").is_file()
+        if not coarse_done:
+            metrics = run_training(data, out, cfg, max_steps=max_steps, resume=resume, device=device)
+            if metrics and "rank" not in metrics:  # other ranks of a distributed run return only their digest
+                typer.echo(f"wrote {out}/model.pt, metrics.json, log.jsonl, loss.png: " + _metric_line(metrics))
+    if stage in ("detail", "all"):
+        from gdna_cli.train.detail import train_detail
+
+        detail_out = out if stage == "detail" else out / "detail"
+        detail_resume = resume if stage == "detail" else resume and (detail_out / "checkpoint.pt").is_file()
+        metrics = train_detail(data, detail_out, cfg, model if stage == "detail" else out / "model.pt",
+                               max_steps=max_steps, resume=detail_resume, device=device)
+        if metrics and "rank" not in metrics:
+            typer.echo(f"wrote {detail_out}/detail.pt, metrics.json, log.jsonl, loss.png, preview.png: "
+                       + _metric_line(metrics))
+
+
+def _metric_line(metrics: dict) -> str:
+    return ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
 
 
 @app.command()
@@ -184,7 +208,7 @@ def sample(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for avatar_000.ply, renders and extras."),
     seed: int = typer.Option(0, "--seed", min=0, help="Random seed (>= 0): the same seed gives the same avatars."),
     resolution: int = typer.Option(256, "--resolution", help="Mesh resolution along the canonical box's longest side "
-                                   "(32 x a power of two; MISE from 32)."),
+                                   "(8 x a power of two; MISE from 8)."),
     pose: str | None = typer.Option(None, "--pose", help="Also pose every avatar: a pose file, BVH or library name."),
     fmt: str = typer.Option("ply", "--format", help="ply|obj|glb: posed meshes with --pose (one per frame); glb "
                             "writes avatar_000.glb, rigged (animated with --pose)."),
@@ -246,18 +270,56 @@ def fit(
     scan: Path = typer.Argument(..., help="A scan (ply, obj, glb, off, stl, xyz; mesh or point cloud, any units and "
                                 "orientation), or a folder of scans (FOLDER/scans/* or FOLDER/*)."),
     body_only: bool = typer.Option(False, "--body-only", help="Register the body model only (betas, pose, "
-                                   "orientation, units). Fitting the generative model is not built yet."),
-    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for body.ply, body.npz, metrics.json, "
-                                       "overlay.png (one scan). A folder of scans gets <id>.npz next to each scan."),
+                                   "orientation, units), without fitting the generative model."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for fitted.ply, avatar.ply, body.ply, body.npz, "
+                                       "metrics.json, overlay.png (with --body-only: body.* , metrics.json, "
+                                       "overlay.png). A folder of scans: OUT/<id>/ per scan (resumable); with "
+                                       "--body-only <id>.npz next to each scan instead."),
+    model: Path | None = typer.Option(None, "--model", "-m", help="Model file (RUN/model.pt). Default: the shipped "
+                                         "model."),
     units: str = typer.Option("auto", "--units", help="auto|m|cm|mm|in|free: scan units (auto: from the extent, "
                               "a person 0.5-2.5 m tall; free: a fitted scale)."),
     up: str = typer.Option("auto", "--up", help="auto|x|y|z|-x|-y|-z: the scan's up axis."),
     front: str = typer.Option("auto", "--front", help="auto|x|y|z|-x|-y|-z: the axis the person faces."),
     no_overlay: bool = typer.Option(False, "--no-overlay", help="Write no overlay.png (no renderer needed)."),
+    device: str | None = typer.Option(None, "--device", help="cpu or cuda for the latent fit (default: cuda when "
+                                         "present); the registration runs on the CPU."),
 ) -> None:
-    """Fit the body model to a raw scan (--body-only); fitting the generative model comes later."""
-    if not body_only:
-        not_built("fit (latent fitting; use --body-only for body registration)", "the latent-fitting issue")
+    """Fit the model to a raw scan: the body registration, then the shape code, betas and pose (--body-only: the
+    registration alone)."""
+    if body_only:
+        return _fit_body_only(scan, out, units, up, front, no_overlay)
+    from gdna_cli.api import load_model
+    from gdna_cli.fit.command import check_choices, check_output_dir
+    from gdna_cli.fit.full import StageBars, fit_folder, fit_loaded, summary_line, write_fit
+    from gdna_cli.fit.scan import load_scan
+    from gdna_cli.progress import progress_bar
+
+    check_choices(units, up, front)
+    if out is None:
+        fail("--out DIR is required")
+    check_output_dir(out)
+    start = time.perf_counter()
+    raw = None if scan.is_dir() else load_scan(scan)  # a bad scan is refused before the model loads
+    loaded = load_model(model, device)
+    if raw is None:
+        counts = fit_folder(scan, out, loaded.modelfile, loaded.model_id, units=units, up=up, front=front,
+                            overlay=not no_overlay)
+        poor = sum(bool(m.get("poor_fit")) for m in counts["metrics"].values())
+        typer.echo(f"fitted {counts['fitted']} of {counts['total']} scans in {scan} into {out}/<id>/ "
+                   f"({counts['already']} already fitted, {counts['skipped']} skipped, {poor} poor fits)")
+        return
+    with progress_bar(True, transient=True) as bar:
+        result = fit_loaded(raw, loaded.modelfile, loaded.model_id, units=units, up=up, front=front,
+                            bars=StageBars(bar), start=start)
+    written = write_fit(result, out, overlay=not no_overlay)
+    m = result.metrics
+    typer.echo(f"wrote {', '.join(p.name for p in written)} to {out}: units {m['units']}, up {m['up']}, "
+               f"front {m['front']}; {summary_line(m)}")
+
+
+def _fit_body_only(scan: Path, out: Path | None, units: str, up: str, front: str, no_overlay: bool) -> None:
+    """gdna fit --body-only: the registration alone."""
     import torch
 
     # The registration is bound by KD-tree queries and small batched tensors: one thread is as
@@ -397,7 +459,7 @@ def eval_generation(
     train_data: Path | None = typer.Option(None, "--train-data", help="The training dataset folder (gt/*.npz): its "
                                               "people against the held-out set are the real-vs-real reference row."),
     seed: int = typer.Option(0, "--seed", help="Random seed of the samples (as gdna sample) and of their surface points."),
-    resolution: int = typer.Option(256, "--resolution", help="Mesh resolution of the samples (32 x a power of two)."),
+    resolution: int = typer.Option(256, "--resolution", help="Mesh resolution of the samples (8 x a power of two)."),
     truncation: float | None = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
                                                "standard deviations, as gdna sample."),
     prior: str = typer.Option("pca", "--prior", help="pca: the Gaussian in the span of the training codes (what gdna "
@@ -419,6 +481,58 @@ def eval_generation(
                                            device=device, bf16=bf16, render=not no_render, size=size))
     Console().print(result_table(doc))
     typer.echo(f"wrote {out / RESULT_NAME}" + (f" and {out / doc['contact_sheet']}" if doc["contact_sheet"] else ""))
+
+
+@eval_app.command("detail")
+@user_errors
+def eval_detail(
+    heldout: Path = typer.Argument(..., help="Held-out dataset folder (scans with body params), never trained on."),
+    model: Path | None = typer.Option(None, "--model", "-m", help="The stage-one model file (default: the shipped one)."),
+    detail: list[Path] = typer.Option([], "--detail", "-d", help="A detail file (RUN/detail.pt of gdna train --stage "
+                                      "detail on that model); repeat for several rows (with and without --no-adversarial)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for detail.json and contact_sheet.png."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Random seed of the latent draws."),
+    views: int = typer.Option(4, "--views", min=1, help="Evenly spaced cached views per held-out scan to render."),
+    resolution: int = typer.Option(128, "--resolution", min=8, help="Map side in pixels (must divide the cached maps')."),
+    patch: int = typer.Option(8, "--patch", min=4, help="Side of the fully-foreground patches both metrics look at."),
+    device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
+    no_render: bool = typer.Option(False, "--no-render", help="Write no contact sheet."),
+) -> None:
+    """Normal maps of samples (in the held-out scans' shapes, poses and views) against the scans' real maps:
+    spectrum distance and two-sample accuracy for coarse normals and for each detail file."""
+    from rich.console import Console
+
+    from gdna_cli.evaluate.detail_command import RESULT_NAME, DetailEvalRequest, result_table, run_detail_eval
+
+    doc = run_detail_eval(DetailEvalRequest(heldout=heldout, out=out, details=list(detail), model=model, seed=seed,
+                                            views=views, resolution=resolution, patch=patch, device=device,
+                                            render=not no_render))
+    Console().print(result_table(doc))
+    typer.echo(f"wrote {out / RESULT_NAME}" + ("" if no_render else f" and {out / 'contact_sheet.png'}"))
+
+
+@eval_app.command("fit")
+@user_errors
+def eval_fit(
+    data: Path = typer.Argument(..., help="Dataset folder (DATA/scans/*, as gdna synth writes it); the params next to "
+                                "the scans are not read."),
+    model: Path | None = typer.Option(None, "--model", "-m", help="Model file (RUN/model.pt). Default: the shipped model."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for each scan's fit (OUT/<id>/, kept on re-runs) "
+                                       "and fit_eval.json. Without it nothing is written."),
+    limit: int | None = typer.Option(None, "--limit", "-n", help="Fit only the first N scans (by name)."),
+    device: str | None = typer.Option(None, "--device", help="cpu or cuda for the latent fit (default: cuda when present)."),
+    no_overlay: bool = typer.Option(False, "--no-overlay", help="Write no overlay.png per scan."),
+) -> None:
+    """Fit every scan of a dataset and compare the full fit with --body-only: mean and median of each metric."""
+    from rich.console import Console
+
+    from gdna_cli.evaluate.fit_command import RESULT_NAME, FitEvalRequest, result_table, run_fit_eval
+
+    doc = run_fit_eval(FitEvalRequest(data=data, out=out, model=model, limit=limit, device=device,
+                                      overlay=not no_overlay))
+    Console().print(result_table(doc))
+    if out is not None:
+        typer.echo(f"wrote {out / RESULT_NAME} and {doc['scans']} fits in {out}/<id>/")
 
 
 def parse_betas(text: str):
