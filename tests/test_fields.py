@@ -95,9 +95,26 @@ def _every_candidate(core, x_posed, transforms, betas, z, volume):
     return logits.reshape(b, n, k).max(-1).values, unique
 
 
-def test_winner_only_gradients_equal_differentiating_every_candidate(model):
+def _spread_roots(search):
+    """search_roots, with half of the points given distinct, valid candidates (a random skinning field rarely
+    yields several roots, and the winner logic must be tested on both kinds of point)."""
+
+    def several(*args, **kwargs):
+        roots = search(*args, **kwargs)
+        g = torch.Generator().manual_seed(7)
+        b, n, k, _ = roots.x.shape
+        spread = torch.rand(b, n, generator=g) < 0.5
+        shift = (torch.rand(b, n, k, 3, generator=g) - 0.5) * 0.2
+        x = torch.where(spread[..., None, None], roots.x + shift, roots.x)
+        return deformer.Roots(x, roots.valid | spread[..., None], roots.jac_inv, roots.iterations)
+
+    return several
+
+
+def test_winner_only_gradients_equal_differentiating_every_candidate(model, monkeypatch):
     """posed_occupancy differentiates only the root that wins each point's max: the same logits and
     the same gradients for every parameter as the formulation that differentiates them all."""
+    monkeypatch.setattr(deformer, "search_roots", _spread_roots(deformer.search_roots))
     torch.manual_seed(3)
     transforms = _transforms(2, seed=4)
     index = torch.tensor([0, 2])
@@ -136,7 +153,8 @@ def test_winner_only_gradients_equal_differentiating_every_candidate(model):
     assert float(want_grads["skinning.mlp.layers.0.weight"].abs().max()) > 0  # the correction reaches the skinning
 
 
-def test_posed_occupancy_without_gradients_gives_every_candidate(model):
+def test_posed_occupancy_without_gradients_gives_every_candidate(model, monkeypatch):
+    monkeypatch.setattr(deformer, "search_roots", _spread_roots(deformer.search_roots))
     torch.manual_seed(5)
     transforms = _transforms(1, seed=6)
     x_posed = (torch.rand(1, 200, 3) - 0.5) * 0.8

@@ -106,7 +106,7 @@ class GDNAModel(nn.Module):
             if self.config.shared_grid_smoothstep:
                 xs = smoothstep_in_cells(xs, self.box_min, self.box_max, self.config.shared_grid_shape)
             shared = sample_volume(self.shared_grid, xs, self.box_min, self.box_max)
-            feat = torch.cat([feat, shared.reshape(*xn.shape[:-1], -1).to(feat.dtype)], -1)
+            feat = torch.cat([feat, shared.reshape(*xn.shape[:-1], shared.shape[-1]).to(feat.dtype)], -1)
         logit, hidden = self.occupancy(torch.cat([positional_encoding(xn, self.config.encoding_frequencies), feat], -1))
         return CanonicalQuery(logit[..., 0], hidden, xn)
 

@@ -116,7 +116,8 @@ class ImplicitMLP(nn.Module):
         h = self.act(torch.addmm(bias, rows, first.weight[:, : points.shape[-1]].T))
         for layer in self.layers[1:]:
             h = self.act(layer(h))
-        return self.out(h).reshape(*lead, -1), h.reshape(*lead, -1)
+        out = self.out(h)  # explicit widths: -1 is ambiguous for zero rows
+        return out.reshape(*lead, out.shape[-1]), h.reshape(*lead, h.shape[-1])
 
     def _split_first_layer(self) -> nn.Linear:
         if self.skip_layer is not None and self.skip_layer > 0:
