@@ -111,6 +111,25 @@ def test_mise_gives_the_dense_mesh(modelfile):
     assert len(f_mise) == len(f_dense) and chamfer(v_mise, f_mise, v_dense, f_dense) < 1e-6
 
 
+def test_queries_do_not_depend_on_the_thread_count(modelfile):
+    from gdna_cli.inference import feature_volume, occupancy_field
+
+    m = modelfile.model
+    betas, z = modelfile.train_betas[:1], modelfile.train_latents["z_shape"][:1]
+    field = occupancy_field(m, betas, feature_volume(m, z), dataclasses.replace(LOW, chunk=1000))
+    lo, hi = m.box_min.numpy(), m.box_max.numpy()
+    points = lo + (hi - lo) * np.random.default_rng(0).random((5500, 3))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = field(points)
+        torch.set_num_threads(3)  # three Python threads over the six chunks
+        three = field(points)
+    finally:
+        torch.set_num_threads(threads)
+    np.testing.assert_array_equal(one, three)
+
+
 def test_bf16_changes_the_mesh_by_under_a_millimetre(modelfile):
     from gdna_cli.evaluate.chamfer import chamfer
 

@@ -101,3 +101,12 @@ def test_iter_reposed_reuse_gives_the_same_frames(body):
     reused = [(v.copy(), n.copy()) for v, n in iter_reposed(avatar, seq.rotvec[:7], seq.transl[:7], chunk=3, reuse=True)]
     np.testing.assert_allclose(np.stack([v for v, _ in reused]), whole, atol=1e-6)
     np.testing.assert_allclose(np.stack([n for _, n in reused]), normals, atol=1e-6)
+
+
+def test_run_chunks_keeps_its_chunks_for_any_worker_count():
+    from gdna_cli.threads import run_chunks
+
+    for workers in (1, 2, 3):
+        seen: list[tuple[int, int]] = []
+        run_chunks(lambda a, b, seen=seen: seen.append((a, b)), 10_000, 4096, workers)
+        assert sorted(seen) == [(0, 4096), (4096, 8192), (8192, 10_000)]
