@@ -378,3 +378,15 @@ def _bone_names():
     from gdna_cli.body import load_body_model
 
     return load_body_model().bone_names
+
+
+def test_warm_up_steps_draw_a_bounded_set_of_scans():
+    from gdna_cli.train.coarse import warmup_subjects
+
+    g = torch.Generator().manual_seed(0)
+    state = g.get_state()
+    assert torch.equal(warmup_subjects(8, 16, g, torch.device("cpu")), torch.arange(8))
+    assert torch.equal(g.get_state(), state)  # small runs draw nothing: their warm-ups are unchanged
+    picks = [warmup_subjects(256, 16, g, torch.device("cpu")) for _ in range(50)]
+    assert all(len(p) == 16 and len(set(p.tolist())) == 16 and int(p.max()) < 256 for p in picks)
+    assert len(set(torch.cat(picks).tolist())) > 200  # the draws cover the scans

@@ -192,6 +192,8 @@ class TrainConfig:
     skinning_warmup_lr: float = 1e-2
     occupancy_warmup_steps: int = 300  # ours: fit the occupancy to the naked canonical body before step 1 (0 = the reference)
     occupancy_warmup_lr: float = 3e-3
+    warmup_subjects: int = 16  # ours: scans per warm-up step, drawn at random (all when there are fewer): the warm-ups
+    # cost the same for 16 scans or 256 (on 256 scans with every scan in every step, 12 minutes did not finish the first)
     w_warp: float = 10.0  # reference
     w_latent: float = 1e-3  # reference
     aux_steps: int = 300  # reference: the auxiliary losses run in the first epoch (~300 steps of 16 on ~500 scans x 10 passes)

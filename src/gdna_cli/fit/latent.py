@@ -469,6 +469,39 @@ def step_losses(ctx: Context, state: LatentState, roots: TrackedRoots, labels: t
     return data + ctx.regularisers(state), data, new_x, found
 
 
+@dataclasses.dataclass
+class RoundBest:
+    """Each candidate's lowest objective of a round and a copy of its state there.
+
+    The state is a list of (tensor, owner): a tensor of rows and the candidate (B,) index of each row, or
+    None when the rows are the candidates themselves.
+    """
+
+    total: torch.Tensor  # (B,)
+    tensors: list[torch.Tensor]  # copies of the state tensors
+
+    @staticmethod
+    def keep(best: RoundBest | None, total: torch.Tensor,
+             state: list[tuple[torch.Tensor, torch.Tensor | None]]) -> RoundBest:
+        """The best so far after seeing ``total`` (B,) at the current state."""
+        with torch.no_grad():
+            if best is None:
+                return RoundBest(total.clone(), [t.detach().clone() for t, _ in state])
+            better = total < best.total
+            for kept, (now, owner) in zip(best.tensors, state):
+                rows = better if owner is None else better[owner]
+                kept[rows] = now.detach()[rows]
+            best.total = torch.where(better, total, best.total)
+            return best
+
+    def restore(self, total: torch.Tensor, state: list[tuple[torch.Tensor, torch.Tensor | None]]) -> None:
+        """Put back the kept state of the candidates whose ``total`` is worse than their best (in place)."""
+        worse = total > self.total
+        for kept, (now, owner) in zip(self.tensors, state):
+            rows = worse if owner is None else worse[owner]
+            now[rows] = kept[rows]
+
+
 def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.Tensor, lr_scale: float,
               steps: int, probes: Probes | None = None) -> tuple[dict, torch.Tensor]:
     """One correspondence search and ``steps`` tracked Adam steps of every candidate.
@@ -488,11 +521,13 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
         p.requires_grad_(True)
     opt = torch.optim.Adam([{"params": [p], "lr": lr * lr_scale} for p, lr in groups])
     first = None
+    best: RoundBest | None = None
     for _ in range(steps):
         opt.zero_grad()
         total, data, new_x, _ = step_losses(ctx, state, roots, labels, shape, probes)
         if first is None:
             first = (total.detach().clone(), data.detach().clone())
+        best = RoundBest.keep(best, total.detach(), [(p, None) for p, _ in groups] + [(roots.x, roots.subject)])
         total.sum().backward()
         opt.step()
         with torch.no_grad():
@@ -502,6 +537,9 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
         p.requires_grad_(False)
     with torch.no_grad():
         total, data, _, found = step_losses(ctx, state, roots, labels, shape, probes)
+        if best is not None and bool((total > best.total).any()):  # Adam overshot: back to the best state seen
+            best.restore(total, [(p, None) for p, _ in groups] + [(roots.x, roots.subject)])
+            total, data, _, found = step_losses(ctx, state, roots, labels, shape, probes)
     record = {"labels": list(state.labels), "loss_start": first[0].tolist(), "loss": total.tolist(),
               "data_start": first[1].tolist(), "data": data.tolist(), "found": found.tolist()}
     return record, total

@@ -148,17 +148,25 @@ def warm_up_skinning(core, targets: BodyTargets, betas: torch.Tensor, config: Co
         return float("nan")
     opt = torch.optim.Adam([*core.skinning.parameters(), *core.warp.parameters()], lr=t.skinning_warmup_lr)
     z = core.z_shape.weight.detach()
-    everyone = torch.arange(len(betas), device=betas.device)
     loss = torch.tensor(float("nan"))
     for _ in range(t.skinning_warmup_steps):
+        who = warmup_subjects(len(betas), t.warmup_subjects, generator, betas.device)
         pick = torch.randint(targets.prior_points.shape[1], (t.warp_vertices,), generator=generator)
         with torch.no_grad():
-            x = core.warp(targets.prior_points[:, pick], betas[:, None].expand(-1, len(pick), -1))
-        w = core.skinning(x, z[:, None].expand(-1, len(pick), -1))
-        loss = F.mse_loss(w, targets.prior_weights[:, pick])
-        total = loss + t.w_warp * warp_loss(core, targets, everyone, betas, t.warp_vertices, generator)
+            x = core.warp(targets.prior_points[who][:, pick], betas[who][:, None].expand(-1, len(pick), -1))
+        w = core.skinning(x, z[who][:, None].expand(-1, len(pick), -1))
+        loss = F.mse_loss(w, targets.prior_weights[who][:, pick])
+        total = loss + t.w_warp * warp_loss(core, targets, who, betas[who], t.warp_vertices, generator)
         _descend(opt, total)
     return float(loss.detach())
+
+
+def warmup_subjects(count: int, per_step: int, generator: torch.Generator, device: torch.device) -> torch.Tensor:
+    """The scans of one warm-up step: all ``count`` of them when there are at most ``per_step``, else a random
+    ``per_step`` (drawing nothing from ``generator`` in the first case, so small runs keep their draws). -> (k,) long."""
+    if count <= per_step:
+        return torch.arange(count, device=device)
+    return torch.randperm(count, generator=generator)[:per_step].to(device)
 
 
 def warm_up_occupancy(core, targets: BodyTargets, betas: torch.Tensor, config: Config, generator: torch.Generator) -> float:
@@ -178,10 +186,11 @@ def warm_up_occupancy(core, targets: BodyTargets, betas: torch.Tensor, config: C
     loss = torch.tensor(float("nan"))
     count = config.sampling.near_per_step
     for _ in range(t.occupancy_warmup_steps):
+        who = warmup_subjects(len(betas), t.warmup_subjects, generator, betas.device)
         pick = torch.randint(targets.occupancy_points.shape[1], (count,), generator=generator)
-        volume = core.features(z[:1]).expand(len(z), -1, -1, -1, -1)  # the codes are all zero here
-        logits, _ = core.occupancy_logits(targets.occupancy_points[:, pick], betas, volume)
-        loss = F.binary_cross_entropy_with_logits(logits, targets.occupancy_labels[:, pick])
+        volume = core.features(z[:1]).expand(len(who), -1, -1, -1, -1)  # the codes are all zero here
+        logits, _ = core.occupancy_logits(targets.occupancy_points[who][:, pick], betas[who], volume)
+        loss = F.binary_cross_entropy_with_logits(logits, targets.occupancy_labels[who][:, pick])
         _descend(opt, loss)
     return float(loss.detach())
 
