@@ -10,8 +10,11 @@ output voxel p with input voxel p + s(i, j, k), a constant row shift, so
 
 where G holds the output gradient at the same padded positions (zero elsewhere), over all
 batch entries at once (a shift never crosses into the next entry's block: those rows of G are
-zero). The input gradient and the bias gradient stay oneDNN's. Elsewhere than on the CPU
-(or for other kernel shapes) this is plain ``F.conv3d``.
+zero). The input gradient is the forward convolution of the output gradient with the kernel
+flipped in space and transposed in channels (stride 1, padding 1): oneDNN's backward-data
+kernel took 40x the time of that forward for the 32 -> 16 layer (4.3 s against 0.10 s at batch
+8, 2 threads, a loaded machine). The bias gradient is a sum. Elsewhere than on the CPU (or for
+other kernel shapes) this is plain ``F.conv3d``.
 
 Shapes: x (B, Ci, D, H, W), weight (Co, Ci, 3, 3, 3), bias (Co,) -> (B, Co, D, H, W).
 """
@@ -64,10 +67,11 @@ class _Conv3x3(torch.autograd.Function):
         x, weight = ctx.saved_tensors
         need_x, need_w, need_b = ctx.needs_input_grad
         grad_x = grad_b = grad_w = None
-        if need_x or need_b:
-            grad_x, _, grad_b = torch.ops.aten.convolution_backward(
-                grad, x, weight, [weight.shape[0]] if ctx.has_bias else None, (1, 1, 1), (1, 1, 1), (1, 1, 1), False,
-                (0, 0, 0), 1, (need_x, False, need_b and ctx.has_bias))
+        if need_x:  # the forward convolution of the gradient with the flipped, transposed kernel
+            grad_x = F.conv3d(grad.contiguous(memory_format=torch.channels_last_3d),
+                              weight.flip(2, 3, 4).transpose(0, 1).contiguous(), None, padding=1)
+        if need_b and ctx.has_bias:
+            grad_b = grad.sum((0, 2, 3, 4))
         if need_w:
             grad_w = weight_gradient(x, grad)
         return grad_x, grad_w, grad_b
