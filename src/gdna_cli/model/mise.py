@@ -23,7 +23,8 @@ Ours (``track=True``, issue 21): two changes that bring the queries near what ma
   a cell whose corners all agree, is so followed cell by cell as long as it is connected to one that
   was found. Marching cubes then runs on the evaluated finest cells only (the others hold interpolated
   values, and no surface connected to a found one). A level whose cells show no sign change at all is
-  split whole, so a coarse start finer than the thinnest body part is not needed.
+  split whole (down to 32 cells along the longest side), so a coarse start finer than the thinnest
+  body part is not needed.
 """
 
 from __future__ import annotations
@@ -47,6 +48,9 @@ _FACE_CORNERS = [[np.flatnonzero(_CORNERS[:, axis] == side) for side in (0, 1)] 
 # corner of every child cell (8 children, 8 corners) into those 27.
 _TRILINEAR = np.prod(np.where(_CORNERS[None] == 1, _SUBPOINTS[:, None] / 2, 1 - _SUBPOINTS[:, None] / 2), axis=2)
 _CHILD_CORNERS = np.array([[int(np.dot(c + k, (9, 3, 1))) for k in _CORNERS] for c in _CORNERS], dtype=np.int64)
+# With tracking, a level whose cells show no sign change is split whole while it has fewer cells than this
+# along its longest side: down to the reference's 32^3 start, so a field without a surface costs what it did.
+_WHOLE_SPLIT_CELLS = 32
 # Deduplicating N points of a grid of S: a mask over the grid when N x this > S, else a sort.
 _MASK_DEDUP_RATIO = 16
 
@@ -202,8 +206,8 @@ def _tracked_levels(evaluate, base_cells: np.ndarray, steps: int, fine_step: flo
     for lvl in range(steps):
         corner_vals = _at(values, cells[:, None, :] + _CORNERS[None] * stride)  # (M, 8), all known
         split, sign = _split(corner_vals, level, lvl, stride * fine_step, distance_band, band_levels, lipschitz_band)
-        if not sign.any():  # nothing to follow yet: this level is evaluated densely (a coarse start that missed the surface)
-            split = np.ones(len(cells), bool)
+        if not sign.any() and int(base_cells.max()) * 2**lvl < _WHOLE_SPLIT_CELLS:
+            split = np.ones(len(cells), bool)  # nothing to follow yet: a coarse start that missed the surface
         parents, corner_vals, band_only = cells[split], corner_vals[split], ~sign[split]
         half = stride // 2
         # The 27 sub-points' values: exact where known, else the parent's trilinear interpolation.
