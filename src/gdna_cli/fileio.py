@@ -55,6 +55,17 @@ def ensure_output_dir(path: Path | str, what: str = "output folder") -> Path:
     return path
 
 
+def load_torch_state(path: Path, what: str):
+    """``torch.load`` of plain data only (``weights_only=True``, on the CPU); a one-line GdnaError naming ``what``
+    ("checkpoint", "model file", ...) when the file is truncated, holds pickled objects or is not a torch file."""
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, pickled objects, not a torch file
+        raise GdnaError(f"{path}: not a readable gdna {what} ({type(exc).__name__})") from None
+
+
 def file_sha256(path: Path | str) -> str:
     """SHA-256 (hex) of a file's bytes, read in chunks."""
     h = hashlib.sha256()

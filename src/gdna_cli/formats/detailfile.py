@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from gdna_cli.errors import GdnaError
-from gdna_cli.fileio import atomic_output
+from gdna_cli.fileio import atomic_output, load_torch_state
 
 DETAIL_KIND = "gdna-detail"
 DETAIL_FORMAT_VERSION = 1
@@ -69,10 +69,7 @@ def load_detail_file(path: Path | str, device: str | torch.device = "cpu") -> De
     path = Path(path)
     if not path.is_file():
         raise GdnaError(f"{path}: no such detail file")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise GdnaError(f"{path}: not a readable gdna detail file ({type(exc).__name__})") from None
+    state = load_torch_state(path, "detail file")
     if not isinstance(state, dict) or state.get("kind") != DETAIL_KIND:
         raise GdnaError(f"{path}: not a gdna-cli detail file")
     if state.get("format_version") != DETAIL_FORMAT_VERSION:

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from gdna_cli.errors import GdnaError
-from gdna_cli.fileio import atomic_output
+from gdna_cli.fileio import atomic_output, load_torch_state
 
 MODEL_KIND = "gdna-model"
 MODEL_FORMAT_VERSION = 2  # 2: adds latent_prior
@@ -119,10 +119,7 @@ def load_model_file(path: Path | str, device: str | torch.device = "cpu") -> Mod
         raise GdnaError(f"{path}: is a folder, expected a model file (RUN/model.pt)")
     if not path.is_file():
         raise GdnaError(f"{path}: no such model file")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated zip, pickled objects, not a torch file
-        raise GdnaError(f"{path}: not a readable gdna model file ({type(exc).__name__})") from None
+    state = load_torch_state(path, "model file")
     if not isinstance(state, dict) or state.get("kind") != MODEL_KIND:
         raise GdnaError(f"{path}: not a gdna-cli model file")
     version = state.get("format_version")

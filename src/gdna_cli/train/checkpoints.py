@@ -16,7 +16,7 @@ import torch
 
 from gdna_cli.config import Config
 from gdna_cli.errors import GdnaError
-from gdna_cli.fileio import atomic_output
+from gdna_cli.fileio import atomic_output, load_torch_state
 
 CHECKPOINT_VERSION = 3  # 2: two optimizer groups (networks, latent codes); 3: the shared feature grid
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -44,10 +44,7 @@ def load_checkpoint(path: Path) -> dict:
     """Read a checkpoint safely; one-line GdnaError if it is missing, corrupt or foreign."""
     if not path.exists():
         raise GdnaError(f"{path}: no checkpoint to resume from")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated zip, pickle with objects, not a torch file
-        raise GdnaError(f"{path}: not a readable gdna checkpoint ({type(exc).__name__})") from None
+    state = load_torch_state(path, "checkpoint")
     if not isinstance(state, dict) or state.get("kind") != "gdna-checkpoint" or state.get("version") != CHECKPOINT_VERSION:
         raise GdnaError(f"{path}: not a gdna-cli checkpoint (or from another version)")
     problem = checkpoint_problem(state)

@@ -33,7 +33,7 @@ import torch.nn as nn
 
 from gdna_cli.config import Config
 from gdna_cli.errors import GdnaError
-from gdna_cli.fileio import atomic_output, ensure_output_dir, file_sha256
+from gdna_cli.fileio import atomic_output, ensure_output_dir, file_sha256, load_torch_state
 from gdna_cli.model.nets.discriminator import make_discriminator
 from gdna_cli.model.nets.normals import make_normal_net, posed_normals
 from gdna_cli.train.adversarial import (
@@ -350,10 +350,7 @@ def load_detail_checkpoint(path: Path) -> dict:
 
     if not path.exists():
         raise GdnaError(f"{path}: no checkpoint to resume from")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise GdnaError(f"{path}: not a readable gdna checkpoint ({type(exc).__name__})") from None
+    state = load_torch_state(path, "checkpoint")
     if not isinstance(state, dict) or state.get("kind") != CHECKPOINT_KIND or state.get("version") != CHECKPOINT_VERSION:
         raise GdnaError(f"{path}: not a gdna-cli detail-stage checkpoint (or from another version)")
     problem = None
