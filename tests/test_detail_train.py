@@ -272,3 +272,23 @@ def test_a_stage_one_checkpoint_without_the_detail_table_still_resumes(tmp_path)
     other = dataclasses.replace(CPU_SMALL, train=dataclasses.replace(CPU_SMALL.train, lr=1.0))
     with pytest.raises(GdnaError, match="another config"):
         open_run(tmp_path, other, resume=True)
+
+
+def test_a_resume_may_change_the_length_of_the_schedule_and_says_so(tmp_path):
+    """train.max_steps and train.lr_decay_steps may change on --resume (named by schedule_changes); nothing else may."""
+    from gdna_cli.config import CPU_SMALL
+    from gdna_cli.train.checkpoints import checkpoint_state, open_run, save_checkpoint, schedule_changes
+
+    net = torch.nn.Linear(2, 2)
+    state = checkpoint_state(CPU_SMALL, net, torch.optim.Adam(net.parameters()), step=3, epoch=0, position=0,
+                             seconds=1.0, ids=["a"], noise=torch.Generator())
+    save_checkpoint(tmp_path / "checkpoint.pt", state)
+    assert schedule_changes(open_run(tmp_path, CPU_SMALL, resume=True), CPU_SMALL) == []
+    shorter = dataclasses.replace(CPU_SMALL, train=dataclasses.replace(CPU_SMALL.train, max_steps=700,
+                                                                       lr_decay_steps=600))
+    resumed = open_run(tmp_path, shorter, resume=True)
+    assert schedule_changes(resumed, shorter) == [
+        f"train.max_steps {CPU_SMALL.train.max_steps} -> 700", f"train.lr_decay_steps {CPU_SMALL.train.lr_decay_steps} -> 600"]
+    both = dataclasses.replace(shorter, train=dataclasses.replace(shorter.train, batch_size=2))
+    with pytest.raises(GdnaError, match="only train.max_steps and train.lr_decay_steps may change"):
+        open_run(tmp_path, both, resume=True)

@@ -98,17 +98,32 @@ def open_run(out_dir: Path, config: Config, resume: bool) -> dict | None:
     """
     path = out_dir / CHECKPOINT_NAME
     state = load_checkpoint(path) if resume else None
-    if state is not None and _stage_one_fields(state["config"]) != _stage_one_fields(config.to_dict()):
-        raise GdnaError(f"{path}: was trained with another config; resume with the same --config")
+    if state is not None and _fixed_fields(state["config"]) != _fixed_fields(config.to_dict()):
+        raise GdnaError(f"{path}: was trained with another config; resume with the same --config "
+                        f"(only train.{' and train.'.join(SCHEDULE_KEYS)} may change)")
     if not resume and path.exists():
         raise GdnaError(f"{out_dir}: holds a run already; pass --resume to continue it or choose another --out")
     return state
 
 
-def _stage_one_fields(config: dict) -> dict:
-    """A config dict without the detail stage's table: stage one does not read it (and checkpoints written
-    before the table existed have none)."""
-    return {k: v for k, v in config.items() if k != "detail"}
+SCHEDULE_KEYS = ("max_steps", "lr_decay_steps")  # a resumed run may be lengthened or shortened
+
+
+def _fixed_fields(config: dict) -> dict:
+    """What a resume must keep: the config dict without the detail stage's table (stage one does not read it,
+    and checkpoints written before the table existed have none) and without the schedule's length."""
+    fixed = {k: v for k, v in config.items() if k != "detail"}
+    fixed["train"] = {k: v for k, v in fixed.get("train", {}).items() if k not in SCHEDULE_KEYS}
+    return fixed
+
+
+def schedule_changes(state: dict | None, config: Config) -> list[str]:
+    """Lines naming each schedule length a resumed run changes, e.g. ``train.lr_decay_steps 4500 -> 2400``."""
+    if state is None:
+        return []
+    old = state["config"].get("train", {})
+    new = config.to_dict()["train"]
+    return [f"train.{k} {old.get(k)} -> {new[k]}" for k in SCHEDULE_KEYS if old.get(k) != new[k]]
 
 
 def check_scans(state: dict | None, ids: list, path: Path, data_dir: Path) -> None:

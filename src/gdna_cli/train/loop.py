@@ -8,6 +8,7 @@ the same command runs DDP (gloo on CPU, nccl on GPU); only rank 0 logs and write
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from gdna_cli.train.checkpoints import (
     open_run,
     restore,
     save_checkpoint,
+    schedule_changes,
     tidy_resumed_run,
     weights_digest,
 )
@@ -55,6 +57,9 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     out_dir = Path(out_dir)
     ckpt_path = out_dir / CHECKPOINT_NAME
     state = open_run(out_dir, config, resume)
+    if dist.main:
+        for change in schedule_changes(state, config):  # the learning rate follows the new length from here on
+            print(f"resuming at step {state['step']} with a new schedule: {change}", file=sys.stderr)
 
     body = load_body_model()
     dataset = _training_scans(data_dir, config, body, RIG, dist, progress)
