@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from cli_helpers import assert_one_line_error, run
+from ddp_helpers import run_two_ranks
 
 from gdna_cli.config import DetailConfig
 from gdna_cli.data.cache import SamplingConfig
@@ -230,30 +231,15 @@ def test_cli_stage_all_runs_stage_one_then_the_detail_stage_in_run_detail(tmp_pa
 
 def test_two_process_ddp_detail_run_ends_with_identical_weights(data, coarse_model, tmp_path):
     """torchrun with 2 CPU processes (gloo): each rank takes half the batch, gradients are averaged, rank 0 writes."""
-    import os
-    import subprocess
-    import sys
     from pathlib import Path
 
-    script = tmp_path / "worker.py"
-    script.write_text(
-        "import json, os, sys\nfrom pathlib import Path\n"
-        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
-        "from test_detail_train import CFG\nfrom gdna_cli.train.detail import train_detail\n"
-        "if __name__ == '__main__':\n"
-        "    out = train_detail(Path(sys.argv[1]), Path(sys.argv[2]), CFG, Path(sys.argv[3]), max_steps=3, progress=False)\n"
-        "    Path(sys.argv[4], f\"rank{os.environ['RANK']}.json\").write_text(json.dumps(out))\n"
-    )
+    worker = (f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+              "from test_detail_train import CFG\nfrom gdna_cli.train.detail import train_detail\n"
+              "if __name__ == '__main__':\n"
+              "    out = train_detail(Path(sys.argv[1]), Path(sys.argv[2]), CFG, Path(sys.argv[3]), max_steps=3, "
+              "progress=False)\n")
     run_dir = tmp_path / "run"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29533",
-                           str(script), str(data), str(run_dir), str(coarse_model), str(tmp_path)],
-                          capture_output=True, text=True, timeout=900, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    rank0 = json.loads((tmp_path / "rank0.json").read_text())
-    rank1 = json.loads((tmp_path / "rank1.json").read_text())
-    assert rank0["world_size"] == 2 and rank1["rank"] == 1
-    assert rank0["weights_sha256"] == rank1["weights_sha256"]
+    run_two_ranks(tmp_path, worker, [data, run_dir, coarse_model], port=29533, timeout=900)
     assert len(log_of(run_dir)) == 3 and (run_dir / "detail.pt").exists()
 
 

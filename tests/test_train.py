@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from ddp_helpers import run_two_ranks
 
 from gdna_cli.config import CPU_SMALL, Config, ConfigError, load_config
 from gdna_cli.data.cache import SamplingConfig
@@ -193,9 +194,6 @@ def test_warm_ups_fit_the_body_weights_and_occupancy(body):
 
 def test_two_process_ddp_run_ends_with_identical_weights(data, tmp_path):
     """torchrun with 2 CPU processes (gloo): only rank 0 writes, both ranks end with the same weights."""
-    import subprocess
-    import sys
-
     cfg_path = tmp_path / "ddp.toml"
     cfg_path.write_text(
         'preset = "cpu-small"\n[train]\nbatch_size = 2\nmax_steps = 3\nskinning_warmup_steps = 2\noccupancy_warmup_steps = 2\n'
@@ -204,24 +202,11 @@ def test_two_process_ddp_run_ends_with_identical_weights(data, tmp_path):
         "[sampling]\nnear_count = 4000\nuniform_count = 2000\nsurface_count = 500\nviews = 0\nnear_per_step = 300\n"
         "uniform_per_step = 50\n"
     )
-    script = tmp_path / "worker.py"
-    script.write_text(
-        "import json, os, sys\nfrom pathlib import Path\nfrom gdna_cli.config import load_config\n"
-        "from gdna_cli.train.loop import train\n"
-        "if __name__ == '__main__':  # the cache workers are spawned and import this script again\n"
-        "    out = train(Path(sys.argv[1]), Path(sys.argv[2]), load_config(sys.argv[3]), progress=False)\n"
-        "    Path(sys.argv[4], f\"rank{os.environ['RANK']}.json\").write_text(json.dumps(out))\n"
-    )
+    worker = ("from gdna_cli.config import load_config\nfrom gdna_cli.train.loop import train\n"
+              "if __name__ == '__main__':  # the cache workers are spawned and import this script again\n"
+              "    out = train(Path(sys.argv[1]), Path(sys.argv[2]), load_config(sys.argv[3]), progress=False)\n")
     run = tmp_path / "run"
-    env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29531",
-                           str(script), str(data), str(run), str(cfg_path), str(tmp_path)],
-                          capture_output=True, text=True, timeout=600, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    rank0 = json.loads((tmp_path / "rank0.json").read_text())
-    rank1 = json.loads((tmp_path / "rank1.json").read_text())
-    assert rank0["world_size"] == 2 and rank1["rank"] == 1
-    assert rank0["weights_sha256"] == rank1["weights_sha256"]
+    run_two_ranks(tmp_path, worker, [data, run, cfg_path], port=29531, timeout=600)
     assert len(losses(run)) == 3  # one log, written by rank 0 only
     assert (run / "model.pt").exists() and (run / "checkpoint.pt").exists()
 
