@@ -52,4 +52,20 @@ def test_eval_generation_bad_input_is_one_line(dev_model_file, people, tmp_path)
                           "no GT canonical meshes")
     assert_one_line_error(*run(*base, "--count", 2, "--prior", "flat"), "--prior")
     assert_one_line_error(*run(*base, "--count", 2, "--resolution", 100), "power of two")
+    assert_one_line_error(*run(*base, "--count", 2, "--train-data", people, "--train-count", -1), "--train-count -1")
     assert not out.exists()
+
+
+def test_the_reference_row_takes_as_many_training_people_as_asked():
+    """first_people: the first n in order, all for 0 or n >= len; fewer than 2 is an error."""
+    import numpy as np
+
+    from gdna_cli.errors import GdnaError
+    from gdna_cli.evaluate.generation_command import PeopleSet, first_people
+
+    people = PeopleSet([f"s{k}" for k in range(5)], [np.full((3, 3), k) for k in range(5)], [np.zeros((1, 3))] * 5)
+    three = first_people(people, 3)
+    assert three.names == ["s0", "s1", "s2"] and [int(v[0, 0]) for v in three.vertices] == [0, 1, 2]
+    assert first_people(people, 0) is people and first_people(people, 9) is people
+    with pytest.raises(GdnaError, match="at least 2"):
+        first_people(people, 1)

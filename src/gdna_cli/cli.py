@@ -458,6 +458,9 @@ def eval_generation(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for generation.json and contact_sheet.png."),
     train_data: Path | None = typer.Option(None, "--train-data", help="The training dataset folder (gt/*.npz): its "
                                               "people against the held-out set are the real-vs-real reference row."),
+    train_count: int | None = typer.Option(None, "--train-count", help="Training people in the reference row, the first "
+                                           "in file-name order (default: as many as --count, so that both rows compare "
+                                           "sets of one size; 0: all)."),
     seed: int = typer.Option(0, "--seed", help="Random seed of the samples (as gdna sample) and of their surface points."),
     resolution: int = typer.Option(256, "--resolution", help="Mesh resolution of the samples (8 x a power of two)."),
     truncation: float | None = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
@@ -477,6 +480,7 @@ def eval_generation(
     from gdna_cli.evaluate.generation_command import RESULT_NAME, GenerationRequest, result_table, run_generation
 
     doc = run_generation(GenerationRequest(heldout=heldout, out=out, count=count, model=model, train_data=train_data,
+                                           train_count=train_count,
                                            seed=seed, resolution=resolution, truncation=truncation, prior=prior,
                                            device=device, bf16=bf16, render=not no_render, size=size))
     Console().print(result_table(doc))

@@ -45,6 +45,7 @@ class GenerationRequest:
     count: int
     model: Path | None = None  # None: the shipped default model
     train_data: Path | None = None
+    train_count: int | None = None  # training people in the reference row; None: as many as samples, 0: all
     seed: int = 0
     resolution: int = 256
     truncation: float | None = None
@@ -96,6 +97,22 @@ def gt_people(folder: Path, what: str) -> PeopleSet:
     if len(people.names) < 2:
         raise GdnaError(f"{folder}: {len(people.names)} person in gt/; spread and 1-NNA need at least 2")
     return people
+
+
+def first_people(people: PeopleSet, n: int) -> PeopleSet:
+    """The first ``n`` people in file-name order (all when ``n`` is 0 or not fewer than there are).
+
+    The reference row compares as many training people as there are samples: 1-NNA and COV depend on the sizes
+    of the two sets, so rows of different sizes are not comparable. Synth people are independent draws, so the
+    first ``n`` are a random subset.
+    """
+    if n < 0:
+        raise GdnaError(f"--train-count {n}: must be 0 (all) or more")
+    if n == 0 or n >= len(people.names):
+        return people
+    if n < 2:
+        raise GdnaError(f"--train-count {n}: spread and 1-NNA need at least 2 people")
+    return PeopleSet(people.names[:n], people.vertices[:n], people.faces[:n])
 
 
 def point_sets(people: PeopleSet, seed: int, stream: str) -> tuple[np.ndarray, np.ndarray]:
@@ -153,6 +170,8 @@ def run_generation(req: GenerationRequest, show_progress: bool = True) -> dict:
     mise_steps(config)
     heldout = gt_people(req.heldout, "held-out data")
     train = gt_people(req.train_data, "training data") if req.train_data is not None else None
+    if train is not None:
+        train = first_people(train, req.count if req.train_count is None else req.train_count)
     model_path = req.model if req.model is not None else default_model_path()
     if model_path is None:
         raise GdnaError("--model is required: this install ships no default model (train one with gdna train)")
