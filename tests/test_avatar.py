@@ -121,7 +121,7 @@ def _rewrite_meta(data: bytes, change) -> bytes:
     ("truncated", "truncated"),
     ("trailing", "unexpected bytes"),
     ("plain-ply", "not a gdna avatar file"),
-    ("version", f"this gdna-cli reads version {AVATAR_FORMAT_VERSION}"),
+    ("version", f"this gdna-cli reads version 1 or {AVATAR_FORMAT_VERSION}"),
     ("kind", "not a gdna avatar file"),
     ("bad-json", "not valid JSON"),
     ("nan", "NaN"),

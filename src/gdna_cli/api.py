@@ -132,21 +132,28 @@ def inference_config(resolution: int, bf16: bool | None, device: torch.device) -
 
 
 def iter_samples(model: Model, indices: Iterable[int], seed: int, *, config: InferenceConfig,
-                 truncation: float | None = None, betas: np.ndarray | None = None) -> Iterator[tuple[int, Avatar]]:
+                 truncation: float | None = None, betas: np.ndarray | None = None, same: str | None = None,
+                 detail: bool = True) -> Iterator[tuple[int, Avatar]]:
     """(k, avatar) for each sample index k of the run with ``seed``, one at a time (as ``gdna sample`` writes them).
 
     Sample k draws from its own random stream, so it does not depend on which other indices are drawn.
     betas: (6,) float32 already checked, or None (drawn from the training subjects' distribution).
+    same: "shape" (sample 0's shape, sample k's detail code), "detail" (the reverse) or None; detail: False gives
+    a model with a detail network its coarse normals (both need a detail network: inference.check_detail_options).
     """
-    from gdna_cli.inference import sample_avatar
+    from gdna_cli.inference import check_detail_options, pair_indices, sample_avatar
 
+    check_detail_options(model.modelfile, same, detail)
     for k in indices:
+        shape_index, detail_index = pair_indices(k, same)
         yield k, sample_avatar(model.modelfile, model.body, k, seed, truncation=truncation, betas=betas,
-                               config=config, model_identity=model.model_id)
+                               config=config, model_identity=model.model_id, shape_index=shape_index,
+                               detail_index=detail_index, detail=detail)
 
 
 def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 0, truncation: float | None = None,
-           betas=None, resolution: int = 256, bf16: bool | None = False) -> list[Avatar]:
+           betas=None, resolution: int = 256, bf16: bool | None = False, same: str | None = None,
+           detail: bool = True) -> list[Avatar]:
     """Sample new avatars: rigged canonical meshes with skinning weights (the avatar files of ``gdna sample``).
 
     Args:
@@ -160,6 +167,10 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
             (256, the CLI's default, takes about a minute per avatar on a laptop CPU; 64 or 128 for a quick look).
         bf16: bf16 autocast for the occupancy queries; None: where the hardware has native bf16
             (the CLI's default). False gives the CLI's output with ``--no-bf16``.
+        same: "shape": every avatar has sample 0's shape (z_shape and betas) with its own detail code
+            (``gdna sample --same-shape``); "detail": sample 0's detail code with its own shape; None: neither.
+            Needs a model with a detail network.
+        detail: False: a model with a detail network gives its coarse normals (``--no-detail``); same geometry.
 
     Returns:
         ``count`` :class:`~gdna_cli.formats.avatar.Avatar` objects, each with vertices (V, 3) float32,
@@ -181,7 +192,7 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
     model = _as_model(model)
     config = inference_config(resolution, bf16, model.device)
     return [avatar for _, avatar in iter_samples(model, range(count), seed, config=config, truncation=truncation,
-                                                 betas=checked)]
+                                                 betas=checked, same=same, detail=detail)]
 
 
 # --------------------------------------------------------------------------------------

@@ -139,7 +139,8 @@ def synth(
 def train(
     data: Path = typer.Argument(..., help="Dataset folder (scans/ with params; see docs/formats.md)."),
     out: Path = typer.Option(..., "--out", "-o", help="Run folder: checkpoint, logs, loss plot, model.pt, metrics.json "
-                             "(the detail stage: detail.pt; with --stage all in RUN/detail)."),
+                             "(the detail stage: detail.pt and model.pt, the stage-one model with the detail network; "
+                             "with --stage all in RUN/detail)."),
     config: str = typer.Option("cpu-small", "--config", "-c", help="Preset (cpu-small, paper) or a TOML file."),
     stage: str = typer.Option("coarse", "--stage", help="coarse (shape, skinning, warp), detail (the normal network, "
                               "from a stage-one --model) or all (both, the detail stage in OUT/detail)."),
@@ -190,7 +191,7 @@ def train(
         metrics = train_detail(data, detail_out, cfg, model if stage == "detail" else out / "model.pt",
                                max_steps=max_steps, resume=detail_resume, device=device)
         if metrics and "rank" not in metrics:
-            typer.echo(f"wrote {detail_out}/detail.pt, metrics.json, log.jsonl, loss.png, preview.png: "
+            typer.echo(f"wrote {detail_out}/model.pt (with detail), detail.pt, metrics.json, log.jsonl, loss.png, preview.png: "
                        + _metric_line(metrics))
 
 
@@ -227,14 +228,29 @@ def sample(
                                         "(benchmarks/sample.py). --no-bf16 for float32 everywhere."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the outputs of another run (other settings) "
                                    "in --out as a whole; without it such a folder is refused."),
+    same_shape: bool = typer.Option(False, "--same-shape", help="Every avatar gets the shape (z_shape and body shape) of "
+                                    "sample 0 of --seed and its own detail code: --count avatars of identical geometry "
+                                    "with different wrinkles. Needs a model with a detail network."),
+    same_detail: bool = typer.Option(False, "--same-detail", help="Every avatar gets the detail code of sample 0 of "
+                                     "--seed and its own shape. Needs a model with a detail network."),
+    no_detail: bool = typer.Option(False, "--no-detail", help="A model with a detail network: write the coarse normals "
+                                   "(the occupancy gradient) instead of the detailed ones; the same geometry."),
 ) -> None:
-    """Sample new avatars from a trained model: rigged canonical avatar files, renders, posed meshes."""
+    """Sample new avatars from a trained model: rigged canonical avatar files, renders, posed meshes.
+
+    With a model that has a detail network (RUN/model.pt of gdna train --stage detail) every avatar's vertex
+    normals are the detailed ones, drawn with their own code z_detail.
+    """
     from gdna_cli.commands import SampleRequest, run_sample
 
+    if same_shape and same_detail:
+        fail("--same-shape and --same-detail: give one (the other varies)")
     parsed = parse_betas(betas)[0].numpy() if betas is not None else None
+    same = "shape" if same_shape else "detail" if same_detail else None
     written = run_sample(SampleRequest(model=model, count=count, out=out, seed=seed, resolution=resolution, pose=pose,
                                        fmt=fmt, truncation=truncation, render=not no_render, shard=shard, betas=parsed,
-                                       device=device, bf16=bf16, overwrite=overwrite))
+                                       device=device, bf16=bf16, overwrite=overwrite, same=same,
+                                       detail=not no_detail))
     avatars = [p for p in written if p.suffix == ".ply" and p.parent == out]
     names = ("" if not avatars else f" ({avatars[0].name})" if len(avatars) == 1
              else f" ({avatars[0].name} ... {avatars[-1].name})")

@@ -178,6 +178,8 @@ class SampleRequest:
     bf16: bool | None = None  # None: where the hardware has native bf16 (inference.native_bf16)
     size: int = 512
     overwrite: bool = False  # replace another run's outputs in out (see fileio.output_set)
+    same: str | None = None  # "shape" / "detail": --same-shape / --same-detail (inference.pair_indices)
+    detail: bool = True  # False: --no-detail, the coarse normals of a model with a detail network
 
 
 def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
@@ -209,6 +211,9 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     if model_path is None:
         raise GdnaError("--model is required: this install ships no default model (train one with gdna train)")
     model = load_model(model_path, device)
+    from gdna_cli.inference import check_detail_options
+
+    check_detail_options(model.modelfile, req.same, req.detail)
     seq = None
     if req.pose is not None:
         from gdna_cli.formats.poses import load_pose
@@ -227,12 +232,17 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
                 "size": req.size if req.render else None,
                 "betas": None if req.betas is None else [float(b) for b in np.asarray(req.betas).ravel()],
                 "bf16": config.bf16, "device": device.type}
+    if req.same is not None:  # only when given: the settings of earlier runs stay as they were
+        settings["same"] = req.same
+    if not req.detail:
+        settings["detail"] = False
     with output_set(req.out, "sample", settings, overwrite=req.overwrite, planned=planned,
                     shard=f"{shard[0]}/{shard[1]}" if shard[1] > 1 else None,
                     info={"model_path": str(Path(model_path).resolve())}) as outs:
         with progress_bar(show_progress) as bar:
             task = bar.add_task("sample", total=len(todo)) if bar is not None else None
-            for k, avatar in iter_samples(model, todo, req.seed, config=config, truncation=req.truncation, betas=req.betas):
+            for k, avatar in iter_samples(model, todo, req.seed, config=config, truncation=req.truncation, betas=req.betas,
+                                          same=req.same, detail=req.detail):
                 stem = f"avatar_{k:03d}"
                 written.append(write_avatar(outs.dir / f"{stem}.ply", avatar))
                 if fmt == "glb":

@@ -121,3 +121,39 @@ def write_body_model(path: Path | str, body, betas: torch.Tensor, config: Config
     model = fit_body_model(body, betas, config, fit)
     write_model_file(Path(path), model, config, body.bone_names, betas, [f"body-{i}" for i in range(len(betas))])
     return Path(path)
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomDetail:
+    """A detail network without training (tests): residual mode, its last layer drawn at random."""
+
+    width: int = 32  # the normal network's hidden width and depth (tiny)
+    depth: int = 3
+    frequencies: int = 4
+    offset_std: float = 0.5  # std of the last layer's weights times sqrt(width): offsets of about this to the coarse normal
+    code_std: float = 4.0  # std of the random detail codes (large: the normals differ visibly between codes)
+    seed: int = 0
+
+
+def write_random_detail(model_path: Path | str, path: Path | str, detail: RandomDetail = RandomDetail()) -> Path:
+    """A detail file (formats.detailfile) for a model file, as ``gdna train --stage detail`` writes one, but with a
+    random normal network and random codes: it exercises the plumbing of detail (merge, sampling, outputs), not the
+    quality of training. Never a substitute for ``gdna train --stage detail``."""
+    from gdna_cli.config import DetailConfig
+    from gdna_cli.fileio import file_sha256
+    from gdna_cli.formats.detailfile import write_detail_file
+    from gdna_cli.formats.modelfile import load_model_file
+    from gdna_cli.model.nets.normals import make_normal_net
+
+    modelfile = load_model_file(model_path)
+    config = dataclasses.replace(modelfile.config, detail=DetailConfig(
+        normal_width=detail.width, normal_depth=detail.depth, normal_skip=None,
+        normal_encoding_frequencies=detail.frequencies, normal_activation="relu", normal_weight_norm=False,
+        normal_mode="residual"))
+    torch.manual_seed(detail.seed)
+    net = make_normal_net(config.model, config.detail)
+    with torch.no_grad():
+        net.mlp.out.weight.normal_(0.0, detail.offset_std / detail.width ** 0.5)
+    codes = torch.randn(len(modelfile.train_ids), config.model.z_detail_dim) * detail.code_std
+    write_detail_file(Path(path), net, codes, config, file_sha256(model_path), modelfile.train_ids)
+    return Path(path)

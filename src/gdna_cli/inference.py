@@ -89,8 +89,21 @@ def model_id(path: Path) -> str:
 
 
 def sample_rng(seed: int, index: int) -> np.random.Generator:
-    """The random stream of sample ``index`` of a run with ``seed``."""
+    """The random stream of sample ``index`` of a run with ``seed``: its z_shape and body shape (and, for a model
+    without a detail network, the z_detail it records, drawn between the two)."""
     return np.random.default_rng([int(seed), int(index)])
+
+
+# The third seed word of the detail codes' stream (sample_rng's is absent).
+DETAIL_STREAM = 1
+
+
+def detail_rng(seed: int, index: int) -> np.random.Generator:
+    """The random stream of sample ``index``'s z_detail when the model has a detail network: apart from the shape's,
+    so that the shape draws take the same numbers with and without detail (stage one leaves z_detail at zero, so its
+    prior has no directions and its draw takes none: a stage-one model and the same model with a detail network
+    sample the same geometry for every seed), and so that shape and detail can be paired freely (--same-shape)."""
+    return np.random.default_rng([int(seed), int(index), DETAIL_STREAM])
 
 
 def _truncated_normal(rng: np.random.Generator, size: int, truncation: float | None) -> np.ndarray:
@@ -204,6 +217,35 @@ def occupancy_normals(model, x: np.ndarray, betas: torch.Tensor, volume: torch.T
     return out
 
 
+def detail_normals(normal_net, model, x: np.ndarray, coarse: np.ndarray, betas: torch.Tensor, volume: torch.Tensor,
+                   z_detail: np.ndarray, config: InferenceConfig) -> np.ndarray:
+    """The detail network's canonical unit normals at canonical points: its inputs are the size-neutral point and
+    the occupancy network's feature there (as in training, gdna_cli.train.detail), z_detail and the coarse normal.
+
+    x, coarse: (V, 3); betas: (1, 6); volume: (1, C, D, H, W); z_detail: (Z,) -> (V, 3) float32. Rows the network
+    leaves non-finite or of zero length keep the coarse normal.
+    """
+    from gdna_cli.threads import run_chunks
+
+    out = np.empty((len(x), 3), np.float32)
+    code = torch.as_tensor(np.asarray(z_detail, np.float32), device=betas.device)
+
+    def part(s: int, e: int) -> None:
+        with torch.inference_mode():
+            pts = torch.as_tensor(x[s:e], dtype=torch.float32, device=betas.device)[None]
+            query = model.canonical_query(pts, betas, volume)
+            base = torch.as_tensor(coarse[s:e], dtype=torch.float32, device=betas.device)
+            n = normal_net(query.neutral[0].float(), query.features[0].float(), code.expand(e - s, -1), base)
+            out[s:e] = n.float().cpu().numpy()
+
+    run_chunks(part, len(x), config.chunk, _query_workers(betas.device))
+    bad = ~np.isfinite(out).all(1)
+    out[bad] = 0
+    bad |= ~_is_unit(out)
+    out[bad] = coarse[bad]
+    return out
+
+
 def vertex_skinning_weights(model, x: np.ndarray, betas: torch.Tensor, z_shape: torch.Tensor,
                             config: InferenceConfig) -> np.ndarray:
     """Skinning weights at canonical points. x: (V, 3); betas: (1, 6); z_shape: (1, Z) -> (V, J) float32 rows summing to 1."""
@@ -286,8 +328,13 @@ def _any_face_normal(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
-def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: InferenceConfig) -> CanonicalMesh:
-    """The canonical mesh of one subject with its vertex normals and skinning weights. betas: (1, 6); z_shape: (1, Z)."""
+def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: InferenceConfig,
+                   detail: tuple[torch.nn.Module, np.ndarray] | None = None) -> CanonicalMesh:
+    """The canonical mesh of one subject with its vertex normals and skinning weights. betas: (1, 6); z_shape: (1, Z).
+
+    detail: (normal network, z_detail (Z,)): the vertex normals are the detail network's (:func:`detail_normals`)
+    on the coarse ones; None: the coarse normals (the occupancy gradient).
+    """
     from gdna_cli.geometry import vertex_normals
 
     volume = feature_volume(model, z_shape)
@@ -304,40 +351,102 @@ def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: In
     still = ~_is_unit(normals)
     if still.any():
         normals[still] = np.where(_is_unit(field_n[still])[:, None], field_n[still], _any_face_normal(verts, faces)[still])
+    if detail is not None:
+        normals = detail_normals(detail[0], model, verts, normals, betas, volume, detail[1], config)
     weights = vertex_skinning_weights(model, verts, betas, z_shape, config)
     return CanonicalMesh(verts.astype(np.float32), faces, normals, weights, stats)
 
 
+@dataclasses.dataclass(frozen=True)
+class Latents:
+    """The draws of one sample: z_shape (Z,), z_detail (Z,) (empty: coarse normals only) and betas (6,)."""
+
+    z_shape: np.ndarray
+    z_detail: np.ndarray
+    betas: np.ndarray
+
+
+def draw_latents(modelfile, seed: int, shape_index: int, detail_index: int, *, truncation: float | None = None,
+                 prior: str = "pca", config: InferenceConfig = InferenceConfig(), detail: bool = True) -> Latents:
+    """The codes and body shape of a sample: the shape of sample ``shape_index`` of the run with ``seed`` and, when the
+    model has a detail network and ``detail``, the detail code of sample ``detail_index`` (:func:`detail_rng`).
+
+    Without a detail network the z_detail drawn between z_shape and the betas (stage one's code, which no network
+    reads) is recorded, as before version 3 model files; with one, that draw is left out and z_detail comes from
+    :func:`detail_rng` (empty with ``detail`` False: the coarse normals).
+    """
+    latents = modelfile.prior(prior)
+    rng = sample_rng(seed, shape_index)
+    z_shape = draw_latent(latents["z_shape"], rng, truncation)
+    has_detail = modelfile.detail is not None
+    z_detail = draw_latent(latents["z_detail"], rng, truncation) if not has_detail else np.zeros(0, np.float32)
+    betas = draw_betas(modelfile.train_betas.numpy(), rng, config)
+    if has_detail and detail:
+        z_detail = draw_latent(latents["z_detail"], detail_rng(seed, detail_index), truncation)
+    return Latents(z_shape, z_detail, betas)
+
+
 def sample_avatar(modelfile, body, index: int, seed: int, *, truncation: float | None = None,
                   betas: np.ndarray | None = None, config: InferenceConfig = InferenceConfig(),
-                  model_identity: str = "", prior: str = "pca") -> Avatar:
+                  model_identity: str = "", prior: str = "pca", shape_index: int | None = None,
+                  detail_index: int | None = None, detail: bool = True) -> Avatar:
     """Sample ``index`` of a run: draw latents (and betas unless given (6,)), mesh, query, build the avatar.
 
     prior: "pca" (the Gaussian in the span of the training codes, the default) or "diagonal" (the
     per-dimension Gaussian sampling used before model file version 2); see ``ModelFile.prior``.
+    shape_index, detail_index: take the shape (z_shape, betas) or the detail code of another sample of the run
+    (None: ``index``'s); ``gdna sample --same-shape`` passes shape_index 0. detail: False samples a model with a
+    detail network with its coarse normals (the same geometry).
     """
-    rng = sample_rng(seed, index)
-    latents = modelfile.prior(prior)
-    z_shape = draw_latent(latents["z_shape"], rng, truncation)
-    z_detail = draw_latent(latents["z_detail"], rng, truncation)
-    drawn = draw_betas(modelfile.train_betas.numpy(), rng, config)
-    b = drawn if betas is None else np.asarray(betas, np.float32).reshape(-1)
+    from gdna_cli.formats.avatar import NORMALS_COARSE, NORMALS_DETAIL
+
+    shape_index = index if shape_index is None else shape_index
+    detail_index = index if detail_index is None else detail_index
+    draws = draw_latents(modelfile, seed, shape_index, detail_index, truncation=truncation, prior=prior, config=config,
+                         detail=detail)
+    b = draws.betas if betas is None else np.asarray(betas, np.float32).reshape(-1)
     device = modelfile.model.box_min.device
     bt = torch.from_numpy(b)[None].to(device)
-    mesh = canonical_mesh(modelfile.model, bt, torch.from_numpy(z_shape)[None].to(device), config)
+    detailed = modelfile.detail is not None and detail
+    mesh = canonical_mesh(modelfile.model, bt, torch.from_numpy(draws.z_shape)[None].to(device), config,
+                          detail=(modelfile.detail.normal_net, draws.z_detail) if detailed else None)
     with torch.no_grad():
         rest = body.rest(torch.from_numpy(b)[None])
         a_c = body.canonical_transforms(rest.joints)
+    provenance = {"gdna_cli": __version__, "seed": int(seed), "index": int(index), "truncation": truncation,
+                  "latent_prior": prior, "resolution": config.resolution, "bf16": config.bf16,
+                  "mise_queries": int(mesh.stats.queries),
+                  "normals": "detail network" if detailed else "occupancy gradient", "body_model": modelfile.body_model}
+    if shape_index != index or detail_index != index:
+        provenance.update(shape_index=int(shape_index), detail_index=int(detail_index))
     return make_avatar(
         mesh.vertices, mesh.faces, mesh.normals, mesh.weights, bone_names=body.bone_names, parents=body.parents,
-        rest_joints=rest.joints[0].cpu().numpy(), canonical_transforms=a_c[0].cpu().numpy(), betas=b, z_shape=z_shape,
-        z_detail=z_detail, model_id=model_identity or str(modelfile.path), rig=modelfile.rig,
-        provenance={"gdna_cli": __version__, "seed": int(seed), "index": int(index), "truncation": truncation,
-                    "latent_prior": prior, "resolution": config.resolution, "bf16": config.bf16,
-                    "mise_queries": int(mesh.stats.queries),
-                    "normals": "occupancy gradient (no detail network yet)", "body_model": modelfile.body_model},
-        name=f"sample {index}",
+        rest_joints=rest.joints[0].cpu().numpy(), canonical_transforms=a_c[0].cpu().numpy(), betas=b,
+        z_shape=draws.z_shape, z_detail=draws.z_detail, model_id=model_identity or str(modelfile.path), rig=modelfile.rig,
+        provenance=provenance, name=f"sample {index}", normals_source=NORMALS_DETAIL if detailed else NORMALS_COARSE,
     )
+
+
+# What ``gdna sample --same-shape`` / ``--same-detail`` keep from sample 0 of the run.
+SAME_CHOICES = ("shape", "detail")
+
+
+def pair_indices(index: int, same: str | None) -> tuple[int, int]:
+    """(shape index, detail index) of sample ``index``: with ``same`` "shape" every sample has sample 0's shape
+    (z_shape and betas) and its own detail code; with "detail" sample 0's detail code and its own shape."""
+    if same not in (None, *SAME_CHOICES):
+        raise GdnaError(f"same {same!r}: choose {' or '.join(SAME_CHOICES)}")
+    return (0 if same == "shape" else index), (0 if same == "detail" else index)
+
+
+def check_detail_options(modelfile, same: str | None, detail: bool) -> None:
+    """--same-shape, --same-detail and --no-detail need a model with a detail network; one-line GdnaError otherwise."""
+    if same is not None and not detail:
+        raise GdnaError(f"--same-{same} varies or keeps the detail code: it cannot go with --no-detail")
+    if modelfile.detail is None and (same is not None or not detail):
+        option = f"--same-{same}" if same is not None else "--no-detail"
+        raise GdnaError(f"{option}: {modelfile.path} has no detail network (a stage-one model; train the detail stage: "
+                        f"gdna train --stage detail)")
 
 
 def check_model_rig(modelfile, body) -> None:

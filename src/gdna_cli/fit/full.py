@@ -147,27 +147,30 @@ def labelled_points(reg: Registration, config: LatentFitConfig, registration_con
 def make_fitted_avatar(modelfile, body, fit: LatentFit, config: LatentFitConfig, model_id: str, scan_name: str):
     """The canonical rigged avatar of a latent fit (MISE at ``config.resolution``; as ``gdna sample`` makes them)."""
     from gdna_cli import __version__
-    from gdna_cli.formats.avatar import make_avatar
+    from gdna_cli.formats.avatar import NORMALS_COARSE, NORMALS_DETAIL, make_avatar
     from gdna_cli.inference import InferenceConfig, canonical_mesh, mise_steps
 
     inference = InferenceConfig(resolution=config.resolution)
     mise_steps(inference)
     device = modelfile.model.box_min.device
     betas = torch.as_tensor(fit.betas, dtype=torch.float32)[None]
+    # z_detail is not fitted: the prior's mean, which a model with a detail network turns into detailed normals.
+    z_detail = np.asarray(modelfile.prior("pca")["z_detail"]["mean"], np.float32)
+    detail = (modelfile.detail.normal_net, z_detail) if modelfile.detail is not None else None
     mesh = canonical_mesh(modelfile.model, betas.to(device), torch.as_tensor(fit.z_shape, dtype=torch.float32,
-                                                                          device=device)[None], inference)
+                                                                          device=device)[None], inference, detail=detail)
     with torch.no_grad():
         rest = body.rest(betas)
         a_c = body.canonical_transforms(rest.joints)
-    z_detail = np.asarray(modelfile.prior("pca")["z_detail"]["mean"], np.float32)
     return make_avatar(
         mesh.vertices, mesh.faces, mesh.normals, mesh.weights, bone_names=body.bone_names, parents=body.parents,
         rest_joints=rest.joints[0].numpy(), canonical_transforms=a_c[0].numpy(), betas=fit.betas, z_shape=fit.z_shape,
         z_detail=z_detail, model_id=model_id, rig=modelfile.rig,
         provenance={"gdna_cli": __version__, "fitted_to": scan_name, "start": fit.label, "loss": round(fit.loss, 6),
                     "resolution": config.resolution, "mise_queries": int(mesh.stats.queries),
-                    "normals": "occupancy gradient (no detail network yet)", "body_model": modelfile.body_model},
-        name=f"fit of {scan_name}",
+                    "normals": "detail network at the prior's mean z_detail" if detail else "occupancy gradient",
+                    "body_model": modelfile.body_model},
+        name=f"fit of {scan_name}", normals_source=NORMALS_DETAIL if detail else NORMALS_COARSE,
     )
 
 

@@ -9,7 +9,11 @@ An avatar file is a binary little-endian PLY that any mesh viewer opens (docs/fo
 - the metadata as JSON split over ``comment gdna-avatar <chunk>`` lines (short lines, so that
   readers with line-length limits still open the file): ``kind``, ``format_version``, ``rig``,
   ``bone_names`` (J,), ``parents`` (J,), ``rest_joints`` (J, 3), ``canonical_transforms``
-  (J, 4, 4), ``betas`` (6,), ``z_shape``, ``z_detail``, ``model_id`` and ``provenance``.
+  (J, 4, 4), ``betas`` (6,), ``z_shape``, ``z_detail``, ``model_id``, ``provenance`` and (version 2 on)
+  ``normals``: "coarse" (the occupancy gradient) or "detail" (the model's detail network at ``z_detail``:
+  ``nx ny nz`` are then the detailed normals, which renders, the GLB and reposing use).
+
+Version 1 files (before the detail network) still load, as "coarse".
 
 Reposing needs only the file: with a pose's bone transforms ``A_t`` (rest -> posed, from
 :func:`gdna_cli.body.forward_kinematics` over the stored rest joints and parents) and the
@@ -32,7 +36,12 @@ from gdna_cli.fileio import atomic_output
 from gdna_cli.formats.ply import BASE_PROPS, FACE_DTYPE, face_block, ply_header
 
 AVATAR_KIND = "gdna-avatar"
-AVATAR_FORMAT_VERSION = 1
+AVATAR_FORMAT_VERSION = 2  # 2: the ``normals`` entry (detailed normals)
+READABLE_AVATAR_VERSIONS = (1, 2)
+# What an avatar's vertex normals are (the metadata's ``normals``).
+NORMALS_COARSE = "coarse"  # the occupancy gradient (or the mesh's)
+NORMALS_DETAIL = "detail"  # the detail network's
+NORMALS_SOURCES = (NORMALS_COARSE, NORMALS_DETAIL)
 META_TAG = "comment gdna-avatar "
 # Characters of metadata JSON per comment line: far below the 1024-character line buffers of
 # common PLY readers (RPly, used by Open3D).
@@ -56,7 +65,8 @@ class Avatar:
     vertices: (V, 3) float32 canonical positions; faces: (F, 3) int64; normals: (V, 3) float32 unit;
     weights: (V, J) float32 rows summing to 1; rest_joints: (J, 3) float64 bone heads in the rest
     pose; canonical_transforms: (J, 4, 4) float64 rest -> canonical bone transforms; betas: (6,);
-    z_shape, z_detail: (Z,) latent codes (empty for avatars not sampled from a model).
+    z_shape, z_detail: (Z,) latent codes (empty for avatars not sampled from a model); normals_source: what the
+    normals are (NORMALS_SOURCES).
     """
 
     vertices: np.ndarray
@@ -73,6 +83,7 @@ class Avatar:
     z_detail: np.ndarray
     model_id: str
     provenance: dict = dataclasses.field(default_factory=dict)
+    normals_source: str = NORMALS_COARSE
 
     @property
     def num_bones(self) -> int:
@@ -92,6 +103,7 @@ class Avatar:
             "z_detail": np.asarray(self.z_detail, np.float64).tolist(),
             "model_id": self.model_id,
             "provenance": self.provenance,
+            "normals": self.normals_source,
             "units": "m, Z up, body facing -Y",
         }
 
@@ -103,7 +115,7 @@ class Avatar:
 
 def make_avatar(vertices, faces, normals, weights, *, bone_names, parents, rest_joints, canonical_transforms, betas,
                 z_shape=(), z_detail=(), model_id: str = "", rig: str | None = None, provenance: dict | None = None,
-                name: str = "avatar") -> Avatar:
+                name: str = "avatar", normals_source: str = NORMALS_COARSE) -> Avatar:
     """Build and validate an :class:`Avatar` from array-likes (shapes as in the class)."""
     from gdna_cli.body import RIG
 
@@ -122,6 +134,7 @@ def make_avatar(vertices, faces, normals, weights, *, bone_names, parents, rest_
         z_detail=np.asarray(z_detail, np.float64).reshape(-1),
         model_id=str(model_id),
         provenance=dict(provenance or {}),
+        normals_source=str(normals_source),
     )
     check_avatar(avatar, name)
     return avatar
@@ -146,6 +159,8 @@ def check_avatar(avatar: Avatar, name: str = "avatar") -> None:
     for key in ("vertices", "normals", "weights", "rest_joints", "canonical_transforms", "z_shape", "z_detail"):
         _require(np.isfinite(getattr(avatar, key)).all(), name, f"{key} contains NaN or infinite values")
     _require(np.abs(np.linalg.norm(avatar.normals, axis=1) - 1).max() < NORMAL_NORM_TOL, name, "normals are not unit length")
+    _require(avatar.normals_source in NORMALS_SOURCES, name,
+             f"normals {avatar.normals_source!r}: must be {' or '.join(NORMALS_SOURCES)}")
     _require(avatar.weights.min() >= 0 and np.abs(avatar.weights.sum(1) - 1).max() < WEIGHT_SUM_TOL, name,
              "skinning weights must be non-negative and sum to 1 per vertex")
     bottom = avatar.canonical_transforms[:, 3]
@@ -211,9 +226,9 @@ def read_avatar(path: Path | str) -> Avatar:
     if not isinstance(meta, dict) or meta.get("kind") != AVATAR_KIND:
         raise AvatarError(f"{name}: not a gdna avatar file "
                           f"(metadata kind {meta.get('kind') if isinstance(meta, dict) else None!r})")
-    if meta.get("format_version") != AVATAR_FORMAT_VERSION:
+    if meta.get("format_version") not in READABLE_AVATAR_VERSIONS:
         raise AvatarError(f"{name}: avatar format version {meta.get('format_version')!r}; this gdna-cli reads version "
-                          f"{AVATAR_FORMAT_VERSION}")
+                          f"{' or '.join(str(v) for v in READABLE_AVATAR_VERSIONS)}")
     if "format binary_little_endian 1.0" not in lines:
         raise AvatarError(f"{name}: not a binary little-endian PLY (re-saved by another program?)")
     try:
@@ -240,6 +255,7 @@ def read_avatar(path: Path | str) -> Avatar:
             canonical_transforms=meta["canonical_transforms"], betas=meta["betas"], z_shape=meta.get("z_shape", []),
             z_detail=meta.get("z_detail", []), model_id=meta.get("model_id", ""), rig=str(meta["rig"]),
             provenance=meta.get("provenance") or {}, name=name,
+            normals_source=meta.get("normals", NORMALS_COARSE) if meta["format_version"] >= 2 else NORMALS_COARSE,
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise AvatarError(f"{name}: damaged avatar metadata "

@@ -9,9 +9,19 @@ training codes that sampling draws from; :mod:`gdna_cli.model.prior`), ``train_l
 {z_shape (S, Z), z_detail (S, Z)}, ``train_betas`` (S, 6), ``train_ids`` (S,), ``rig``,
 ``bone_names`` (J,), ``body_model`` ("anny <version>").
 
+Version 3 on, a model may carry the detail stage's normal network (``gdna train --stage detail`` writes
+such a file as RUN/model.pt; :func:`merge_detail`): ``detail`` {``config`` (the DetailConfig dict that sizes
+the normal network), ``state_dict`` (the normal network's), ``coarse_model_sha256`` (the stage-one model
+file it was trained on), ``train_ids`` (the detail run's scans)}; then ``state_dict["z_detail.weight"]`` and
+``train_latents["z_detail"]`` hold the learned detail codes (rows of scans the detail run did not see: their
+mean), and ``latent_gaussian["z_detail"]`` and ``latent_prior["z_detail"]`` are the detail file's priors over
+its codes. The top-level ``config``'s ``detail`` table is the detail run's. Without ``detail`` (stage one)
+the z_detail entries are stage one's untrained codes.
+
 Version 1 files (no ``latent_prior``) still load: their prior is computed from ``train_latents`` at
 load time, exactly as a version 2 file stores it (the decomposition of 16 x 64 codes takes
 under a millisecond, and it is what makes such a model sample people; see the default model's README).
+Version 1 and 2 files have no detail network.
 """
 
 from __future__ import annotations
@@ -25,8 +35,18 @@ from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, load_torch_state
 
 MODEL_KIND = "gdna-model"
-MODEL_FORMAT_VERSION = 2  # 2: adds latent_prior
-READABLE_FORMAT_VERSIONS = (1, 2)
+MODEL_FORMAT_VERSION = 3  # 2: adds latent_prior; 3: the optional detail network
+READABLE_FORMAT_VERSIONS = (1, 2, 3)
+
+
+@dataclasses.dataclass
+class DetailNetwork:
+    """The detail stage's part of a model file: the normal network (eval mode) and what it was trained on."""
+
+    normal_net: torch.nn.Module
+    config: object  # DetailConfig
+    coarse_model_sha256: str
+    train_ids: list[str]
 
 
 @dataclasses.dataclass
@@ -45,6 +65,11 @@ class ModelFile:
     path: Path
     # {z_shape, z_detail: pca-gaussian dicts}; None: computed from train_latents (a version 1 file).
     latent_prior: dict | None = None
+    detail: DetailNetwork | None = None  # version 3 files written by the detail stage
+
+    @property
+    def has_detail(self) -> bool:
+        return self.detail is not None
 
     def __post_init__(self) -> None:
         if self.latent_prior is None:
@@ -149,8 +174,69 @@ def load_model_file(path: Path | str, device: str | torch.device = "cpu") -> Mod
             prior = state["latent_prior"]
             for name in ("z_shape", "z_detail"):
                 check_latent_prior(prior[name], state["train_latents"][name].shape[1])
+        detail = _load_detail(state["detail"], config, device) if version >= 3 and state.get("detail") is not None else None
     except (KeyError, ValueError, RuntimeError, TypeError, ConfigError) as exc:
         raise GdnaError(f"{path}: a damaged gdna model file ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
     model.eval().to(device)
     return ModelFile(model, config, state["latent_gaussian"], state["train_latents"], state["train_betas"],
-                     train_ids, rig, bone_names, body_model, path, prior)
+                     train_ids, rig, bone_names, body_model, path, prior, detail)
+
+
+def _load_detail(entry: dict, config, device) -> DetailNetwork:
+    """The ``detail`` entry of a version 3 file as a :class:`DetailNetwork` (ValueError etc. when damaged)."""
+    from gdna_cli.config import Config
+    from gdna_cli.model.nets.normals import make_normal_net
+
+    if not isinstance(entry, dict) or not isinstance(entry.get("config"), dict):
+        raise ValueError("detail must be a table with the normal network's config")
+    detail_config = Config.from_dict({"detail": entry["config"]}).detail
+    net = make_normal_net(config.model, detail_config)
+    net.load_state_dict(entry["state_dict"])
+    return DetailNetwork(net.eval().to(device), detail_config, str(entry["coarse_model_sha256"]), [str(i) for i in entry["train_ids"]])
+
+
+def merge_detail(model_path: Path | str, detail_path: Path | str, out_path: Path | str) -> Path:
+    """Write ``out_path``: the stage-one model file ``model_path`` with the detail file ``detail_path``'s normal
+    network and codes (format version 3, see the module docstring). One-line GdnaError when the detail file was
+    trained on another model file (its ``coarse_model_sha256``), when the model has a detail network already,
+    or when either file is not what it claims. Writes atomically; returns ``out_path``.
+    """
+    from gdna_cli.fileio import file_sha256
+    from gdna_cli.formats.detailfile import load_detail_file
+
+    model_path, detail_path, out_path = Path(model_path), Path(detail_path), Path(out_path)
+    modelfile = load_model_file(model_path)  # checks the whole file
+    if modelfile.has_detail:
+        raise GdnaError(f"{model_path}: has a detail network already; give the stage-one model file it was made from")
+    detail = load_detail_file(detail_path)
+    sha = file_sha256(model_path)
+    if detail.coarse_model_sha256 != sha:
+        raise GdnaError(f"{detail_path}: was trained on another stage-one model (sha256 {detail.coarse_model_sha256[:16]}), "
+                        f"not {model_path} (sha256 {sha[:16]})")
+    if detail.config.model != modelfile.config.model:
+        raise GdnaError(f"{detail_path}: its model config differs from {model_path}'s")
+    rows = {scan: row for row, scan in enumerate(modelfile.train_ids)}
+    missing = [i for i in detail.train_ids if i not in rows]
+    if missing:
+        raise GdnaError(f"{detail_path}: scan {missing[0]!r} is not one of {model_path}'s training scans")
+    state = load_torch_state(model_path, "model file")
+    codes = detail.z_detail.detach().cpu().float()
+    table = codes.mean(0, keepdim=True).expand(len(modelfile.train_ids), -1).clone()
+    table[torch.tensor([rows[i] for i in detail.train_ids], dtype=torch.long)] = codes
+    config = dict(state["config"])
+    config["detail"] = dataclasses.asdict(detail.config.detail)
+    state.update(
+        format_version=MODEL_FORMAT_VERSION,
+        config=config,
+        state_dict={**state["state_dict"], "z_detail.weight": table},
+        train_latents={**state["train_latents"], "z_detail": table.clone()},
+        latent_gaussian={**state["latent_gaussian"], "z_detail": detail.latent_gaussian},
+        latent_prior={**(state.get("latent_prior") or latent_priors(state["train_latents"])),
+                      "z_detail": detail.latent_prior},
+        detail={"config": dataclasses.asdict(detail.config.detail),
+                "state_dict": {k: v.detach().cpu() for k, v in detail.normal_net.state_dict().items()},
+                "coarse_model_sha256": sha, "train_ids": list(detail.train_ids)},
+    )
+    with atomic_output(out_path) as tmp:
+        torch.save(state, tmp)
+    return out_path

@@ -14,8 +14,9 @@ auto-decoded, starting at zero) and the normal network train, with a discriminat
     correspondences) + w_latent x |z_detail|^2. ``detail.adversarial = False`` drops the GAN (the ablation).
 
 Files of a run (RUN): checkpoint.pt (every train.checkpoint_seconds and at the end; ``--resume`` continues
-bit-exactly), log.jsonl, loss.png, correspondences/<id>.npz, detail.pt (formats.detailfile), metrics.json and
-preview.png (real, coarse and detailed maps of a few training views). Under ``torchrun`` every rank takes its
+bit-exactly), log.jsonl, loss.png, correspondences/<id>.npz, detail.pt (formats.detailfile), model.pt (the
+stage-one model file with the detail network, format version 3: what ``gdna sample --model`` takes;
+formats.modelfile.merge_detail), metrics.json and preview.png (real, coarse and detailed maps of a few training views). Under ``torchrun`` every rank takes its
 share of the batch and gradients are averaged; only rank 0 writes.
 """
 
@@ -51,6 +52,7 @@ CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "log.jsonl"
 DETAIL_FILE_NAME = "detail.pt"
+MODEL_FILE_NAME = "model.pt"  # the stage-one model with the detail network (formats.modelfile.merge_detail)
 # The loss plot's curves (log.jsonl keys).
 CURVES = ("total", "normal", "gan", "latent", "d_loss", "r1", "angle_deg")
 # Training views shown in preview.png (rows: real, coarse, detail).
@@ -509,6 +511,9 @@ def train_detail(data_dir: Path, out_dir: Path, config: Config, coarse_model: Pa
     steps_total = max_steps if max_steps is not None else d.max_steps
     out_dir = Path(out_dir)
     model_path = resolve_coarse_model(coarse_model)
+    if (out_dir / MODEL_FILE_NAME).resolve() == model_path.resolve():
+        raise GdnaError(f"{out_dir}: holds the stage-one {MODEL_FILE_NAME}, which the detail stage would replace with "
+                        f"the model with detail; choose another --out (e.g. {out_dir / 'detail'})")
     modelfile = load_model_file(model_path, dev)
     coarse_sha = file_sha256(model_path)
     # The networks are the stage-one model's: its model config sizes the feature f the normal network reads.
@@ -584,7 +589,7 @@ def train_detail(data_dir: Path, out_dir: Path, config: Config, coarse_model: Pa
     digest = weights_digest(nets)
     if not dist.main:
         return {"rank": dist.rank, "weights_sha256": digest}
-    return _finish(out_dir, core, nets, data, config, coarse_sha, dev,
+    return _finish(out_dir, model_path, core, nets, data, config, coarse_sha, dev,
                    {"steps": step, "seconds_per_step": seconds / max(step, 1), "scans": data.num_scans,
                     "world_size": dist.world, "adversarial": d.adversarial, "weights_sha256": digest})
 
@@ -629,14 +634,16 @@ def encode_map(normals: torch.Tensor) -> np.ndarray:
     return rgb
 
 
-def _finish(out_dir: Path, core, nets: DetailNetworks, data: DetailData, config: Config, coarse_sha: str,
-            device: torch.device, counts: dict) -> dict:
+def _finish(out_dir: Path, model_path: Path, core, nets: DetailNetworks, data: DetailData, config: Config,
+            coarse_sha: str, device: torch.device, counts: dict) -> dict:
     from gdna_cli.formats.detailfile import write_detail_file
+    from gdna_cli.formats.modelfile import merge_detail
     from gdna_cli.render import contact_sheet, save_png
     from gdna_cli.train.plots import write_loss_plot
 
     write_loss_plot(out_dir / LOG_NAME, out_dir / "loss.png", curves=CURVES)
     write_detail_file(out_dir / DETAIL_FILE_NAME, nets.normal_net, nets.z_detail.weight, config, coarse_sha, data.ids)
+    merge_detail(model_path, out_dir / DETAIL_FILE_NAME, out_dir / MODEL_FILE_NAME)
     nets.eval()
     result = evaluate_maps(core, nets, data, device)
     metrics = {**counts, "train_angle_deg_detail": result["angle_deg_detail"],
