@@ -98,6 +98,26 @@ def test_smoke_run_losses_are_finite_and_the_discriminator_learns(smoke, data, c
     assert detail.train_ids == json.loads(json.dumps(detail.train_ids))
 
 
+def test_the_run_writes_the_model_with_detail_and_it_samples_detailed_normals(smoke, coarse_model):
+    """RUN/model.pt: the stage-one model with the (briefly) trained normal network, format version 3."""
+    from gdna_cli import api
+    from gdna_cli.fileio import file_sha256
+    from gdna_cli.formats.modelfile import load_model_file
+
+    out, _ = smoke
+    mf = load_model_file(out / "model.pt")
+    detail = load_detail_file(out / "detail.pt")
+    assert mf.has_detail and mf.detail.coarse_model_sha256 == file_sha256(coarse_model) == detail.coarse_model_sha256
+    assert torch.equal(mf.train_latents["z_detail"][[mf.train_ids.index(i) for i in detail.train_ids]], detail.z_detail)
+    model = api.load_model(out / "model.pt", device="cpu")
+    detailed = api.sample(model, count=1, seed=0, resolution=32)[0]
+    coarse = api.sample(model, count=1, seed=0, resolution=32, detail=False)[0]
+    np.testing.assert_array_equal(detailed.vertices, coarse.vertices)
+    np.testing.assert_allclose(np.linalg.norm(detailed.normals, axis=1), 1.0, atol=1e-5)
+    cos = (detailed.normals * coarse.normals).sum(1)
+    assert detailed.normals_source == "detail" and float(np.abs(1 - cos).mean()) > 1e-4
+
+
 def test_correspondences_skin_back_onto_the_rays(smoke, data, coarse_model, body):
     """Each cached canonical pixel point, skinned forward by the frozen model, lies on its pixel's ray, and the
     coarse silhouettes overlap the scans' (the dev model is the naked body, the scans are clothed)."""
@@ -169,6 +189,8 @@ def test_bad_inputs(data, coarse_model, tmp_path, body):
         train_detail(data, tmp_path / "b", CFG, tmp_path, progress=False)
     with pytest.raises(GdnaError, match="no checkpoint"):
         train_detail(data, tmp_path / "c", CFG, coarse_model, resume=True, progress=False)
+    with pytest.raises(GdnaError, match="holds the stage-one model.pt"):  # RUN/model.pt would be replaced
+        train_detail(data, coarse_model.parent, CFG, coarse_model, progress=False)
     # a model trained on other scans
     from gdna_cli.formats.modelfile import write_model_file
 

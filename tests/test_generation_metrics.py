@@ -164,7 +164,7 @@ def test_model_files_store_the_prior_and_version_1_files_compute_it(dev_model_fi
     from gdna_cli.model.prior import latent_prior_from_codes
 
     state = torch.load(dev_model_file, weights_only=True)
-    assert state["format_version"] == MODEL_FORMAT_VERSION == 2
+    assert state["format_version"] == MODEL_FORMAT_VERSION == 3 and "detail" not in state
     stored = state["latent_prior"]["z_shape"]
     expected = latent_prior_from_codes(state["train_latents"]["z_shape"])
     assert stored["kind"] == "pca-gaussian" and all(torch.equal(stored[k], expected[k]) for k in ("mean", "basis", "scale"))
