@@ -192,7 +192,8 @@ def _load_detail(entry: dict, config, device) -> DetailNetwork:
     detail_config = Config.from_dict({"detail": entry["config"]}).detail
     net = make_normal_net(config.model, detail_config)
     net.load_state_dict(entry["state_dict"])
-    return DetailNetwork(net.eval().to(device), detail_config, str(entry["coarse_model_sha256"]), [str(i) for i in entry["train_ids"]])
+    return DetailNetwork(net.eval().to(device), detail_config, str(entry["coarse_model_sha256"]),
+                         [str(i) for i in entry["train_ids"]])
 
 
 def merge_detail(model_path: Path | str, detail_path: Path | str, out_path: Path | str) -> Path:

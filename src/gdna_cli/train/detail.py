@@ -16,8 +16,8 @@ auto-decoded, starting at zero) and the normal network train, with a discriminat
 Files of a run (RUN): checkpoint.pt (every train.checkpoint_seconds and at the end; ``--resume`` continues
 bit-exactly), log.jsonl, loss.png, correspondences/<id>.npz, detail.pt (formats.detailfile), model.pt (the
 stage-one model file with the detail network, format version 3: what ``gdna sample --model`` takes;
-formats.modelfile.merge_detail), metrics.json and preview.png (real, coarse and detailed maps of a few training views). Under ``torchrun`` every rank takes its
-share of the batch and gradients are averaged; only rank 0 writes.
+formats.modelfile.merge_detail), metrics.json and preview.png (real, coarse and detailed maps of a few training
+views). Under ``torchrun`` every rank takes its share of the batch and gradients are averaged; only rank 0 writes.
 """
 
 from __future__ import annotations
