@@ -242,3 +242,45 @@ def test_renders_show_the_detailed_normals(pair):
     fg = (a.astype(int).sum(-1) > 0) & (b.astype(int).sum(-1) > 0)
     assert fg.sum() > 100
     assert np.abs(a.astype(int) - b.astype(int))[fg].mean() > 3  # 8-bit channels
+
+
+def test_fitting_z_detail_recovers_the_code_of_the_models_own_normals(model):
+    """Scan samples = a detailed sample's canonical vertices and normals (the canonical pose: identity transforms);
+    from the prior's mean the fit moves the code towards the sample's, and the cosine loss falls."""
+    from gdna_cli.fit.detail import DetailFitConfig, fit_detail_code
+    from gdna_cli.inference import draw_latents
+
+    mf, body = model.modelfile, model.body
+    prior = mf.prior()["z_detail"]
+
+    def eps_of(z: np.ndarray) -> float:  # the dev prior has one direction
+        return float(((z - prior["mean"].numpy()) @ prior["basis"].numpy().T / prior["scale"].numpy())[0])
+
+    k = next(k for k in range(50) if abs(eps_of(draw_latents(mf, 4, k, k).z_detail)) > 1.5)  # a code far from the mean
+    avatar = next(a for _, a in api.iter_samples(model, [k], 4, config=api.inference_config(RES, False, model.device)))
+    rotvec = body.canonical_rotvec().numpy()
+    args = (mf, body, avatar.z_shape.astype(np.float32), avatar.betas.astype(np.float32), rotvec, np.zeros(3, np.float32),
+            avatar.vertices.astype(np.float64), avatar.normals.astype(np.float64))
+    # the random dev network barely depends on its code (a fraction of a degree per standard deviation), so the
+    # prior term would hold the code at the mean: without it the fit must find the code
+    fit = fit_detail_code(*args, DetailFitConfig(weight_prior=0.0, steps=150, lr=0.1))
+    assert fit.points > 0.8 * len(avatar.vertices)
+    assert fit.loss < fit.loss_start
+    assert abs(eps_of(fit.z_detail) - eps_of(avatar.z_detail)) < 0.3 * abs(eps_of(avatar.z_detail)), (
+        eps_of(fit.z_detail), eps_of(avatar.z_detail))
+    assert fit_detail_code(*args).loss <= fit.loss_start + 1e-7  # the default settings never make it worse
+
+
+@pytest.mark.slow
+def test_gdna_fit_with_a_detail_model_fits_z_detail(detail_model, body):
+    """The full fit of a naked body with the detail model: metrics.json's detail entry, detailed avatar normals."""
+    from test_fit_latent import FAST_LATENT, fast_registration
+
+    betas = torch.tensor([[0.45, 0.6, 0.5, 0.55, 0.5, 0.5]])
+    verts = body.posed_vertices(betas, torch.zeros(1, body.num_bones, 3))[0].numpy().astype(np.float64)
+    result = api.fit((verts, body.faces.numpy()), body_only=False, model=api.load_model(detail_model[0], device="cpu"),
+                     config=fast_registration(), latent_config=FAST_LATENT, verbose=False)
+    d = result.metrics["detail"]
+    assert d["points"] > 1000 and d["loss"] <= d["loss_start"] + 1e-7
+    assert result.avatar.normals_source == NORMALS_DETAIL and result.avatar.z_detail.shape == (64,)
+    assert result.avatar.provenance["normals"] == "detail network at the fitted z_detail"

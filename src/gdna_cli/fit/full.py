@@ -144,8 +144,12 @@ def labelled_points(reg: Registration, config: LatentFitConfig, registration_con
     return LabelledPoints(labelled.points[near], labelled.labels[near], labelled.kind), space
 
 
-def make_fitted_avatar(modelfile, body, fit: LatentFit, config: LatentFitConfig, model_id: str, scan_name: str):
-    """The canonical rigged avatar of a latent fit (MISE at ``config.resolution``; as ``gdna sample`` makes them)."""
+def make_fitted_avatar(modelfile, body, fit: LatentFit, config: LatentFitConfig, model_id: str, scan_name: str,
+                       z_detail: np.ndarray | None = None):
+    """The canonical rigged avatar of a latent fit (MISE at ``config.resolution``; as ``gdna sample`` makes them).
+
+    z_detail: the fitted detail code (fit.detail) of a model with a detail network (None: the prior's mean).
+    """
     from gdna_cli import __version__
     from gdna_cli.formats.avatar import NORMALS_COARSE, NORMALS_DETAIL, make_avatar
     from gdna_cli.inference import InferenceConfig, canonical_mesh, mise_steps
@@ -154,8 +158,9 @@ def make_fitted_avatar(modelfile, body, fit: LatentFit, config: LatentFitConfig,
     mise_steps(inference)
     device = modelfile.model.box_min.device
     betas = torch.as_tensor(fit.betas, dtype=torch.float32)[None]
-    # z_detail is not fitted: the prior's mean, which a model with a detail network turns into detailed normals.
-    z_detail = np.asarray(modelfile.prior("pca")["z_detail"]["mean"], np.float32)
+    fitted = z_detail is not None
+    if z_detail is None:
+        z_detail = np.asarray(modelfile.prior("pca")["z_detail"]["mean"], np.float32)
     detail = (modelfile.detail.normal_net, z_detail) if modelfile.detail is not None else None
     mesh = canonical_mesh(modelfile.model, betas.to(device), torch.as_tensor(fit.z_shape, dtype=torch.float32,
                                                                           device=device)[None], inference, detail=detail)
@@ -168,7 +173,8 @@ def make_fitted_avatar(modelfile, body, fit: LatentFit, config: LatentFitConfig,
         z_detail=z_detail, model_id=model_id, rig=modelfile.rig,
         provenance={"gdna_cli": __version__, "fitted_to": scan_name, "start": fit.label, "loss": round(fit.loss, 6),
                     "resolution": config.resolution, "mise_queries": int(mesh.stats.queries),
-                    "normals": "detail network at the prior's mean z_detail" if detail else "occupancy gradient",
+                    "normals": ("detail network at the fitted z_detail" if fitted else
+                                "detail network at the prior's mean z_detail") if detail else "occupancy gradient",
                     "body_model": modelfile.body_model},
         name=f"fit of {scan_name}", normals_source=NORMALS_DETAIL if detail else NORMALS_COARSE,
     )
@@ -243,8 +249,18 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
     latent = fit_latent(modelfile, body, labelled.points, labelled.labels, reg.betas, reg.rotvec, reg.transl, config,
                         progress=lambda r, n, loss: bars.advance("fit latent"), space=space)
     lap("latent")
+    detail_fit = None
+    if modelfile.detail is not None:
+        from gdna_cli.fit.detail import DetailFitConfig, fit_detail_code
+
+        detail_config = DetailFitConfig()
+        picked, _ = scan_samples(reg, detail_config.points, registration_config, np.random.default_rng(detail_config.seed))
+        detail_fit = fit_detail_code(modelfile, body, latent.z_shape, latent.betas, latent.rotvec, latent.transl,
+                                     picked.points, picked.normals, detail_config)
+        lap("detail")
     bars.start("mesh", 1)
-    avatar = make_fitted_avatar(modelfile, body, latent, config, model_id, scan.path.name)
+    avatar = make_fitted_avatar(modelfile, body, latent, config, model_id, scan.path.name,
+                                None if detail_fit is None else detail_fit.z_detail)
     posed_v, posed_n = repose(avatar, latent.rotvec[None], latent.transl[None])
     fitted_norm, normals_norm = posed_v[0].astype(np.float64), posed_n[0].astype(np.float64)
     fitted_scan, normals_scan = to_scan(reg, fitted_norm, normals_norm)
@@ -285,6 +301,8 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         "registration": reg.metrics,
         "notices": list(scan.notices),
     }
+    if detail_fit is not None:  # a model with a detail network: the z_detail fit (fit.detail)
+        metrics["detail"] = detail_fit.metrics()
     if reasons:
         log(f"{scan.path.name}: poor fit: {'; '.join(reasons)}")
     return FittedScan(reg, latent, avatar, fitted_norm.astype(np.float32), fitted_scan.astype(np.float32),
