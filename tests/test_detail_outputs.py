@@ -16,8 +16,8 @@ from gdna_cli import api
 from gdna_cli.devmodels import write_random_detail
 from gdna_cli.errors import GdnaError
 from gdna_cli.formats.avatar import NORMALS_COARSE, NORMALS_DETAIL, read_avatar, repose, write_avatar
-from gdna_cli.formats.detailfile import load_detail_file
-from gdna_cli.formats.modelfile import MODEL_FORMAT_VERSION, load_model_file, merge_detail
+from gdna_cli.formats.detailfile import load_detail_file, merge_detail
+from gdna_cli.formats.modelfile import MODEL_FORMAT_VERSION, load_model_file
 
 RES = 32  # MISE resolution of the samples: small meshes, fast tests
 

@@ -7,9 +7,11 @@ on), ``train_ids`` (S,), ``normal_net`` (the normal network's state dict), ``z_d
 detail codes, ``latent_gaussian`` {mean (Z,), std (Z,)} and ``latent_prior`` (the PCA Gaussian of
 :mod:`gdna_cli.model.prior`) over them.
 
-Planned integration into the model file (format version 3): ``detail`` {config: DetailConfig dict,
-state_dict: this file's ``normal_net``}; ``state_dict["z_detail.weight"]``, ``train_latents["z_detail"]``,
-``latent_gaussian["z_detail"]`` and ``latent_prior["z_detail"]`` taken from this file.
+:func:`merge_detail` writes the stage-one model file with this file's network and codes (model format version
+3, :mod:`gdna_cli.formats.modelfile`): ``detail`` {config: DetailConfig dict, state_dict: this file's
+``normal_net``, coarse_model_sha256, train_ids}; ``state_dict["z_detail.weight"]``, ``train_latents["z_detail"]``,
+``latent_gaussian["z_detail"]`` and ``latent_prior["z_detail"]`` taken from this file. ``gdna train --stage
+detail`` calls it at its end (RUN/model.pt).
 """
 
 from __future__ import annotations
@@ -87,3 +89,50 @@ def load_detail_file(path: Path | str, device: str | torch.device = "cpu") -> De
         raise GdnaError(f"{path}: a damaged gdna detail file ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
     return DetailFile(net.eval().to(device), z.to(device), config, str(state["coarse_model_sha256"]), ids,
                       state["latent_gaussian"], state["latent_prior"], path)
+
+
+def merge_detail(model_path: Path | str, detail_path: Path | str, out_path: Path | str) -> Path:
+    """Write ``out_path``: the stage-one model file ``model_path`` with the detail file ``detail_path``'s normal
+    network and codes (format version 3, see :mod:`gdna_cli.formats.modelfile`). One-line GdnaError when the
+    detail file was trained on another model file (its ``coarse_model_sha256``), when the model has a detail
+    network already, or when either file is not what it claims. Writes atomically; returns ``out_path``.
+    """
+    from gdna_cli.fileio import file_sha256
+    from gdna_cli.formats.modelfile import MODEL_FORMAT_VERSION, latent_priors, load_model_file
+
+    model_path, detail_path, out_path = Path(model_path), Path(detail_path), Path(out_path)
+    modelfile = load_model_file(model_path)  # checks the whole file
+    if modelfile.has_detail:
+        raise GdnaError(f"{model_path}: has a detail network already; give the stage-one model file it was made from")
+    detail = load_detail_file(detail_path)
+    sha = file_sha256(model_path)
+    if detail.coarse_model_sha256 != sha:
+        raise GdnaError(f"{detail_path}: was trained on another stage-one model (sha256 {detail.coarse_model_sha256[:16]}), "
+                        f"not {model_path} (sha256 {sha[:16]})")
+    if detail.config.model != modelfile.config.model:
+        raise GdnaError(f"{detail_path}: its model config differs from {model_path}'s")
+    rows = {scan: row for row, scan in enumerate(modelfile.train_ids)}
+    missing = [i for i in detail.train_ids if i not in rows]
+    if missing:
+        raise GdnaError(f"{detail_path}: scan {missing[0]!r} is not one of {model_path}'s training scans")
+    state = load_torch_state(model_path, "model file")
+    codes = detail.z_detail.detach().cpu().float()
+    table = codes.mean(0, keepdim=True).expand(len(modelfile.train_ids), -1).clone()
+    table[torch.tensor([rows[i] for i in detail.train_ids], dtype=torch.long)] = codes
+    config = dict(state["config"])
+    config["detail"] = dataclasses.asdict(detail.config.detail)
+    state.update(
+        format_version=MODEL_FORMAT_VERSION,
+        config=config,
+        state_dict={**state["state_dict"], "z_detail.weight": table},
+        train_latents={**state["train_latents"], "z_detail": table.clone()},
+        latent_gaussian={**state["latent_gaussian"], "z_detail": detail.latent_gaussian},
+        latent_prior={**(state.get("latent_prior") or latent_priors(state["train_latents"])),
+                      "z_detail": detail.latent_prior},
+        detail={"config": dataclasses.asdict(detail.config.detail),
+                "state_dict": {k: v.detach().cpu() for k, v in detail.normal_net.state_dict().items()},
+                "coarse_model_sha256": sha, "train_ids": list(detail.train_ids)},
+    )
+    with atomic_output(out_path) as tmp:
+        torch.save(state, tmp)
+    return out_path

@@ -10,9 +10,10 @@ training codes that sampling draws from; :mod:`gdna_cli.model.prior`), ``train_l
 ``bone_names`` (J,), ``body_model`` ("anny <version>").
 
 Version 3 on, a model may carry the detail stage's normal network (``gdna train --stage detail`` writes
-such a file as RUN/model.pt; :func:`merge_detail`): ``detail`` {``config`` (the DetailConfig dict that sizes
-the normal network), ``state_dict`` (the normal network's), ``coarse_model_sha256`` (the stage-one model
-file it was trained on), ``train_ids`` (the detail run's scans)}; then ``state_dict["z_detail.weight"]`` and
+such a file as RUN/model.pt: :func:`gdna_cli.formats.detailfile.merge_detail`): ``detail`` {``config``
+(the DetailConfig dict that sizes the normal network), ``state_dict`` (the normal network's),
+``coarse_model_sha256`` (the stage-one model file it was trained on), ``train_ids`` (the detail run's
+scans)}; then ``state_dict["z_detail.weight"]`` and
 ``train_latents["z_detail"]`` hold the learned detail codes (rows of scans the detail run did not see: their
 mean), and ``latent_gaussian["z_detail"]`` and ``latent_prior["z_detail"]`` are the detail file's priors over
 its codes. The top-level ``config``'s ``detail`` table is the detail run's. Without ``detail`` (stage one)
@@ -194,50 +195,3 @@ def _load_detail(entry: dict, config, device) -> DetailNetwork:
     net.load_state_dict(entry["state_dict"])
     return DetailNetwork(net.eval().to(device), detail_config, str(entry["coarse_model_sha256"]),
                          [str(i) for i in entry["train_ids"]])
-
-
-def merge_detail(model_path: Path | str, detail_path: Path | str, out_path: Path | str) -> Path:
-    """Write ``out_path``: the stage-one model file ``model_path`` with the detail file ``detail_path``'s normal
-    network and codes (format version 3, see the module docstring). One-line GdnaError when the detail file was
-    trained on another model file (its ``coarse_model_sha256``), when the model has a detail network already,
-    or when either file is not what it claims. Writes atomically; returns ``out_path``.
-    """
-    from gdna_cli.fileio import file_sha256
-    from gdna_cli.formats.detailfile import load_detail_file
-
-    model_path, detail_path, out_path = Path(model_path), Path(detail_path), Path(out_path)
-    modelfile = load_model_file(model_path)  # checks the whole file
-    if modelfile.has_detail:
-        raise GdnaError(f"{model_path}: has a detail network already; give the stage-one model file it was made from")
-    detail = load_detail_file(detail_path)
-    sha = file_sha256(model_path)
-    if detail.coarse_model_sha256 != sha:
-        raise GdnaError(f"{detail_path}: was trained on another stage-one model (sha256 {detail.coarse_model_sha256[:16]}), "
-                        f"not {model_path} (sha256 {sha[:16]})")
-    if detail.config.model != modelfile.config.model:
-        raise GdnaError(f"{detail_path}: its model config differs from {model_path}'s")
-    rows = {scan: row for row, scan in enumerate(modelfile.train_ids)}
-    missing = [i for i in detail.train_ids if i not in rows]
-    if missing:
-        raise GdnaError(f"{detail_path}: scan {missing[0]!r} is not one of {model_path}'s training scans")
-    state = load_torch_state(model_path, "model file")
-    codes = detail.z_detail.detach().cpu().float()
-    table = codes.mean(0, keepdim=True).expand(len(modelfile.train_ids), -1).clone()
-    table[torch.tensor([rows[i] for i in detail.train_ids], dtype=torch.long)] = codes
-    config = dict(state["config"])
-    config["detail"] = dataclasses.asdict(detail.config.detail)
-    state.update(
-        format_version=MODEL_FORMAT_VERSION,
-        config=config,
-        state_dict={**state["state_dict"], "z_detail.weight": table},
-        train_latents={**state["train_latents"], "z_detail": table.clone()},
-        latent_gaussian={**state["latent_gaussian"], "z_detail": detail.latent_gaussian},
-        latent_prior={**(state.get("latent_prior") or latent_priors(state["train_latents"])),
-                      "z_detail": detail.latent_prior},
-        detail={"config": dataclasses.asdict(detail.config.detail),
-                "state_dict": {k: v.detach().cpu() for k, v in detail.normal_net.state_dict().items()},
-                "coarse_model_sha256": sha, "train_ids": list(detail.train_ids)},
-    )
-    with atomic_output(out_path) as tmp:
-        torch.save(state, tmp)
-    return out_path

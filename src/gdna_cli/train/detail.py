@@ -16,7 +16,7 @@ auto-decoded, starting at zero) and the normal network train, with a discriminat
 Files of a run (RUN): checkpoint.pt (every train.checkpoint_seconds and at the end; ``--resume`` continues
 bit-exactly), log.jsonl, loss.png, correspondences/<id>.npz, detail.pt (formats.detailfile), model.pt (the
 stage-one model file with the detail network, format version 3: what ``gdna sample --model`` takes;
-formats.modelfile.merge_detail), metrics.json and preview.png (real, coarse and detailed maps of a few training
+formats.detailfile.merge_detail), metrics.json and preview.png (real, coarse and detailed maps of a few training
 views). Under ``torchrun`` every rank takes its share of the batch and gradients are averaged; only rank 0 writes.
 """
 
@@ -52,7 +52,7 @@ CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "log.jsonl"
 DETAIL_FILE_NAME = "detail.pt"
-MODEL_FILE_NAME = "model.pt"  # the stage-one model with the detail network (formats.modelfile.merge_detail)
+MODEL_FILE_NAME = "model.pt"  # the stage-one model with the detail network (formats.detailfile.merge_detail)
 # The loss plot's curves (log.jsonl keys).
 CURVES = ("total", "normal", "gan", "latent", "d_loss", "r1", "angle_deg")
 # Training views shown in preview.png (rows: real, coarse, detail).
@@ -636,8 +636,7 @@ def encode_map(normals: torch.Tensor) -> np.ndarray:
 
 def _finish(out_dir: Path, model_path: Path, core, nets: DetailNetworks, data: DetailData, config: Config,
             coarse_sha: str, device: torch.device, counts: dict) -> dict:
-    from gdna_cli.formats.detailfile import write_detail_file
-    from gdna_cli.formats.modelfile import merge_detail
+    from gdna_cli.formats.detailfile import merge_detail, write_detail_file
     from gdna_cli.render import contact_sheet, save_png
     from gdna_cli.train.plots import write_loss_plot
 
