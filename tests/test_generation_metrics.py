@@ -177,9 +177,12 @@ def test_model_files_store_the_prior_and_version_1_files_compute_it(dev_model_fi
     assert mf.prior("diagonal") is mf.latent_gaussian and mf.prior("pca") is mf.latent_prior
     with pytest.raises(GdnaError, match="--prior"):
         mf.prior("flat")
-    # the shipped default model (version 1, 16 codes): rank 15
+    # the shipped default model: its stored prior is the PCA Gaussian of its own training codes
     default = load_model_file(default_model_path())
-    assert default.latent_prior["z_shape"]["basis"].shape == (15, 64)
+    own = latent_prior_from_codes(default.train_latents["z_shape"])
+    assert default.latent_prior["z_shape"]["basis"].shape == own["basis"].shape
+    assert 1 < own["basis"].shape[0] <= min(len(default.train_latents["z_shape"]) - 1, 64)
+    np.testing.assert_allclose(default.latent_prior["z_shape"]["scale"], own["scale"], rtol=1e-5)
     bad = dict(state, latent_prior={"z_shape": dict(stored, basis=stored["basis"][:, :3]), "z_detail": stored})
     torch.save(bad, tmp_path / "bad.pt")
     with pytest.raises(GdnaError, match="damaged"):
