@@ -162,5 +162,6 @@ def test_the_shipped_default_model_loads_and_is_the_sample_default():
     path = default_model_path()
     assert path is not None and path.name == "default.pt"
     mf = load_model_file(path)
-    assert mf.rig == "cmu_mb" and len(mf.bone_names) == 31 and mf.train_betas.shape == (len(mf.train_ids), 6) and len(mf.train_ids) >= 16
+    assert mf.rig == "cmu_mb" and len(mf.bone_names) == 31
+    assert mf.train_betas.shape == (len(mf.train_ids), 6) and len(mf.train_ids) >= 16
     assert float(mf.latent_gaussian["z_shape"]["std"].mean()) > 0  # codes were learned, not left at zero
