@@ -75,7 +75,7 @@ def test_occupancy_rows_equal_each_subjects_own_lookup(model):
     rows, _ = model.occupancy_rows(x.reshape(-1, 3), subject, betas, volume)
     alone = torch.cat([model.occupancy_logits(x[i : i + 1], betas[i : i + 1], volume[i : i + 1])[0][0] for i in range(3)])
     assert torch.allclose(rows, alone, atol=1e-5)
-    assert float(alone.std()) > 1e-3
+    assert float(alone.detach().std()) > 1e-3
 
 
 def _every_candidate(core, x_posed, transforms, betas, z, volume):
