@@ -98,7 +98,7 @@ def merge_detail(model_path: Path | str, detail_path: Path | str, out_path: Path
     network already, or when either file is not what it claims. Writes atomically; returns ``out_path``.
     """
     from gdna_cli.fileio import file_sha256
-    from gdna_cli.formats.modelfile import MODEL_FORMAT_VERSION, latent_priors, load_model_file
+    from gdna_cli.formats.modelfile import MODEL_FORMAT_VERSION, load_model_file
 
     model_path, detail_path, out_path = Path(model_path), Path(detail_path), Path(out_path)
     modelfile = load_model_file(model_path)  # checks the whole file
@@ -127,8 +127,7 @@ def merge_detail(model_path: Path | str, detail_path: Path | str, out_path: Path
         state_dict={**state["state_dict"], "z_detail.weight": table},
         train_latents={**state["train_latents"], "z_detail": table.clone()},
         latent_gaussian={**state["latent_gaussian"], "z_detail": detail.latent_gaussian},
-        latent_prior={**(state.get("latent_prior") or latent_priors(state["train_latents"])),
-                      "z_detail": detail.latent_prior},
+        latent_prior={**modelfile.latent_prior, "z_detail": detail.latent_prior},  # stored, or computed (version 1)
         detail={"config": dataclasses.asdict(detail.config.detail),
                 "state_dict": {k: v.detach().cpu() for k, v in detail.normal_net.state_dict().items()},
                 "coarse_model_sha256": sha, "train_ids": list(detail.train_ids)},
