@@ -167,6 +167,30 @@ def test_distance_grid_matches_nearest_sample_distances_inside_and_beyond_its_bo
 # --------------------------------------------------------------------------------------
 
 
+def test_survivors_keep_the_best_of_every_up_hypothesis():
+    """A coarse stage's loss may rank every inverted start first (a long dress); with keep_per_up
+    each up keeps its own best, lowest loss first, and without it the best overall are kept."""
+    from gdna_cli.fit.register import survivors
+
+    losses = torch.tensor([0.7, 0.2, 0.9, 0.1, 0.3, 0.8])
+    up = torch.tensor([0, 1, 0, 1, 1, 0])
+    assert survivors(losses, up, 2, per_up=False) == [3, 1]
+    assert survivors(losses, up, 2, per_up=True) == [3, 1, 0, 5]
+    assert survivors(losses, up, 1, per_up=True) == [3, 0]
+    assert survivors(losses, None, 1, per_up=True) == [3]
+
+
+def test_starts_are_labelled_with_their_up_hypothesis(naked, body):
+    from gdna_cli.fit import register as reg
+
+    v, f = naked[:2]
+    problem = reg.prepare(RawScan(None, v, f), body, RegistrationConfig(),
+                          start_poses=reg.start_poses(body, RegistrationConfig()))
+    assert len(problem.hyp_up) == len(problem.hyp_labels)
+    for i, label in zip(problem.hyp_up.tolist(), problem.hyp_labels):
+        assert ("-pc1" in label) == (i == 1) and ("+pc1" in label) == (i == 0), (i, label)
+
+
 def test_library_poses_are_within_the_limits_and_hinges_but_a_backward_knee_is_not(body):
     from gdna_cli.fit import register as reg
     from gdna_cli.formats.poses import load_pose

@@ -60,7 +60,8 @@ class Problem:
 
     points: (N, 3) working-frame inlier samples (metres); scale: metres per scan unit (start
     value when free); centre: (3,) scan-frame centre; hyp_rot: (H, 3, 3) start orientations
-    (body frame -> working frame); hyp_pose: (H, J, 3) start local rotations;
+    (body frame -> working frame); hyp_pose: (H, J, 3) start local rotations; hyp_up: (H,) index
+    of each start's up hypothesis (into up_hypotheses' list);
     grid: winding-number grid (1, 1, D, H, W) over [grid_lo, grid_hi] or None for point clouds;
     distance: distance from each node of the same lattice to the nearest sample (1, 1, D, H, W);
     tips: (E, 3) working-frame geodesic extremities of the samples (E <= config.tip_count).
@@ -73,6 +74,7 @@ class Problem:
     hyp_rot: torch.Tensor
     hyp_pose: torch.Tensor
     hyp_labels: list[str]
+    hyp_up: torch.Tensor
     grid: torch.Tensor | None
     grid_lo: torch.Tensor
     grid_hi: torch.Tensor
@@ -134,13 +136,15 @@ def prepare(scan: RawScan, body: BodyModel, config: RegistrationConfig, *, units
     hyp_rot = torch.tensor(np.repeat(rots, len(poses), 0), dtype=torch.float32)
     hyp_pose = torch.tensor(np.stack([p for _ in rots for p in poses.values()]), dtype=torch.float32)
     hyp_labels = [f"{lab}, {name}" for lab in labels for name in poses]
+    hyp_up = torch.arange(len(up_dirs)).repeat_interleave(len(rots) // len(up_dirs) * len(poses))
     query, shape, glo, ghi = grid_lattice(work, config)
     grid = None
     if scan.faces is not None:
         grid = lattice_values(winding_grid((scan.vertices - centre) * scale, scan.faces, query), shape)
     distance = lattice_values(cKDTree(work).query(query, k=1, workers=1)[0], shape)
     return Problem(points=torch.tensor(work, dtype=torch.float32), scale=float(scale), units=unit_name,
-                   centre=centre, hyp_rot=hyp_rot, hyp_pose=hyp_pose, hyp_labels=hyp_labels, grid=grid,
+                   centre=centre, hyp_rot=hyp_rot, hyp_pose=hyp_pose, hyp_labels=hyp_labels,
+                   hyp_up=hyp_up, grid=grid,
                    grid_lo=glo, grid_hi=ghi, distance=distance, up_guess=nearest_axis(up_dirs[0]),
                    outliers=int((~keep).sum()),
                    tips=torch.tensor(scan_tips(work, config), dtype=torch.float32))
@@ -350,7 +354,7 @@ def nearest(query: np.ndarray, tree) -> np.ndarray:
 @dataclasses.dataclass
 class State:
     """Per-hypothesis variables (B = hypotheses). delta: (B, 3); transl: (B, 3); pose: (B, J, 3);
-    betas: (B, 6); log_k: (B,)."""
+    betas: (B, 6); log_k: (B,); up: (B,) up-hypothesis index (None: one up)."""
 
     rot0: torch.Tensor
     delta: torch.Tensor
@@ -359,11 +363,29 @@ class State:
     betas: torch.Tensor
     log_k: torch.Tensor
     labels: list[str]
+    up: torch.Tensor | None = None
 
     def select(self, idx: list[int]) -> State:
         t = lambda x: x.detach()[idx].clone()  # noqa: E731
         return State(t(self.rot0), t(self.delta), t(self.transl), t(self.pose), t(self.betas), t(self.log_k),
-                     [self.labels[i] for i in idx])
+                     [self.labels[i] for i in idx], None if self.up is None else self.up[idx].clone())
+
+
+def survivors(losses: torch.Tensor, up: torch.Tensor | None, keep: int, per_up: bool) -> list[int]:
+    """Indices of the hypotheses kept after a stage, lowest loss (B,) first: the ``keep`` best, or with
+    ``per_up`` the ``keep`` best of every up hypothesis (up: (B,) indices), so no up is dropped on a
+    coarse stage's loss alone."""
+    order = torch.argsort(losses, stable=True).tolist()
+    if not per_up or up is None:
+        return order[:keep]
+    counts: dict[int, int] = {}
+    kept = []
+    for i in order:
+        g = int(up[i])
+        if counts.get(g, 0) < keep:
+            counts[g] = counts.get(g, 0) + 1
+            kept.append(i)
+    return kept
 
 
 def world_points(body: BodyModel, lin: LinearBody, state: State, index: torch.Tensor | None,
@@ -640,14 +662,14 @@ def register(body: BodyModel, problem: Problem, config: RegistrationConfig, prog
     h = problem.hyp_rot.shape[0]
     state = State(rot0=problem.hyp_rot.clone(), delta=torch.zeros(h, 3), transl=torch.zeros(h, 3),
                   pose=problem.hyp_pose.clone(), betas=torch.full((h, 6), 0.5), log_k=torch.zeros(h),
-                  labels=list(problem.hyp_labels))
+                  labels=list(problem.hyp_labels), up=problem.hyp_up.clone())
     free_scale = problem.units == "free"
     rng = np.random.default_rng(config.seed)
     seconds = {}
     for stage in config.stages:
         start = time.perf_counter()
         state, losses = run_stage(body, problem, config, stage, state, free_scale, rng)
-        order = torch.argsort(losses).tolist()[: stage.keep]
+        order = survivors(losses, state.up, stage.keep, stage.keep_per_up)
         best_loss = float(losses[order[0]])
         state = state.select(order)
         seconds[stage.name] = round(time.perf_counter() - start, 2)
