@@ -168,16 +168,18 @@ def test_distance_grid_matches_nearest_sample_distances_inside_and_beyond_its_bo
 
 
 def test_survivors_keep_the_best_of_every_up_hypothesis():
-    """A coarse stage's loss may rank every inverted start first (a long dress); with keep_per_up
-    each up keeps its own best, lowest loss first, and without it the best overall are kept."""
+    """A coarse stage's loss may rank every inverted start first (a long dress): the keep best go on,
+    and with each_up also the best of every up not among them, lowest loss first."""
     from gdna_cli.fit.register import survivors
 
     losses = torch.tensor([0.7, 0.2, 0.9, 0.1, 0.3, 0.8])
     up = torch.tensor([0, 1, 0, 1, 1, 0])
-    assert survivors(losses, up, 2, per_up=False) == [3, 1]
-    assert survivors(losses, up, 2, per_up=True) == [3, 1, 0, 5]
-    assert survivors(losses, up, 1, per_up=True) == [3, 0]
-    assert survivors(losses, None, 1, per_up=True) == [3]
+    assert survivors(losses, up, 2) == [3, 1]
+    assert survivors(losses, up, 2, each_up=2) == [3, 1, 0, 5]
+    assert survivors(losses, up, 1, each_up=1) == [3, 0]
+    assert survivors(losses, up, 3, each_up=1) == [3, 1, 4, 0]
+    assert survivors(losses, up, 4, each_up=1) == [3, 1, 4, 0]  # up 0 is already among the best 4
+    assert survivors(losses, None, 1, each_up=1) == [3]
 
 
 def test_starts_are_labelled_with_their_up_hypothesis(naked, body):

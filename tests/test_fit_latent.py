@@ -170,6 +170,23 @@ def test_code_coordinates_round_trip_and_off_span_part_is_orthogonal(model):
     assert torch.allclose(off @ prior["basis"].T, torch.zeros(3, len(prior["scale"])), atol=1e-5)
 
 
+@pytest.mark.parametrize("betas", [[0.5] * 6, [0.0] * 6, [1.0] * 6, [0.3, 0.7, 0.1, 0.9, 0.2, 0.8]])
+def test_body_core_lies_inside_the_naked_canonical_body(body, betas):
+    """The core points the fit holds inside: on the bones, below the skin by the configured depth,
+    and inside by the winding number of the canonical naked body (so inside any clothed person)."""
+    from gdna_cli.fit.latent import LatentFitConfig, body_core
+    from gdna_cli.fit.register import winding_grid
+
+    c = LatentFitConfig()
+    b = torch.tensor([betas])
+    core = body_core(body, b, c.core_per_bone, c.core_min_depth)[0]
+    skin = body.canonical_vertices(b)[0]
+    assert len(core) >= 30
+    assert torch.cdist(core, skin).min() >= c.core_min_depth
+    winding = winding_grid(skin.double().numpy(), body.faces.numpy(), core.double().numpy())
+    assert (winding > 0.5).all()
+
+
 def test_canonical_to_posed_is_the_training_transform(body):
     from gdna_cli.fit.latent import canonical_to_posed, canonical_to_posed_root
     from gdna_cli.rotations import rotvec_to_matrix

@@ -23,10 +23,11 @@ class StageConfig:
     lr_pose: float  # Adam step of the local rotations (radians); 0 freezes the pose
     lr_betas: float  # Adam step of the betas (phenotype units); 0 freezes them
     keep: int  # hypotheses kept (lowest loss) after the stage
-    # ours: ``keep`` counts per up hypothesis. The wide-sigma stages can prefer a body upside down in a
-    # long dress or box skirt (held-out seed 4321: 3 of 20 scans), which only the tight refine stage
-    # tells apart (s0005_p00: refine loss 0.35 upright against 0.70 inverted; docs/registration.md, "Up").
-    keep_per_up: bool = False
+    # ours: besides the ``keep`` best, the best this many of every up hypothesis go on. The wide-sigma stages
+    # can prefer a body upside down in a long dress or box skirt (held-out seed 4321: 3 of 20 scans), which
+    # only the tight refine stage tells apart (s0005_p00: refine loss 0.35 upright against 0.70 inverted;
+    # docs/registration.md, "Up"). Keeping only per up (2 each) cost benchmark scans the right yaw.
+    keep_each_up: int = 0
     weight_tips: float = 0.0  # weight of the tips term (RegistrationConfig.tip_*); 0 leaves it out
     # Body-to-scan distances read from the scan's distance grid (trilinear between nodes
     # RegistrationConfig.grid_spacing apart, so up to ~1 cm off near the surface) instead of exact
@@ -38,10 +39,10 @@ class StageConfig:
 # last; benchmark set seed 7, variants tried in docs/registration.md, "Stages".
 DEFAULT_STAGES = (
     StageConfig("orient", steps=60, body_points=600, scan_points=1000, sigma=0.10,
-                lr_rot=0.05, lr_transl=0.02, lr_pose=0.03, lr_betas=0.02, keep=2, keep_per_up=True,
+                lr_rot=0.05, lr_transl=0.02, lr_pose=0.03, lr_betas=0.02, keep=4, keep_each_up=2,
                 weight_tips=3.0, grid_distance=True),
     StageConfig("pose", steps=120, body_points=2500, scan_points=3000, sigma=0.05,
-                lr_rot=0.02, lr_transl=0.01, lr_pose=0.03, lr_betas=0.02, keep=1, keep_per_up=True,
+                lr_rot=0.02, lr_transl=0.01, lr_pose=0.03, lr_betas=0.02, keep=1, keep_each_up=1,
                 weight_tips=3.0),
     StageConfig("refine", steps=80, body_points=0, scan_points=8000, sigma=0.02,
                 lr_rot=0.005, lr_transl=0.003, lr_pose=0.01, lr_betas=0.01, keep=1),

@@ -99,6 +99,13 @@ class LatentFitConfig:
     probe_free_distance: float = 0.02  # ours: probes nearer the scan than this (m) get no label
     probe_label_spacing: float = 0.025  # as RegistrationConfig.grid_spacing: the winding lattice of the labels
     weight_probe: float = 1.0  # ours: weight of the probes' BCE next to the near-surface BCE
+    # -- the body's core (ours) ----------------------------------------------------------------
+    # Canonical points on the registered body's bone axes, deeper than core_min_depth (m) below its skin, are
+    # inside any clothed person: their BCE against "inside" keeps the code from emptying the canonical shape
+    # (held-out 4321 s0003_p01, a deep crouch: without it the fitted code decoded to a few scattered blobs).
+    core_per_bone: int = 8  # samples along each bone (gdna_cli.body.BodyModel.canonical_bone_samples)
+    core_min_depth: float = 0.015  # ours: a finger's radius is ~8 mm; limbs and the torso keep theirs
+    weight_core: float = 1.0  # ours: as weight_probe
     # -- output ----------------------------------------------------------------------------
     resolution: int = 128  # ours: MISE resolution of the fitted avatar (32 x a power of two)
     # -- metrics and the poor-fit flag ------------------------------------------------------
@@ -362,6 +369,7 @@ class Context:
     lin_betas: torch.Tensor | None = None
     joints0: torch.Tensor | None = None
     djoints: torch.Tensor | None = None
+    core: torch.Tensor | None = None  # (1, C, 3) canonical points inside the body (:func:`body_core`)
 
     def linearise(self, betas: torch.Tensor) -> None:
         """Re-take the rest joints' linearisation at betas (B, 6) (Anny's exact joints there)."""
@@ -442,6 +450,22 @@ def draw_probes(ctx: Context, state: LatentState, lattice: torch.Tensor, space: 
 PROBE_CHUNK = 32768
 
 
+@torch.no_grad()
+def body_core(body: BodyModel, betas: torch.Tensor, per_bone: int, min_depth: float) -> torch.Tensor:
+    """(1, C, 3) canonical points on the bones of the body of betas (1, 6) at least min_depth (m) from its
+    canonical vertices: inside the naked body, so inside any clothed person of that body."""
+    points, _ = body.canonical_bone_samples(betas, per_bone)
+    skin = body.canonical_vertices(betas)
+    depth = torch.cdist(points[0], skin[0]).min(1).values
+    return points[:, depth >= min_depth].contiguous()
+
+
+def core_loss(model, core: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
+    """(B,) mean BCE of the canonical occupancy at the body's core points (1, C, 3) against "inside"."""
+    logits, _ = model.occupancy_logits(core.expand(len(volume), -1, -1), betas, volume)
+    return F.binary_cross_entropy_with_logits(logits, torch.ones_like(logits), reduction="none").mean(1)
+
+
 def probe_loss(model, probes: Probes, betas: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:
     """(B,) mean BCE of the canonical occupancy at the labelled probes."""
     logits, _ = model.occupancy_logits(probes.x, betas, volume)
@@ -454,7 +478,8 @@ def step_losses(ctx: Context, state: LatentState, roots: TrackedRoots, labels: t
     """(B,) total and data losses, the tracked roots (M, 3) and (B,) the share of points with a root.
 
     labels: (N,); shape: (B, N, K) of the round's search; probes: the round's probes or None. The data
-    loss is the near-surface BCE plus ``weight_probe`` x the probes' BCE.
+    loss is the near-surface BCE plus ``weight_probe`` x the probes' BCE and ``weight_core`` x the body
+    core's (``ctx.core``).
     """
     model = ctx.model
     transforms = ctx.transforms(state)
@@ -466,6 +491,8 @@ def step_losses(ctx: Context, state: LatentState, roots: TrackedRoots, labels: t
     data, found = data_loss(logits, labels, model.config.invalid_logit)
     if probes is not None:
         data = data + ctx.config.weight_probe * probe_loss(model, probes, state.betas, vol)
+    if ctx.core is not None and ctx.core.shape[1]:
+        data = data + ctx.config.weight_core * core_loss(model, ctx.core, state.betas, vol)
     return data + ctx.regularisers(state), data, new_x, found
 
 
@@ -567,6 +594,8 @@ def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarra
     transl0 = torch.as_tensor(transl, dtype=torch.float32, device=device)[None]
     ctx = Context(model, body, tensor_prior(modelfile, device), betas0, rotvec0, config)
     ctx.linearise(betas0)
+    if config.weight_core > 0 and config.core_per_bone > 0:
+        ctx.core = body_core(body, betas0.cpu(), config.core_per_bone, config.core_min_depth).to(device)
     pick = torch.randperm(len(pool), generator=gen)[: config.score_points].to(device)
     t0 = canonical_to_posed(body, ctx.joints(betas0), rotvec0, transl0)
     eps, names = start_candidates(modelfile, model, pool[pick][None], pool_labels[pick], t0, betas0,

@@ -371,21 +371,23 @@ class State:
                      [self.labels[i] for i in idx], None if self.up is None else self.up[idx].clone())
 
 
-def survivors(losses: torch.Tensor, up: torch.Tensor | None, keep: int, per_up: bool) -> list[int]:
-    """Indices of the hypotheses kept after a stage, lowest loss (B,) first: the ``keep`` best, or with
-    ``per_up`` the ``keep`` best of every up hypothesis (up: (B,) indices), so no up is dropped on a
-    coarse stage's loss alone."""
+def survivors(losses: torch.Tensor, up: torch.Tensor | None, keep: int, each_up: int = 0) -> list[int]:
+    """Indices of the hypotheses kept after a stage, lowest loss (B,) first: the ``keep`` best, and the
+    ``each_up`` best of every up hypothesis (up: (B,) indices; None: one up) that are not among them, so
+    no up is dropped on a coarse stage's loss alone."""
     order = torch.argsort(losses, stable=True).tolist()
-    if not per_up or up is None:
-        return order[:keep]
+    kept = order[:keep]
+    if each_up <= 0 or up is None:
+        return kept
     counts: dict[int, int] = {}
-    kept = []
-    for i in order:
+    for i in kept:
+        counts[int(up[i])] = counts.get(int(up[i]), 0) + 1
+    for i in order[keep:]:
         g = int(up[i])
-        if counts.get(g, 0) < keep:
+        if counts.get(g, 0) < each_up:
             counts[g] = counts.get(g, 0) + 1
             kept.append(i)
-    return kept
+    return sorted(kept, key=lambda i: float(losses[i]))
 
 
 def world_points(body: BodyModel, lin: LinearBody, state: State, index: torch.Tensor | None,
@@ -669,7 +671,7 @@ def register(body: BodyModel, problem: Problem, config: RegistrationConfig, prog
     for stage in config.stages:
         start = time.perf_counter()
         state, losses = run_stage(body, problem, config, stage, state, free_scale, rng)
-        order = survivors(losses, state.up, stage.keep, stage.keep_per_up)
+        order = survivors(losses, state.up, stage.keep, stage.keep_each_up)
         best_loss = float(losses[order[0]])
         state = state.select(order)
         seconds[stage.name] = round(time.perf_counter() - start, 2)
