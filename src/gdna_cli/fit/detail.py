@@ -56,14 +56,13 @@ def fit_detail_code(modelfile, body, z_shape: np.ndarray, betas: np.ndarray, rot
     z_shape (Z,), betas (6,), rotvec (J, 3) with the root, transl (3,): the latent fit (normalised frame);
     points, normals: (N, 3) scan samples and their unit normals in the same frame. The model needs a detail network.
     """
-    from gdna_cli.fit.latent import canonical_to_posed
+    from gdna_cli.fit.latent import canonical_to_posed, code_from_eps, tensor_prior
     from gdna_cli.model.nets.normals import posed_normals
     from gdna_cli.train.correspondences import PosedSubject, correspond
 
     model, net = modelfile.model, modelfile.detail.normal_net
     device = model.box_min.device
-    prior = {k: torch.as_tensor(modelfile.prior("pca")["z_detail"][k], dtype=torch.float32, device=device)
-             for k in ("mean", "basis", "scale")}
+    prior = tensor_prior(modelfile, device, "z_detail")
     rng = np.random.default_rng(config.seed)
     pick = rng.choice(len(points), min(config.points, len(points)), replace=False)
     x = torch.as_tensor(points[pick], dtype=torch.float32, device=device)
@@ -85,7 +84,7 @@ def fit_detail_code(modelfile, body, z_shape: np.ndarray, betas: np.ndarray, rot
         target = target * torch.where(sign == 0, torch.ones_like(sign), sign)
 
     def cosine(eps: torch.Tensor) -> torch.Tensor:
-        code = prior["mean"] + (eps * prior["scale"]) @ prior["basis"]
+        code = code_from_eps(prior, eps)
         n = posed_normals(net(neutral, features, code.expand(len(neutral), -1), coarse), matrix)
         return (1 - (n * target).sum(-1)).mean()
 
@@ -105,6 +104,6 @@ def fit_detail_code(modelfile, body, z_shape: np.ndarray, betas: np.ndarray, rot
             opt.step()
     with torch.no_grad():
         end = float(cosine(eps))
-        code = prior["mean"] + (eps * prior["scale"]) @ prior["basis"]
+        code = code_from_eps(prior, eps)
     sd = float(eps.detach().square().mean().sqrt()) if k else 0.0
     return DetailFit(code.cpu().numpy().astype(np.float32), start, end, int(len(neutral)), sd)

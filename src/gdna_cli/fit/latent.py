@@ -343,9 +343,9 @@ def start_candidates(modelfile, model, x: torch.Tensor, labels: torch.Tensor, tr
     return torch.cat(eps), names
 
 
-def tensor_prior(modelfile, device) -> dict:
-    """The model file's PCA prior of z_shape as float32 tensors on ``device``."""
-    p = modelfile.prior("pca")["z_shape"]
+def tensor_prior(modelfile, device, code: str = "z_shape") -> dict:
+    """The model file's PCA prior of ``code`` (z_shape or z_detail) as float32 tensors on ``device``."""
+    p = modelfile.prior("pca")[code]
     return {k: torch.as_tensor(p[k], dtype=torch.float32, device=device) for k in ("mean", "basis", "scale")}
 
 
@@ -457,7 +457,7 @@ def body_core(body: BodyModel, betas: torch.Tensor, per_bone: int, min_depth: fl
     points, _ = body.canonical_bone_samples(betas, per_bone)
     skin = body.canonical_vertices(betas)
     depth = torch.cdist(points[0], skin[0]).min(1).values
-    return points[:, depth >= min_depth].contiguous()
+    return points[:, depth >= min_depth]
 
 
 def core_loss(model, core: torch.Tensor, betas: torch.Tensor, volume: torch.Tensor) -> torch.Tensor:

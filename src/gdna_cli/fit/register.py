@@ -30,6 +30,7 @@ of every stage; the result is evaluated with the exact body model.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import itertools
@@ -376,18 +377,15 @@ def survivors(losses: torch.Tensor, up: torch.Tensor | None, keep: int, each_up:
     ``each_up`` best of every up hypothesis (up: (B,) indices; None: one up) that are not among them, so
     no up is dropped on a coarse stage's loss alone."""
     order = torch.argsort(losses, stable=True).tolist()
-    kept = order[:keep]
     if each_up <= 0 or up is None:
-        return kept
-    counts: dict[int, int] = {}
-    for i in kept:
-        counts[int(up[i])] = counts.get(int(up[i]), 0) + 1
-    for i in order[keep:]:
-        g = int(up[i])
-        if counts.get(g, 0) < each_up:
-            counts[g] = counts.get(g, 0) + 1
+        return order[:keep]
+    counts: collections.Counter = collections.Counter()
+    kept = []
+    for rank, i in enumerate(order):
+        if rank < keep or counts[int(up[i])] < each_up:
+            counts[int(up[i])] += 1
             kept.append(i)
-    return sorted(kept, key=lambda i: float(losses[i]))
+    return kept
 
 
 def world_points(body: BodyModel, lin: LinearBody, state: State, index: torch.Tensor | None,
