@@ -12,9 +12,10 @@ from upright_cases import KINDS, UPS, angle_deg, base_mesh, fitted_up, make_case
 
 from gdna_cli.fit.config import RegistrationConfig
 
-# Three of the 18, of different kinds and orientations, run on every test run (the default
-# config, ~25 s each unloaded); the other 15 are marked slow.
-FAST = {("t-pose", "x"), ("clothed-lowpoly", "-z"), ("a-pose-head", "y")}
+# Two of the 18, of different kinds and orientations, run on every test run (the default config,
+# 65-70 s each on the 2-core development machine, unloaded); the other 16 are marked slow. The
+# T-pose case ("t-pose", "x") took 148 s there and runs with the slow ones, to keep CI under 20 min.
+FAST = {("clothed-lowpoly", "-z"), ("a-pose-head", "y")}
 UPRIGHT_DEG = 30.0
 
 
