@@ -137,6 +137,8 @@ def main() -> None:
     ap.add_argument("--fit-steps", type=int, default=300)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--baseline-src", type=Path, default=None, help="src folder of the code to compare with")
+    ap.add_argument("--no-bf16-row", action="store_true",
+                    help="skip the bf16 row (slow where the CPU has no native bf16, e.g. AVX2 only)")
     ap.add_argument("--child", nargs=2, metavar=("PRECISION", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -148,7 +150,7 @@ def main() -> None:
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         path, what = ensure_model(args.model, Path(tmp), args.fit_steps)
-        runs = [("float32", "float32", None), ("bf16", "bf16", None)]
+        runs = [("float32", "float32", None)] + ([] if args.no_bf16_row else [("bf16", "bf16", None)])
         if args.baseline_src is not None:
             runs.insert(0, ("before", "float32", Path(args.baseline_src).resolve()))
         rows = {}
@@ -162,7 +164,8 @@ def main() -> None:
                                    "--resolution", str(args.resolution), "--threads", str(args.threads),
                                    "--child", precision, str(out)], capture_output=True, text=True, check=True, env=env)
             rows[name] = json.loads(proc.stdout.strip().splitlines()[-1])
-        bf16_chamfer, bf16_max = _chamfer(Path(tmp) / "float32", Path(tmp) / "bf16", args.count)
+        bf16_chamfer, bf16_max = (_chamfer(Path(tmp) / "float32", Path(tmp) / "bf16", args.count) if "bf16" in rows
+                                  else (float("nan"), float("nan")))
         before = _chamfer(Path(tmp) / "before", Path(tmp) / "float32", args.count) if "before" in rows else None
     load_after = os.getloadavg()[0]
 
@@ -184,7 +187,8 @@ def main() -> None:
             w, c = r["stages"].get(stage, [0.0, 0.0])
             cells.append(f"{w:>7.2f} / {c:>5.2f}")
         print(f"{stage:>18} " + " ".join(f"{c:>15}" for c in cells))
-    speedup = np.mean(rows["float32"]["seconds"]) / np.mean(rows["bf16"]["seconds"])
+    speedup = (np.mean(rows["float32"]["seconds"]) / np.mean(rows["bf16"]["seconds"]) if "bf16" in rows
+               else float("nan"))
     print(f"bf16 speed-up {speedup:.2f}x; bf16 vs float32 mesh: Chamfer {bf16_chamfer * 1e3:.4f} mm (worst sample), max "
           f"vertex distance {bf16_max * 1e3:.3f} mm (bf16 only where Chamfer < {TARGET_BF16_CHAMFER_M * 1e3:g} mm)")
     if before is not None:
@@ -195,10 +199,12 @@ def main() -> None:
     figures = {"benchmark": "sample", "network": what, "resolution": args.resolution, "count": args.count,
                "threads": args.threads,
                "seconds_per_avatar_float32": round(float(np.mean(rows["float32"]["seconds"])), 3),
-               "seconds_per_avatar_bf16": round(float(np.mean(rows["bf16"]["seconds"])), 3),
+               "seconds_per_avatar_bf16": round(float(np.mean(rows["bf16"]["seconds"])), 3) if "bf16" in rows else None,
                "peak_rss_gb_float32": round(rows["float32"]["peak_rss_gb"], 3),
-               "peak_rss_gb_bf16": round(rows["bf16"]["peak_rss_gb"], 3), "bf16_speedup": round(float(speedup), 3),
-               "bf16_chamfer_mm": round(bf16_chamfer * 1e3, 5), "bf16_max_vertex_distance_mm": round(bf16_max * 1e3, 4),
+               "peak_rss_gb_bf16": round(rows["bf16"]["peak_rss_gb"], 3) if "bf16" in rows else None,
+               "bf16_speedup": round(float(speedup), 3) if "bf16" in rows else None,
+               "bf16_chamfer_mm": round(bf16_chamfer * 1e3, 5) if "bf16" in rows else None,
+               "bf16_max_vertex_distance_mm": round(bf16_max * 1e3, 4) if "bf16" in rows else None,
                "recommended": best, "meets_targets": bool(sec_best <= TARGET_SECONDS and
                                                           rows[best]["peak_rss_gb"] <= TARGET_RSS_GB),
                "cpu_seconds_per_avatar_float32": round(float(np.mean(rows["float32"]["cpu_seconds"])), 3),

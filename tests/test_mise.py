@@ -120,3 +120,48 @@ def test_scikit_image_meshes_the_cell_below_each_mask_point():
     mask[tuple(cell + 1)] = True
     v, _, _, _ = measure.marching_cubes(vol, 0, mask=mask)
     assert len(v) and (v.min(0) >= cell).all() and (v.max(0) <= cell + 1).all()
+
+
+def _ellipsoid(p):  # larger inside; steeper along z, so the normal is not the radial direction
+    return 1.0 - np.sqrt((p[:, 0] / 0.3) ** 2 + (p[:, 1] / 0.25) ** 2 + (p[:, 2] / 0.15) ** 2)
+
+
+def _ellipsoid_normals(v):
+    g = np.stack([v[:, 0] / 0.3**2, v[:, 1] / 0.25**2, v[:, 2] / 0.15**2], 1)
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
+def test_grid_normals_of_tracked_mise_match_the_analytic_normals():
+    from gdna_cli.model.mise import grid_normals
+
+    lo, spacing = np.full(3, -0.4), 0.8 / 64
+    v, f, values, _ = extract_isosurface(_ellipsoid, lo, -lo, base_spacing=0.1, steps=3, track=True)
+    assert np.isnan(values).mean() > 0.5  # most of the finest grid was never evaluated
+    idx = (v - lo) / spacing
+    n = grid_normals(values, idx)
+    assert n.dtype == np.float32 and n.shape == v.shape
+    length = np.linalg.norm(n, axis=1)
+    # Every vertex inside an edge has its differences; a vertex that falls on a grid point (the field exactly at
+    # the level there: here (0.3, 0, 0)) may lack a neighbour and gets a zero row, which the caller replaces.
+    on_point = (np.abs(idx - np.rint(idx)) < 1e-6).all(1)
+    np.testing.assert_allclose(length[~on_point], 1.0, atol=1e-5)
+    assert (length[on_point] == 0).sum() <= 2
+    n, v = n[length > 0], v[length > 0]
+    angle = np.degrees(np.arccos(np.clip((n * _ellipsoid_normals(v)).sum(1), -1, 1)))
+    assert angle.mean() < 1.0 and angle.max() < 5.0, (angle.mean(), angle.max())
+
+
+def test_grid_normals_fall_back_to_one_sided_differences_and_say_when_there_are_none():
+    from gdna_cli.model.mise import grid_normals
+
+    values = np.full((5, 5, 5), np.nan, np.float32)
+    values[2, 2, 2], values[3, 2, 2] = 1.0, -1.0  # one edge along x
+    values[2, 3, 2], values[3, 3, 2] = 1.0, -1.0  # one neighbour of each end along +y: no change along y
+    values[2, 2, 3], values[3, 2, 3] = -1.0, -3.0  # and along +z: a drop of 2
+    # one-sided differences at both ends: -2 along x, 0 along y, -2 along z -> the normal (1, 0, 1) / sqrt(2)
+    np.testing.assert_allclose(grid_normals(values, np.array([[2.5, 2.0, 2.0]])), [[0.5**0.5, 0.0, 0.5**0.5]], atol=1e-6)
+    # a point without a known neighbour along some axis gets a zero row (the caller falls back to the mesh normal)
+    np.testing.assert_array_equal(grid_normals(values, np.array([[3.0, 3.0, 2.0], [0.0, 0.0, 0.0]])), np.zeros((2, 3)))
+    values[:] = np.arange(5, dtype=np.float32)[None, None, :] * -1.0  # a linear field decreasing along z
+    np.testing.assert_allclose(grid_normals(values, np.array([[1.0, 3.0, 2.5], [4.0, 4.0, 4.0]])),
+                               [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], atol=1e-6)  # also at the grid's far corner

@@ -12,6 +12,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -50,6 +51,13 @@ class InferenceConfig:
     # and 16384, 21.5 at 32768 (issue 21).
     chunk: int = 4096
     bf16: bool = False  # bf16 autocast for occupancy queries (CPU or CUDA); normals and weights stay float32
+    # Where the vertex normals come from (ours, issue 21). "grid": differences of MISE's own finest values
+    # (gdna_cli.model.mise.grid_normals; no network query). "field": the occupancy network's gradient by autograd
+    # at every vertex, a forward and a backward pass each: 2.06 of 6.48 s per avatar of the default model v4 at
+    # 256^3 on the 2-core CPU (benchmarks/sample.py). Either way, a vertex whose normal is missing or points
+    # into the mesh takes the mesh's. A model with a detail network always takes "field" under its detail normals
+    # (the coarse normals it was trained on).
+    normals: Literal["grid", "field"] = "grid"
     keep_largest: bool = True  # keep the largest connected component (the issue)
     # A sampled body shape is clipped into [0, 1] (Anny's phenotype range).
     betas_range: tuple[float, float] = (0.0, 1.0)
@@ -291,18 +299,47 @@ def extract_canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, co
 
     Returns vertices (V, 3) float64, faces (F, 3) (largest component when configured), stats.
     """
+    surface = _canonical_isosurface(model, betas, z_shape, config, bounds, volume)
+    return surface.vertices, surface.faces, surface.stats
+
+
+@dataclasses.dataclass
+class _Isosurface:
+    """MISE's mesh with the finest value grid it was cut from: grid point (i, j, k) at origin + (i, j, k) * spacing."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    stats: IsosurfaceStats
+    values: np.ndarray
+    origin: np.ndarray
+    spacing: float
+
+    def grid_normals(self) -> np.ndarray:
+        """(V, 3) outward unit normals from the grid's differences (:func:`gdna_cli.model.mise.grid_normals`)."""
+        from gdna_cli.model.mise import grid_normals
+
+        return grid_normals(self.values, (self.vertices - self.origin) / self.spacing)
+
+
+def _canonical_isosurface(model, betas: torch.Tensor, z_shape: torch.Tensor, config: InferenceConfig,
+                          bounds: tuple[np.ndarray, np.ndarray] | None = None,
+                          volume: torch.Tensor | None = None) -> _Isosurface:
     volume = feature_volume(model, z_shape) if volume is None else volume
     lo, hi = bounds if bounds is not None else (model.box_min.cpu().numpy(), model.box_max.cpu().numpy())
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     base = float((hi - lo).max()) / config.base_resolution
     steps = mise_steps(config)
-    verts, faces, _, stats = extract_isosurface(occupancy_field(model, betas, volume, config), lo, hi,
-                                                base_spacing=base, steps=steps, level=config.level,
-                                                distance_band=config.logit_band or None, band_levels=steps - 1,
-                                                lipschitz_band=config.lipschitz_band or None, track=config.track)
+    verts, faces, values, stats = extract_isosurface(occupancy_field(model, betas, volume, config), lo, hi,
+                                                     base_spacing=base, steps=steps, level=config.level,
+                                                     distance_band=config.logit_band or None, band_levels=steps - 1,
+                                                     lipschitz_band=config.lipschitz_band or None, track=config.track)
     if config.keep_largest:
         verts, faces = largest_component(verts, faces)
-    return verts, faces, stats
+    return _Isosurface(verts, faces, stats, values, lo, base / 2**steps)
+
+
+# How the coarse normals' gradient was taken, for the avatar's provenance.
+_GRADIENT_SOURCE = {"grid": "differences of the MISE grid", "field": "autograd of the occupancy network"}
 
 
 def _is_unit(normals: np.ndarray) -> np.ndarray:
@@ -338,10 +375,15 @@ def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: In
     from gdna_cli.geometry import vertex_normals
 
     volume = feature_volume(model, z_shape)
-    verts, faces, stats = extract_canonical_mesh(model, betas, z_shape, config, volume=volume)
+    surface = _canonical_isosurface(model, betas, z_shape, config, volume=volume)
+    verts, faces, stats = surface.vertices, surface.faces, surface.stats
     if len(faces) == 0:
         raise GdnaError("the model's canonical occupancy has no surface for this sample (an untrained model?)")
-    field_n = occupancy_normals(model, verts, betas, volume, config)
+    # The detail network was trained on the autograd normals (gdna_cli.train.detail): it gets them here too.
+    if config.normals == "field" or detail is not None:
+        field_n = occupancy_normals(model, verts, betas, volume, config)
+    else:
+        field_n = surface.grid_normals()
     mesh_n = vertex_normals(verts, faces).astype(np.float32)
     # Where the field's gradient vanishes or points inward (a ReLU net's flat or folded spots), use the mesh's.
     normals = field_n.copy()
@@ -416,7 +458,8 @@ def sample_avatar(modelfile, body, index: int, seed: int, *, truncation: float |
     provenance = {"gdna_cli": __version__, "seed": int(seed), "index": int(index), "truncation": truncation,
                   "latent_prior": prior, "resolution": config.resolution, "bf16": config.bf16,
                   "mise_queries": int(mesh.stats.queries),
-                  "normals": "detail network" if detailed else "occupancy gradient", "body_model": modelfile.body_model}
+                  "normals": "detail network" if detailed else f"occupancy gradient ({_GRADIENT_SOURCE[config.normals]})",
+                  "body_model": modelfile.body_model}
     if shape_index != index or detail_index != index:
         provenance.update(shape_index=int(shape_index), detail_index=int(detail_index))
     return make_avatar(

@@ -334,6 +334,66 @@ def _marching_cubes(values: np.ndarray, level: float, pad: bool = True, cells: n
     return verts - float(pad), np.ascontiguousarray(faces[:, ::-1]).astype(np.int64)
 
 
+# Index coordinates within this of an integer count as on the grid line (vertices come back through world units).
+_ON_GRID_TOL = 1e-6
+
+
+def grid_normals(values: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Outward unit normals at surface points from the grid's own values: -grad / |grad| by differences.
+
+    values: (n0, n1, n2) a field on the grid, larger inside, NaN where not evaluated (the finest grid of
+    :func:`extract_isosurface`); points: (V, 3) in index coordinates, each on a grid edge (marching cubes
+    vertices) -> (V, 3) float32, a zero row where the differences are not available.
+
+    A vertex on the edge from grid point a to b (at fraction t) takes the central differences at a and
+    b (one-sided where a neighbour was not evaluated), blended by t (Lorensen and Cline's gradient
+    normals). Taking the secant v(b) - v(a) along the edge's own axis instead showed terraces, one per
+    grid layer, in renders of the default model's samples; the blend of central differences does not.
+    The grid points read are the corners of the cells around the edge (which the surface crosses, so
+    tracked MISE evaluates them) and, along the edge's axis, one beyond a and b (one-sided where not).
+    """
+    points = np.asarray(points, np.float64)
+    if len(points) == 0:
+        return np.zeros((0, 3), np.float32)
+    shape = np.array(values.shape)
+    nearest = np.rint(points)
+    off = np.abs(points - nearest)
+    on_grid = off < _ON_GRID_TOL
+    base = np.where(on_grid, nearest, np.floor(points)).astype(np.int64)
+    axis = np.where(on_grid.all(1), 0, np.argmax(np.where(on_grid, -1.0, off), axis=1))
+    rows = np.arange(len(points))
+    t = np.where(on_grid.all(1), 0.0, points[rows, axis] - base[rows, axis])
+    base = np.clip(base, 0, shape - 1)
+    tip = base.copy()
+    tip[rows, axis] = np.minimum(base[rows, axis] + 1, shape[axis] - 1)
+    grad = (1.0 - t)[:, None] * _point_gradient(values, base) + t[:, None] * _point_gradient(values, tip)
+    length = np.linalg.norm(grad, axis=1, keepdims=True)
+    good = np.isfinite(length[:, 0]) & (length[:, 0] > 0)
+    out = np.zeros((len(points), 3), np.float32)
+    out[good] = -grad[good] / length[good]
+    return out
+
+
+def _point_gradient(values: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Differences of the grid values at grid points idx (V, 3) along each axis -> (V, 3), in value units per cell:
+    central where both neighbours are known, one-sided where one is, NaN where neither."""
+    shape = np.array(values.shape)
+    centre = values[tuple(idx.T)].astype(np.float64)
+    out = np.full((len(idx), 3), np.nan)
+    for axis in range(3):
+        up, down = idx.copy(), idx.copy()
+        up[:, axis] = np.minimum(idx[:, axis] + 1, shape[axis] - 1)
+        down[:, axis] = np.maximum(idx[:, axis] - 1, 0)
+        hi = np.where(up[:, axis] != idx[:, axis], values[tuple(up.T)], np.nan).astype(np.float64)
+        lo = np.where(down[:, axis] != idx[:, axis], values[tuple(down.T)], np.nan).astype(np.float64)
+        has_hi, has_lo = np.isfinite(hi), np.isfinite(lo)
+        both, only_hi, only_lo = has_hi & has_lo, has_hi & ~has_lo, ~has_hi & has_lo
+        out[both, axis] = 0.5 * (hi[both] - lo[both])
+        out[only_hi, axis] = hi[only_hi] - centre[only_hi]
+        out[only_lo, axis] = centre[only_lo] - lo[only_lo]
+    return out
+
+
 def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Keep the connected component with the most faces; vertices re-indexed. (V, 3), (F, 3)."""
     import scipy.sparse as sp
