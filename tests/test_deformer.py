@@ -353,3 +353,32 @@ def test_closed_form_inverse_matches_linalg_inv():
     assert torch.allclose(inverse3x3(m), torch.linalg.inv(m), atol=1e-4, rtol=1e-4)
     assert torch.allclose(inverse3x3(m) @ m, torch.eye(3).expand(1000, 3, 3), atol=1e-4)
     assert not torch.isfinite(inverse3x3(torch.zeros(1, 3, 3))).any()  # singular: no error, no finite result
+
+
+def test_broyden_in_chunks_on_threads_gives_the_roots_of_one_run():
+    import dataclasses
+
+    from gdna_cli.model.deformer import broyden, broyden_rows
+
+    torch.manual_seed(3)
+    m = 5000
+    rot = torch.linalg.matrix_exp(0.3 * torch.randn(2, 3, 3).triu(1) - 0.3 * torch.randn(2, 3, 3).triu(1).transpose(1, 2))
+
+    def blended_fn(x, subject):  # a smooth two-subject field: rotation plus a position-dependent shift
+        out = torch.zeros(len(x), 3, 4)
+        out[:, :, :3] = rot[subject]
+        out[:, :, 3] = 0.1 * torch.sin(3.0 * x)
+        return out
+
+    x_true = torch.randn(m, 3) * 0.3
+    subject = torch.arange(m) % 2
+    target = (rot[subject] @ x_true[..., None])[..., 0] + 0.1 * torch.sin(3.0 * x_true)
+    x0 = x_true + 0.05 * torch.randn(m, 3)
+    config = BroydenConfig(max_iter=20, tol=1e-6, diverge=1.0)
+    whole = broyden(x0, None, target, subject, blended_fn, config)
+    for chunk in (512, 1000):
+        parts = broyden_rows(x0, None, target, subject, blended_fn, dataclasses.replace(config, chunk=chunk))
+        for a, b in zip(parts[:3], whole[:3]):
+            assert torch.equal(a, b)
+        assert parts[3] == whole[3]
+    assert whole[1].float().mean() > 0.99  # the toy problem converges: the comparison is of real roots

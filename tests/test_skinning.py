@@ -25,9 +25,9 @@ def _case(v: int = 2500, j: int = 7, t: int = 5, seed: int = 0):
 
 def test_blend_rows_layout():
     a = torch.arange(2 * 3 * 16, dtype=torch.float32).view(2, 3, 4, 4)
-    rows = blend_rows(a).view(3, 4, 3, 2)  # (j, k, c, t)
+    rows = blend_rows(a).view(3, 4, 2, 3)  # (j, k, t, c)
     for t, j, c, k in [(0, 0, 0, 0), (1, 2, 2, 3), (0, 1, 1, 2)]:
-        assert rows[j, k, c, t] == a[t, j, c, k]
+        assert rows[j, k, t, c] == a[t, j, c, k]
 
 
 def test_kernel_matches_float64_lbs_and_tiles_and_workers_agree():
@@ -89,6 +89,22 @@ def test_run_ranges_restores_threads_and_raises():
     with pytest.raises(ValueError, match="stop"):
         run_ranges(boom, 100, 2)
     assert torch.get_num_threads() == before
+
+
+@pytest.mark.parametrize("mode", ["no_grad", "enable_grad", "inference_mode"])
+def test_run_ranges_workers_take_the_callers_autograd_mode(mode):
+    weight = torch.ones(3, requires_grad=True)
+    out = {}
+
+    def record(a, b):
+        out[a] = (weight * 2.0, torch.is_inference_mode_enabled())
+
+    with getattr(torch, mode)():
+        run_ranges(record, 100, 4, multiple=25)
+    assert len(out) == 4  # four ranges, three of them on worker threads
+    for y, inference in out.values():
+        assert y.requires_grad == (mode == "enable_grad")  # a graph only where the caller records one
+        assert inference == (mode == "inference_mode")
 
 
 def test_iter_reposed_reuse_gives_the_same_frames(body):

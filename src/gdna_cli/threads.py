@@ -36,15 +36,20 @@ def split_ranges(total: int, parts: int, multiple: int = 1) -> list[tuple[int, i
 
 def run_ranges(fn: Callable[[int, int], None], total: int, workers: int, multiple: int = 1) -> None:
     """Call fn(start, stop) over :func:`split_ranges` of [0, total), one Python thread per range, every torch operator
-    on one intra-op thread (one range too: it runs in the calling thread). Exceptions propagate."""
+    on one intra-op thread (one range too: it runs in the calling thread), in the caller's grad and inference modes.
+    Exceptions propagate."""
     import torch
 
     ranges = split_ranges(total, workers, multiple)
     previous = torch.get_num_threads()
+    # Autograd's grad and inference modes are per thread, and a new thread starts with gradients on: the workers
+    # take the caller's (without this, fn under the caller's no_grad would record graphs in every worker).
+    grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
 
     def task(span: tuple[int, int]) -> None:
         torch.set_num_threads(1)  # this thread's OpenMP and MKL settings (and torch's process-wide count)
-        fn(*span)
+        with torch.inference_mode(inference), torch.set_grad_enabled(grad):
+            fn(*span)
 
     try:
         if len(ranges) == 1:  # one range: the calling thread, on one intra-op thread all the same

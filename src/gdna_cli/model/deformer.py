@@ -37,6 +37,12 @@ class BroydenConfig:
     diverge: float = 0.5  # dropped when |d(x) - x'| stays above this
     # A denominator below this in the Broyden update skips the update (a degenerate step).
     eps: float = 1e-9
+    # Ours (issue 21): rows per independent Broyden run on the CPU, the runs spread over Python threads
+    # (gdna_cli.threads). A chunk's working set then stays in the caches instead of streaming (9, M) tensors
+    # through memory at every elementwise step: the 100k-point x 9-bone search of benchmarks/deformer.py ran
+    # about 1.5x faster from 32768 to 131072 rows than as one run, with bitwise the same roots (rows are
+    # independent). Accelerators run all rows at once.
+    chunk: int = 65536
 
 
 # --------------------------------------------------------------------------------------
@@ -224,17 +230,45 @@ def search_roots(
         x0 = rigid_inits(x_posed, transforms, init_bones).reshape(-1, 3)  # (B*N*K, 3)
         target = x_posed[:, :, None, :].expand(b, n, k, 3).reshape(-1, 3)
         subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)
-        # Start from the inverse of the blended rotation at the init (the exact Jacobian when
+        # Start from the inverse of the blended rotation at the init (jac_inv0 None: the exact Jacobian when
         # the weights are locally constant).
-        blended0 = blended_fn(x0, subject)
-        jac_inv0 = inverse3x3(blended0[..., :3])
-        x, conv, jac_inv, iters = broyden(x0, jac_inv0, target, subject, blended_fn, config, blended0)
+        x, conv, jac_inv, iters = broyden_rows(x0, None, target, subject, blended_fn, config)
     return Roots(x.reshape(b, n, k, 3), conv.reshape(b, n, k), jac_inv.reshape(b, n, k, 3, 3), iters)
+
+
+def broyden_rows(
+    x0: torch.Tensor,
+    jac_inv0: torch.Tensor | None,
+    target: torch.Tensor,
+    subject: torch.Tensor,
+    blended_fn: BlendedFn,
+    config: BroydenConfig,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """:func:`broyden` on chunks of ``config.chunk`` rows, each run on its own, the chunks spread over Python
+    threads on the CPU (one run elsewhere). Rows do not interact, so the results are :func:`broyden`'s on all rows
+    at once, for any chunk size and thread count. Shapes as :func:`broyden`; iterations: the most any chunk ran."""
+    from gdna_cli.threads import run_chunks, worker_count
+
+    m = len(x0)
+    if x0.device.type != "cpu" or m <= config.chunk:
+        return broyden(x0, jac_inv0, target, subject, blended_fn, config)
+    x, jac_inv = torch.empty_like(x0), x0.new_empty(m, 3, 3)
+    conv = torch.empty(m, dtype=torch.bool, device=x0.device)
+    iterations = []
+
+    def part(s: int, e: int) -> None:
+        j0 = None if jac_inv0 is None else jac_inv0[s:e]
+        xs, cs, js, it = broyden(x0[s:e], j0, target[s:e], subject[s:e], blended_fn, config)
+        x[s:e], conv[s:e], jac_inv[s:e] = xs, cs, js
+        iterations.append(it)
+
+    run_chunks(part, m, config.chunk, worker_count())
+    return x, conv, jac_inv, max(iterations)
 
 
 def broyden(
     x0: torch.Tensor,
-    jac_inv0: torch.Tensor,
+    jac_inv0: torch.Tensor | None,
     target: torch.Tensor,
     subject: torch.Tensor,
     blended_fn: BlendedFn,
@@ -243,20 +277,22 @@ def broyden(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """Batched Broyden ("good" update) for d(x) - x' = 0, one 3D system per row.
 
-    x0: (M, 3) starts; jac_inv0: (M, 3, 3); target: (M, 3) posed points; subject: (M,) the
-    subject of each row; blended_fn(x, subject) -> (M, 3, 4); blended0: blended_fn at x0 when
-    the caller has it. Returns roots (M, 3), converged (M,), the final inverse Jacobians
-    (M, 3, 3) and the iterations run. Each iteration evaluates only the rows still running, so
+    x0: (M, 3) starts; jac_inv0: (M, 3, 3), or None for the inverse of the blended rotation at x0;
+    target: (M, 3) posed points; subject: (M,) the subject of each row; blended_fn(x, subject) ->
+    (M, 3, 4); blended0: blended_fn at x0 when the caller has it. Returns roots (M, 3), converged
+    (M,), the final inverse Jacobians (M, 3, 3) and the iterations run. Each iteration evaluates only the rows still running, so
     converged and diverged rows cost nothing more.
 
     The rows' vectors and matrices are held by component, (3, M) and (9, M): the 3x3 products
     are then a few elementwise passes over contiguous rows instead of millions of tiny matrix
     products (measured: the search ~1.6x faster on the CPU, see benchmarks/deformer.py).
     """
+    blended0 = blended_fn(x0, subject) if blended0 is None else blended0
+    jac_inv0 = inverse3x3(blended0[..., :3]) if jac_inv0 is None else jac_inv0
     x = x0.T.contiguous()  # (3, M)
     jac_inv = jac_inv0.reshape(-1, 9).T.contiguous()  # (9, M), row-major components
     target = target.T.contiguous()
-    g = _residual(blended_fn(x0, subject) if blended0 is None else blended0, x, target)
+    g = _residual(blended0, x, target)
     norm = g.norm(dim=0)
 
     def running(nrm: torch.Tensor) -> torch.Tensor:  # NaN and inf fail both comparisons
@@ -326,8 +362,8 @@ def refine_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, tra
     rows = refine.reshape(-1).nonzero(as_tuple=True)[0]
     subject = torch.arange(b, device=x_posed.device).repeat_interleave(n * k)[rows]
     target = x_posed[:, :, None, :].expand(b, n, k, 3).reshape(-1, 3)[rows]
-    x, converged, jac_inv, iters = broyden(roots.x.reshape(-1, 3)[rows], roots.jac_inv.reshape(-1, 3, 3)[rows], target,
-                                           subject, field_blended_fn(weights_fn, transforms), config)
+    x, converged, jac_inv, iters = broyden_rows(roots.x.reshape(-1, 3)[rows], roots.jac_inv.reshape(-1, 3, 3)[rows],
+                                                target, subject, field_blended_fn(weights_fn, transforms), config)
     out_x, out_j = roots.x.reshape(-1, 3).clone(), roots.jac_inv.reshape(-1, 3, 3).clone()
     valid = torch.zeros(b * n * k, dtype=torch.bool, device=x.device)
     out_x[rows], out_j[rows], valid[rows] = x, jac_inv, converged
