@@ -12,8 +12,16 @@ Then (a)'s converged roots are refined by Broyden on the MLP itself, from the gr
 final inverse Jacobians (distinct roots only; rows already within tol cost one evaluation), and
 the roots of candidates converged in both are compared. Points are sampled near the body
 surface posed by a library pose (1 cm noise).
-Targets (the core issue): (a) at most 2 s for 100k points, at least 15x faster than (b), more
-than 99% of roots within 1 mm, peak memory under 1.5 GB.
+
+Agreement, three ways: per candidate (the same init bone's roots within 1 mm, where both converged);
+per root (each of (b)'s distinct roots has one of (a)'s within 1 mm); and per point, the root the
+model uses: posed occupancy is the max over a point's valid roots (gDNA), so each point's winning
+root (the occupancy network evaluated at every valid root of both searches, not timed) is compared,
+with the occupancy's inside/outside sign. Several roots of a point are often far apart (a thigh
+point's root on the other leg), and a root one search finds and the other misses seldom wins.
+Targets (issue 21): (a) at most 1.2 s for 100k points on 2 threads; at least 99.5 % of the points
+(b) solves also solved by (a), and for at least 99.5 % of the points both solve the winning roots
+within 1 mm; peak memory under 1 GB.
 """
 
 from __future__ import annotations
@@ -26,17 +34,33 @@ import tempfile
 import time
 from pathlib import Path
 
-TARGET_SECONDS = 2.0
-TARGET_SPEEDUP = 15.0
-TARGET_AGREEMENT = 0.99
+TARGET_SECONDS = 1.2
+TARGET_SOLVED = 0.995
+TARGET_AGREEMENT = 0.995
 AGREEMENT_TOL = 1e-3  # m
-TARGET_PEAK_GB = 1.5
+TARGET_PEAK_GB = 1.0
+OCCUPANCY_CHUNK = 8192  # points per occupancy call when scoring the roots
 SNARF_ITERS, SNARF_TOL, SNARF_DIVERGE = 50, 1e-5, 1.0  # SNARF's public settings
 NEAR_SIGMA = 0.01  # m, as the training samples
 
 
 def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+
+
+def winning_roots(model, x, valid, betas, volume):
+    """Each point's max-occupancy valid root and its logit: x (1, N, K, 3), valid (1, N, K) -> (1, N, 3), (1, N)
+    (-inf and the first candidate where no root is valid)."""
+    import torch
+
+    logits = torch.full(valid.shape, -torch.inf)
+    rows = valid.reshape(-1).nonzero(as_tuple=True)[0]
+    pts = x.reshape(-1, 3)[rows]
+    parts = [model.occupancy_logits(pts[None, i:i + OCCUPANCY_CHUNK], betas, volume)[0][0]
+             for i in range(0, len(pts), OCCUPANCY_CHUNK)]
+    logits.reshape(-1)[rows] = torch.cat(parts) if parts else logits.new_zeros(0)
+    best, pick = logits.max(-1)
+    return torch.gather(x, 2, pick[..., None, None].expand(-1, -1, 1, 3))[:, :, 0], best
 
 
 def main() -> None:
@@ -125,15 +149,26 @@ def main() -> None:
           f"median gap {float(gap.median()):.2e} m")
     print(f"points solved by (b) also solved by (a): {solved_by_ours:.5f}; "
           f"(b)'s roots with a root of (a) within 1 mm: {roots_found:.4f}")
-    print(f"peak RSS after (a): {mem_ours:.2f} GB; after (b): {peak_rss_gb():.2f} GB")
+    mem_snarf = peak_rss_gb()
+    with torch.inference_mode():
+        volume = model.features(z)
+        win_ours, logit_ours = winning_roots(model, refined.x, refined.valid, betas, volume)
+        win_snarf, logit_snarf = winning_roots(model, slow.x, slow.valid, betas, volume)
+    both_solved = snarf_solved & refined.valid.any(-1)
+    winner_agree = float(((win_ours - win_snarf).norm(dim=-1)[both_solved] < AGREEMENT_TOL).float().mean())
+    sign_agree = float(((logit_ours > 0) == (logit_snarf > 0))[both_solved].float().mean())
+    print(f"per point, the winning (max-occupancy) roots within 1 mm: {winner_agree:.4f}; occupancy sign agrees: "
+          f"{sign_agree:.4f} (of the {int(both_solved.sum())} points both solve)")
+    print(f"peak RSS after (a): {mem_ours:.2f} GB; after (b): {mem_snarf:.2f} GB")
     figures = {"benchmark": "deformer", "points": args.points, "init_bones": k, "threads": args.threads,
                "seconds_ours": round(t_ours, 3), "seconds_snarf": round(t_snarf, 3), "speedup": round(t_snarf / t_ours, 2),
                "points_per_second_ours": round(args.points / t_ours), "points_per_second_snarf": round(args.points / t_snarf),
                "roots_within_1mm": round(agree, 4),
                "snarf_solved_by_ours": round(solved_by_ours, 5), "snarf_roots_found_by_ours": round(roots_found, 4),
+               "winning_roots_within_1mm": round(winner_agree, 5), "occupancy_sign_agreement": round(sign_agree, 5),
                "peak_rss_gb_ours": round(mem_ours, 3),
-               "meets_targets": bool(t_ours <= TARGET_SECONDS and t_snarf / t_ours >= TARGET_SPEEDUP and agree > TARGET_AGREEMENT
-                                     and mem_ours < TARGET_PEAK_GB)}
+               "meets_targets": bool(t_ours <= TARGET_SECONDS and solved_by_ours >= TARGET_SOLVED
+                                     and winner_agree >= TARGET_AGREEMENT and mem_ours < TARGET_PEAK_GB)}
     print(json.dumps(figures))
 
 

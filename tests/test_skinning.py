@@ -25,9 +25,9 @@ def _case(v: int = 2500, j: int = 7, t: int = 5, seed: int = 0):
 
 def test_blend_rows_layout():
     a = torch.arange(2 * 3 * 16, dtype=torch.float32).view(2, 3, 4, 4)
-    rows = blend_rows(a).view(3, 4, 2, 3)  # (j, k, t, c)
+    rows = blend_rows(a).view(3, 4, 3, 2)  # (j, k, c, t)
     for t, j, c, k in [(0, 0, 0, 0), (1, 2, 2, 3), (0, 1, 1, 2)]:
-        assert rows[j, k, t, c] == a[t, j, c, k]
+        assert rows[j, k, c, t] == a[t, j, c, k]
 
 
 def test_kernel_matches_float64_lbs_and_tiles_and_workers_agree():

@@ -351,16 +351,17 @@ def _reposed_chunks(avatar: Avatar, rotvec: np.ndarray, transl: np.ndarray, chun
                     ) -> Iterator[tuple[int, torch.Tensor, torch.Tensor]]:
     """(first frame, positions (k, V, 3), normals (k, V, 3)) per chunk of frames; out(start, k) gives the two
     tensors to write into (None: fresh ones)."""
-    from gdna_cli.skinning import frames_per_chunk, skin_frames
+    from gdna_cli.skinning import frames_per_chunk, homogeneous_pairs, skin_frames
 
     transforms = torch.from_numpy(pose_transforms(avatar, rotvec, transl)).float()
     v = torch.from_numpy(avatar.vertices)
     n = torch.from_numpy(avatar.normals)
     w = torch.from_numpy(avatar.weights)
+    pairs = homogeneous_pairs(v, n)
     step = chunk or frames_per_chunk(len(v))
     for s in range(0, len(transforms), step):
         part = transforms[s:s + step]
-        pos, nrm = skin_frames(v, n, w, part, out=out(s, len(part)) if out is not None else None)
+        pos, nrm = skin_frames(v, n, w, part, pairs=pairs, out=out(s, len(part)) if out is not None else None)
         yield s, pos, nrm
 
 
