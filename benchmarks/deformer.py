@@ -73,6 +73,8 @@ def main() -> None:
                     help="Broyden iterations on the MLP after the grid search (default: the model's broyden_iters)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="time each search this many times and keep the fastest (the machine's noise)")
     args = ap.parse_args()
 
     import torch
@@ -117,15 +119,19 @@ def main() -> None:
 
     with torch.no_grad():
         ours()  # warm-up (allocator, MKL)
-        start = time.perf_counter()
-        fast = ours()
         refine_cfg = dataclasses.replace(model.broyden, max_iter=args.refine_iters or model.broyden.max_iter)
-        refined = deformer.refine_roots(fast, x_posed, weights_fn, transforms, refine_cfg, model.config.duplicate_root_tol)
-        t_ours = time.perf_counter() - start
+        t_ours = t_snarf = float("inf")
+        for _ in range(max(1, args.repeats)):
+            start = time.perf_counter()
+            fast = ours()
+            refined = deformer.refine_roots(fast, x_posed, weights_fn, transforms, refine_cfg,
+                                            model.config.duplicate_root_tol)
+            t_ours = min(t_ours, time.perf_counter() - start)
         mem_ours = peak_rss_gb()
-        start = time.perf_counter()
-        slow = snarf()
-        t_snarf = time.perf_counter() - start
+        for _ in range(max(1, args.repeats)):
+            start = time.perf_counter()
+            slow = snarf()
+            t_snarf = min(t_snarf, time.perf_counter() - start)
     both = refined.valid & slow.valid
     gap = (refined.x - slow.x).norm(dim=-1)[both]
     agree = float((gap < AGREEMENT_TOL).float().mean()) if both.any() else 0.0
@@ -138,7 +144,7 @@ def main() -> None:
     nearest = torch.where(refined.valid[:, :, None, :], torch.cdist(slow.x[0], refined.x[0])[None], torch.inf).min(-1).values
     roots_found = float((nearest[slow.valid] < AGREEMENT_TOL).float().mean()) if slow.valid.any() else 0.0
     print(f"correspondence search, {args.points} posed points x {k} init bones, pose {args.pose}[{frame}], "
-          f"{args.threads} threads; model: {description}")
+          f"{args.threads} threads, best of {max(1, args.repeats)}; model: {description}")
     print(f"{'search':>34} {'seconds':>8} {'points/s':>10} {'speed-up':>9} {'converged':>10}")
     rows = [("(a) ours: grid, then MLP refinement", t_ours, refined), ("(b) SNARF-style: MLP every iteration", t_snarf, slow)]
     for name, sec, roots in rows:
@@ -161,6 +167,7 @@ def main() -> None:
           f"{sign_agree:.4f} (of the {int(both_solved.sum())} points both solve)")
     print(f"peak RSS after (a): {mem_ours:.2f} GB; after (b): {mem_snarf:.2f} GB")
     figures = {"benchmark": "deformer", "points": args.points, "init_bones": k, "threads": args.threads,
+               "repeats": max(1, args.repeats),
                "seconds_ours": round(t_ours, 3), "seconds_snarf": round(t_snarf, 3), "speedup": round(t_snarf / t_ours, 2),
                "points_per_second_ours": round(args.points / t_ours), "points_per_second_snarf": round(args.points / t_snarf),
                "roots_within_1mm": round(agree, 4),

@@ -38,10 +38,11 @@ class BroydenConfig:
     # A denominator below this in the Broyden update skips the update (a degenerate step).
     eps: float = 1e-9
     # Ours (issue 21): rows per independent Broyden run on the CPU, the runs spread over Python threads
-    # (gdna_cli.threads). A chunk's working set then stays in the caches instead of streaming (9, M) tensors
-    # through memory at every elementwise step: the 100k-point x 9-bone search of benchmarks/deformer.py ran
-    # about 1.5x faster from 32768 to 131072 rows than as one run, with bitwise the same roots (rows are
-    # independent). Accelerators run all rows at once.
+    # (gdna_cli.threads), so that a chunk's working set stays in the caches instead of streaming (9, M) tensors
+    # through memory at every elementwise step; rows are independent, so the roots are bitwise the same. The
+    # 100k-point x 9-bone grid search of benchmarks/deformer.py (900k rows, 2 threads) took a median 2.67 s
+    # in chunks of 65536 against 3.56 s as one run (5 runs each, interleaved; the refinement on the MLP, 144k
+    # rows, was alike: 1.69 and 1.68 s). Accelerators run all rows at once.
     chunk: int = 65536
 
 
