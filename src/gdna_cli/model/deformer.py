@@ -42,7 +42,8 @@ class BroydenConfig:
     # through memory at every elementwise step; rows are independent, so the roots are bitwise the same. The
     # 100k-point x 9-bone grid search of benchmarks/deformer.py (900k rows, 2 threads) took a median 2.67 s
     # in chunks of 65536 against 3.56 s as one run (5 runs each, interleaved; the refinement on the MLP, 144k
-    # rows, was alike: 1.69 and 1.68 s). Accelerators run all rows at once.
+    # rows, was alike: 1.69 and 1.68 s); the whole benchmark, best of 3, 4.45 s against 5.23 s before
+    # (docs/speed.md; this machine's timings vary by up to 2x). Accelerators run all rows at once.
     chunk: int = 65536
 
 
