@@ -152,6 +152,11 @@ def test_poor_fit_reasons_name_each_failed_check():
     reasons = poor_fit_reasons(bad, far, config, 15)
     assert len(reasons) == 4 and "scan-to-fit distance 100.0 mm" in reasons[0] and "F-score" in reasons[1]
     assert "50%" in reasons[2] and "5.0 prior sd" in reasons[3]
+    body = {"scan_to_fit_mean_m": 0.006, "fit_to_scan_mean_m": 0.005, "fscore": 0.8}
+    worse = poor_fit_reasons(good, latent, config, 15, body)  # 2 and 4 mm farther than the body both ways
+    assert len(worse) == 1 and "8.0 against 6.0 mm" in worse[0] and "9.0 against 5.0 mm" in worse[0]
+    mixed = {**body, "fit_to_scan_mean_m": 0.0095}  # the body is farther one way: the fit is not poor for it
+    assert poor_fit_reasons(good, latent, config, 15, mixed) == []
 
 
 # --------------------------------------------------------------------------------------

@@ -196,8 +196,10 @@ def scan_samples(reg: Registration, count: int, registration_config: Registratio
     return SurfaceSamples(samples.points[keep], samples.normals[keep]), vertices
 
 
-def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConfig, prior_dims: int) -> list[str]:
-    """Why a fit is poor (empty: it is not), one short clause each."""
+def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConfig, prior_dims: int,
+                     body_metrics: dict | None = None) -> list[str]:
+    """Why a fit is poor (empty: it is not), one short clause each. body_metrics: the registered body's distances
+    to the same scan samples (the ``--body-only`` answer); a fit farther from the scan than it both ways is poor."""
     reasons = []
     for key, what in (("scan_to_fit_mean_m", "scan-to-fit"), ("fit_to_scan_mean_m", "fit-to-scan")):
         if fit_metrics[key] > config.poor_distance_m:
@@ -210,6 +212,12 @@ def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConf
     if prior_dims and latent.code_sd > config.poor_code_sd:
         reasons.append(f"the shape code lies {latent.code_sd:.1f} prior sd from the mean (> {config.poor_code_sd:g}): "
                        f"unlike the people the model was trained on")
+    keys = ("scan_to_fit_mean_m", "fit_to_scan_mean_m")
+    if body_metrics is not None and all(fit_metrics[k] > body_metrics[k] + config.poor_versus_body_m for k in keys):
+        reasons.append("farther from the scan both ways than the registered body alone (scan-to-fit "
+                       f"{fit_metrics[keys[0]] * 1000:.1f} against {body_metrics[keys[0]] * 1000:.1f} mm, fit-to-scan "
+                       f"{fit_metrics[keys[1]] * 1000:.1f} against {body_metrics[keys[1]] * 1000:.1f} mm): body.ply "
+                       "may serve better")
     return reasons
 
 
@@ -276,7 +284,7 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
     bars.advance("metrics")
     lap("metrics")
     prior_dims = int(modelfile.prior("pca")["z_shape"]["scale"].numel())
-    reasons = poor_fit_reasons(fit_m, latent, config, prior_dims)
+    reasons = poor_fit_reasons(fit_m, latent, config, prior_dims, body_m)
     seconds["total"] = round(time.perf_counter() - start, 2)
     cpu["total"] = round(time.process_time() - cpu_start, 2)
     metrics = {

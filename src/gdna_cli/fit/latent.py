@@ -119,6 +119,9 @@ class LatentFitConfig:
     # ours: ... or the code is farther than this many prior standard deviations from the mean, on average per
     # direction (sqrt(|eps|^2 / K)): the training codes themselves lie at about 1.
     poor_code_sd: float = 3.0
+    # ours: ... or the fit is farther from the scan than the registered body alone by more than this (m) both ways
+    # (on held-out seed 4321 with model v4, 7 of 20 fits were, by 1 to 21 mm: docs/runs/fit4321_v4b).
+    poor_versus_body_m: float = 0.001
     seed: int = 0
 
 
