@@ -165,3 +165,24 @@ def test_the_shipped_default_model_loads_and_is_the_sample_default():
     assert mf.rig == "cmu_mb" and len(mf.bone_names) == 31
     assert mf.train_betas.shape == (len(mf.train_ids), 6) and len(mf.train_ids) >= 16
     assert float(mf.latent_gaussian["z_shape"]["std"].mean()) > 0  # codes were learned, not left at zero
+
+
+def test_sample_normals_from_the_grid_or_the_field(dev_model_file, tmp_path):
+    from gdna_cli.geometry import vertex_normals
+
+    avatars = {}
+    for source in ("grid", "field"):
+        out = tmp_path / source
+        code, text = run("sample", "--model", dev_model_file, "--count", 1, "--out", out, "--resolution", 64,
+                         "--no-render", "--normals", source)
+        assert code == 0, text
+        avatars[source] = read_avatar(out / "avatar_000.ply")
+    grid, field = avatars["grid"], avatars["field"]
+    np.testing.assert_array_equal(grid.vertices, field.vertices)  # the same mesh, other normals
+    assert "MISE grid" in grid.provenance["normals"] and "autograd" in field.provenance["normals"]
+    mesh_n = vertex_normals(grid.vertices.astype(np.float64), grid.faces)
+    for avatar in (grid, field):  # both near the mesh's own normals, and not the same numbers
+        assert np.median((avatar.normals * mesh_n).sum(1)) > 0.95
+    assert not np.array_equal(grid.normals, field.normals)
+    assert_one_line_error(*run("sample", "--model", dev_model_file, "--count", 1, "--out", tmp_path / "bad",
+                               "--resolution", 32, "--normals", "mesh"), "--normals 'mesh'")

@@ -122,11 +122,15 @@ def _as_model(model: Model | str | Path | None) -> Model:
 # --------------------------------------------------------------------------------------
 
 
-def inference_config(resolution: int, bf16: bool | None, device: torch.device) -> InferenceConfig:
-    """The meshing settings of a sample run; bf16 None: where the device has native bf16. Checks the resolution."""
-    from gdna_cli.inference import InferenceConfig, mise_steps, native_bf16
+def inference_config(resolution: int, bf16: bool | None, device: torch.device, normals: str = "grid") -> InferenceConfig:
+    """The meshing settings of a sample run; bf16 None: where the device has native bf16. Checks the resolution
+    and the normals' source (InferenceConfig.normals)."""
+    from gdna_cli.inference import NORMAL_SOURCES, InferenceConfig, mise_steps, native_bf16
 
-    config = InferenceConfig(resolution=resolution, bf16=native_bf16(device) if bf16 is None else bool(bf16))
+    if normals not in NORMAL_SOURCES:
+        raise GdnaError(f"--normals {normals!r}: choose {' or '.join(NORMAL_SOURCES)}")
+    config = InferenceConfig(resolution=resolution, bf16=native_bf16(device) if bf16 is None else bool(bf16),
+                             normals=normals)
     mise_steps(config)
     return config
 
@@ -153,7 +157,7 @@ def iter_samples(model: Model, indices: Iterable[int], seed: int, *, config: Inf
 
 def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 0, truncation: float | None = None,
            betas=None, resolution: int = 256, bf16: bool | None = False, same: str | None = None,
-           detail: bool = True) -> list[Avatar]:
+           detail: bool = True, normals: str = "grid") -> list[Avatar]:
     """Sample new avatars: rigged canonical meshes with skinning weights (the avatar files of ``gdna sample``).
 
     Args:
@@ -171,6 +175,8 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
             (``gdna sample --same-shape``); "detail": sample 0's detail code with its own shape; None: neither.
             Needs a model with a detail network.
         detail: False: a model with a detail network gives its coarse normals (``--no-detail``); same geometry.
+        normals: where the coarse vertex normals come from (``--normals``): "grid", central differences of the
+            meshing grid (no extra queries), or "field", the occupancy network's gradient by autograd.
 
     Returns:
         ``count`` :class:`~gdna_cli.formats.avatar.Avatar` objects, each with vertices (V, 3) float32,
@@ -190,7 +196,7 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
     check_truncation(truncation, "truncation")
     checked = check_betas(betas, name="betas")[0].numpy() if betas is not None else None
     model = _as_model(model)
-    config = inference_config(resolution, bf16, model.device)
+    config = inference_config(resolution, bf16, model.device, normals)
     return [avatar for _, avatar in iter_samples(model, range(count), seed, config=config, truncation=truncation,
                                                  betas=checked, same=same, detail=detail)]
 

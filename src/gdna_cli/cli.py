@@ -235,6 +235,10 @@ def sample(
                                      "--seed and its own shape. Needs a model with a detail network."),
     no_detail: bool = typer.Option(False, "--no-detail", help="A model with a detail network: write the coarse normals "
                                    "(the occupancy gradient) instead of the detailed ones; the same geometry."),
+    normals: str = typer.Option("grid", "--normals", help="Where the coarse vertex normals come from: grid (central "
+                                "differences of the meshing grid, no extra network queries) or field (the occupancy "
+                                "network's gradient by autograd at every vertex: 1.8 s more per avatar at 256^3 on a "
+                                "2-core CPU, with the network's blocky texture)."),
 ) -> None:
     """Sample new avatars from a trained model: rigged canonical avatar files, renders, posed meshes.
 
@@ -250,7 +254,7 @@ def sample(
     written = run_sample(SampleRequest(model=model, count=count, out=out, seed=seed, resolution=resolution, pose=pose,
                                        fmt=fmt, truncation=truncation, render=not no_render, shard=shard, betas=parsed,
                                        device=device, bf16=bf16, overwrite=overwrite, same=same,
-                                       detail=not no_detail))
+                                       detail=not no_detail, normals=normals))
     avatars = [p for p in written if p.suffix == ".ply" and p.parent == out]
     names = ("" if not avatars else f" ({avatars[0].name})" if len(avatars) == 1
              else f" ({avatars[0].name} ... {avatars[-1].name})")

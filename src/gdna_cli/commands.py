@@ -180,6 +180,7 @@ class SampleRequest:
     overwrite: bool = False  # replace another run's outputs in out (see fileio.output_set)
     same: str | None = None  # "shape" / "detail": --same-shape / --same-detail (inference.pair_indices)
     detail: bool = True  # False: --no-detail, the coarse normals of a model with a detail network
+    normals: str = "grid"  # --normals: InferenceConfig.normals
 
 
 def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
@@ -205,7 +206,7 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
         raise GdnaError(f"--count {req.count}: must be at least 1")
     check_truncation(req.truncation)
     device = choose_device(req.device)
-    config = inference_config(req.resolution, req.bf16, device)
+    config = inference_config(req.resolution, req.bf16, device, req.normals)
     shard = parse_shard(req.shard)
     model_path = req.model if req.model is not None else default_model_path()
     if model_path is None:
@@ -236,6 +237,8 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
         settings["same"] = req.same
     if not req.detail:
         settings["detail"] = False
+    if req.normals != "grid":
+        settings["normals"] = req.normals
     with output_set(req.out, "sample", settings, overwrite=req.overwrite, planned=planned,
                     shard=f"{shard[0]}/{shard[1]}" if shard[1] > 1 else None,
                     info={"model_path": str(Path(model_path).resolve())}) as outs:

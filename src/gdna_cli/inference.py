@@ -12,7 +12,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -22,6 +22,10 @@ from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import file_sha256
 from gdna_cli.formats.avatar import Avatar, make_avatar
 from gdna_cli.model.mise import IsosurfaceStats, extract_isosurface, largest_component
+
+# The sources of the coarse vertex normals (InferenceConfig.normals, gdna sample --normals).
+NormalSource = Literal["grid", "field"]
+NORMAL_SOURCES = get_args(NormalSource)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +61,7 @@ class InferenceConfig:
     # 256^3 on the 2-core CPU (benchmarks/sample.py). Either way, a vertex whose normal is missing or points
     # into the mesh takes the mesh's. A model with a detail network always takes "field" under its detail normals
     # (the coarse normals it was trained on).
-    normals: Literal["grid", "field"] = "grid"
+    normals: NormalSource = "grid"
     keep_largest: bool = True  # keep the largest connected component (the issue)
     # A sampled body shape is clipped into [0, 1] (Anny's phenotype range).
     betas_range: tuple[float, float] = (0.0, 1.0)
