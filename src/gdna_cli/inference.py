@@ -58,9 +58,9 @@ class InferenceConfig:
     # Where the vertex normals come from (ours, issue 21). "grid": differences of MISE's own finest values
     # (gdna_cli.model.mise.grid_normals; no network query). "field": the occupancy network's gradient by autograd
     # at every vertex, a forward and a backward pass each: 1.82 of 5.66 s per avatar of the default model v4 at
-    # 256^3 on the 2-core CPU (benchmarks/sample.py, docs/speed.md). Either way, a vertex whose normal is missing or points
-    # into the mesh takes the mesh's. A model with a detail network always takes "field" under its detail normals
-    # (the coarse normals it was trained on).
+    # 256^3 on the 2-core CPU (benchmarks/sample.py, docs/speed.md). Either way, a vertex whose normal is missing
+    # or points into the mesh takes the mesh's. A model with a detail network always takes "field" under its
+    # detail normals (the coarse normals it was trained on).
     normals: NormalSource = "grid"
     keep_largest: bool = True  # keep the largest connected component (the issue)
     # A sampled body shape is clipped into [0, 1] (Anny's phenotype range).

@@ -275,21 +275,20 @@ def broyden(
     subject: torch.Tensor,
     blended_fn: BlendedFn,
     config: BroydenConfig,
-    blended0: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """Batched Broyden ("good" update) for d(x) - x' = 0, one 3D system per row.
 
     x0: (M, 3) starts; jac_inv0: (M, 3, 3), or None for the inverse of the blended rotation at x0;
     target: (M, 3) posed points; subject: (M,) the subject of each row; blended_fn(x, subject) ->
-    (M, 3, 4); blended0: blended_fn at x0 when the caller has it. Returns roots (M, 3), converged
-    (M,), the final inverse Jacobians (M, 3, 3) and the iterations run. Each iteration evaluates only the rows still running, so
-    converged and diverged rows cost nothing more.
+    (M, 3, 4). Returns roots (M, 3), converged (M,), the final inverse Jacobians (M, 3, 3) and the
+    iterations run. Each iteration evaluates only the rows still running, so converged and
+    diverged rows cost nothing more.
 
     The rows' vectors and matrices are held by component, (3, M) and (9, M): the 3x3 products
     are then a few elementwise passes over contiguous rows instead of millions of tiny matrix
     products (measured: the search ~1.6x faster on the CPU, see benchmarks/deformer.py).
     """
-    blended0 = blended_fn(x0, subject) if blended0 is None else blended0
+    blended0 = blended_fn(x0, subject)
     jac_inv0 = inverse3x3(blended0[..., :3]) if jac_inv0 is None else jac_inv0
     x = x0.T.contiguous()  # (3, M)
     jac_inv = jac_inv0.reshape(-1, 9).T.contiguous()  # (9, M), row-major components
