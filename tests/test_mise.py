@@ -141,12 +141,11 @@ def test_grid_normals_of_tracked_mise_match_the_analytic_normals():
     n = grid_normals(values, idx)
     assert n.dtype == np.float32 and n.shape == v.shape
     length = np.linalg.norm(n, axis=1)
-    # Every vertex inside an edge has its differences; a vertex that falls on a grid point (the field exactly at
-    # the level there: here (0.3, 0, 0)) may lack a neighbour and gets a zero row, which the caller replaces.
+    # Every vertex has its differences, also one that falls on a grid point (the field exactly at the level
+    # there: here (0.3, 0, 0)), which takes that point's differences alone.
     on_point = (np.abs(idx - np.rint(idx)) < 1e-6).all(1)
-    np.testing.assert_allclose(length[~on_point], 1.0, atol=1e-5)
-    assert (length[on_point] == 0).sum() <= 2
-    n, v = n[length > 0], v[length > 0]
+    assert on_point.any()
+    np.testing.assert_allclose(length, 1.0, atol=1e-5)
     angle = np.degrees(np.arccos(np.clip((n * _ellipsoid_normals(v)).sum(1), -1, 1)))
     assert angle.mean() < 1.0 and angle.max() < 5.0, (angle.mean(), angle.max())
 

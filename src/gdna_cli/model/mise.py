@@ -366,7 +366,9 @@ def grid_normals(values: np.ndarray, points: np.ndarray) -> np.ndarray:
     base = np.clip(base, 0, shape - 1)
     tip = base.copy()
     tip[rows, axis] = np.minimum(base[rows, axis] + 1, shape[axis] - 1)
-    grad = (1.0 - t)[:, None] * _point_gradient(values, base) + t[:, None] * _point_gradient(values, tip)
+    at_base = _point_gradient(values, base)
+    blended = (1.0 - t)[:, None] * at_base + t[:, None] * _point_gradient(values, tip)
+    grad = np.where(t[:, None] > 0, blended, at_base)  # a vertex on a grid point: no weight (nor NaN) from the tip
     length = np.linalg.norm(grad, axis=1, keepdims=True)
     good = np.isfinite(length[:, 0]) & (length[:, 0] > 0)
     out = np.zeros((len(points), 3), np.float32)
