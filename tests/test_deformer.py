@@ -268,6 +268,36 @@ def test_stacked_lookup_equals_each_subjects_own_volume():
 
 
 
+def test_cell_table_lookup_equals_grid_sample_with_gradients():
+    """The gather lookup (cell_corners + sample_cells) == grid_sample per subject, border clamping included, with
+    the same gradients for the points and the volume; a volume with a side of 1 sample is refused."""
+    from gdna_cli.model.grids import cell_corners, sample_cells, sample_volume
+
+    gen = torch.Generator().manual_seed(1)
+    volume = torch.randn(3, 5, 6, 4, 7, generator=gen, dtype=torch.float64, requires_grad=True)
+    lo = torch.tensor([-1.0, -0.5, -2.0], dtype=torch.float64)
+    hi = torch.tensor([1.0, 0.5, 2.0], dtype=torch.float64)
+    x = ((torch.rand(600, 3, generator=gen, dtype=torch.float64) * 2.6 - 1.3) * hi).requires_grad_(True)
+    subject = torch.randint(3, (600,), generator=gen)
+    got = sample_cells(cell_corners(volume), (6, 4, 7), x, subject, lo, hi)
+    assert got.shape == (600, 5)
+    want = torch.zeros_like(got)
+    for s in range(3):
+        rows = (subject == s).nonzero(as_tuple=True)[0]
+        want = want.index_put((rows,), sample_volume(volume[s : s + 1], x[rows][None], lo, hi)[0])
+    torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-12)
+    weight = torch.randn(600, 5, generator=gen, dtype=torch.float64)
+    g_x, g_v = torch.autograd.grad((got * weight).sum(), (x, volume))
+    w_x, w_v = torch.autograd.grad((want * weight).sum(), (x, volume))
+    torch.testing.assert_close(g_x, w_x, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(g_v, w_v, atol=1e-10, rtol=1e-10)
+    one = sample_cells(cell_corners(volume[:1]), (6, 4, 7), x, None, lo, hi)  # one subject: no subject index
+    torch.testing.assert_close(one, sample_volume(volume[:1], x[None], lo, hi)[0], atol=1e-12, rtol=1e-12)
+    with pytest.raises(ValueError, match="at least 2"):
+        cell_corners(torch.zeros(1, 2, 3, 1, 3))
+
+
+
 def test_smoothstep_lookup_keeps_node_values_and_has_no_kinks_at_cell_faces():
     """Smoothstep blending: the grid's node values unchanged, the slope continuous across a cell face
     (trilinear lookups jump there), border clamping as trilinear, gradients reach the points."""

@@ -20,7 +20,7 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
-from gdna_cli.model.grids import grid_points, sample_stacked, stack_subjects
+from gdna_cli.model.grids import cell_corners, grid_points, sample_cells
 
 # A skinning field: canonical points (M, 3) and the subject of each row (M,) -> weights (M, J).
 WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -106,18 +106,19 @@ class SkinningGrid:
 
     blended: (B, 12, D, H, W) the 3x4 blended transform per voxel; weights: (B, J, D, H, W);
     box_min, box_max: (3,) the grid's extent (x along W, y along H, z along D);
-    stacked: (1, 12, B*D, H, W) ``blended`` with the subjects stacked along depth (one lookup for all rows).
+    cells: (B * cells, 8 * 12) ``blended`` as a :func:`~gdna_cli.model.grids.cell_corners` table (one gather per
+    row for all subjects' rows).
     """
 
     blended: torch.Tensor
     weights: torch.Tensor
     box_min: torch.Tensor
     box_max: torch.Tensor
-    stacked: torch.Tensor | None = None
+    cells: torch.Tensor | None = None
 
     def __post_init__(self):
-        if self.stacked is None:
-            self.stacked = stack_subjects(self.blended)
+        if self.cells is None:
+            self.cells = cell_corners(self.blended)
 
 
 def per_subject(subject: torch.Tensor):
@@ -138,10 +139,14 @@ def blend_rows(weights: torch.Tensor, transforms: torch.Tensor, subject: torch.T
 def grid_blended_fn(grid: SkinningGrid) -> BlendedFn:
     """Blended transforms looked up in the voxel grid (Fast-SNARF)."""
 
-    depth = grid.blended.shape[2]
+    shape = tuple(grid.blended.shape[2:])
+    single = grid.blended.shape[0] == 1
 
     def fn(x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
-        return sample_stacked(grid.stacked, depth, x, subject, grid.box_min, grid.box_max).reshape(-1, 3, 4)
+        rows = sample_cells(grid.cells, shape, x, None if single else subject, grid.box_min, grid.box_max)
+        # as a view of a (12, M) tensor: Broyden reads the components as contiguous rows (0.48 s for the benchmark's
+        # search against 0.54 s on the (M, 12) rows, and 0.64 s with grid_sample's 3D lookup)
+        return rows.T.contiguous().T.view(-1, 3, 4)
 
     return fn
 
@@ -294,7 +299,7 @@ def broyden(
     jac_inv = jac_inv0.reshape(-1, 9).T.contiguous()  # (9, M), row-major components
     target = target.T.contiguous()
     g = _residual(blended0, x, target)
-    norm = g.norm(dim=0)
+    norm = _column_norm(g)
 
     def running(nrm: torch.Tensor) -> torch.Tensor:  # NaN and inf fail both comparisons
         return (nrm >= config.tol) & (nrm <= config.diverge)
@@ -317,7 +322,7 @@ def broyden(
         u = torch.where(ok, (dx - j_dg) / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(dx))
         dx_j = (ja.view(3, 3, -1) * dx[:, None]).sum(0)  # dx^T J^-1: (3, M)
         ja = ja + (u[:, None] * dx_j[None]).reshape(9, -1)  # J^-1 + u (dx^T J^-1)
-        nrm = gn.norm(dim=0)
+        nrm = _column_norm(gn)
         go = running(nrm)
         if not bool(go.all()):  # (index_select is ~3x faster than boolean-mask indexing here)
             done, keep = (~go).nonzero(as_tuple=True)[0], go.nonzero(as_tuple=True)[0]
@@ -331,13 +336,19 @@ def broyden(
     if idx.numel():  # rows still running after max_iter
         x.index_copy_(1, idx, xa)
         jac_inv.index_copy_(1, idx, ja)
-        norm.index_copy_(0, idx, ga.norm(dim=0))
+        norm.index_copy_(0, idx, _column_norm(ga))
     return x.T.contiguous(), norm < config.tol, jac_inv.T.reshape(-1, 3, 3).contiguous(), iters
 
 
 def _matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Per-row 3x3 products by component. m: (9, M) row-major; v: (3, M) -> (3, M)."""
     return (m.view(3, 3, -1) * v[None]).sum(1)
+
+
+def _column_norm(v: torch.Tensor) -> torch.Tensor:
+    """Euclidean length of each column. v: (3, M) -> (M,). Two fused multiply-adds and a square root: on the CPU,
+    ``v.norm(dim=0)`` reduces across rows on a slow path (measured: 6.9 ms against 0.08 ms for M = 65536)."""
+    return (v[0] * v[0]).addcmul_(v[1], v[1]).addcmul_(v[2], v[2]).sqrt_()
 
 
 def _residual(blended: torch.Tensor, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
