@@ -215,7 +215,9 @@ def rigid_inits(x_posed: torch.Tensor, transforms: torch.Tensor, bones: torch.Te
     x_posed: (B, N, 3); transforms: (B, J, 4, 4); bones: (K,) -> (B, N, K, 3).
     """
     inv = torch.linalg.inv(transforms[:, bones])  # (B, K, 4, 4)
-    return (inv[:, None, :, :3, :3] @ x_posed[:, :, None, :, None])[..., 0] + inv[:, None, :, :3, 3]
+    # one (N, 3) @ (3, 3K) product per subject (a broadcast batched matmul copied its operands: 37 ms for 100k x 9)
+    rot = inv[:, :, :3, :3].permute(0, 3, 1, 2).reshape(len(inv), 3, -1)  # (B, 3, K*3): [b, j, k*3 + i] = R_k[i, j]
+    return (x_posed @ rot).view(*x_posed.shape[:2], -1, 3) + inv[:, None, :, :3, 3]
 
 
 def search_roots(
@@ -251,14 +253,18 @@ def broyden_rows(
     blended_fn: BlendedFn,
     config: BroydenConfig,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
-    """:func:`broyden` on chunks of ``config.chunk`` rows, each run on its own, the chunks spread over Python
+    """:func:`broyden` on chunks of at most ``config.chunk`` rows, each run on its own, the chunks spread over Python
     threads on the CPU (one run elsewhere). Rows do not interact, so the results are :func:`broyden`'s on all rows
     at once, for any chunk size and thread count. Shapes as :func:`broyden`; iterations: the most any chunk ran."""
     from gdna_cli.threads import run_chunks, worker_count
 
-    m = len(x0)
+    m, workers = len(x0), worker_count()
     if x0.device.type != "cpu" or m <= config.chunk:
         return broyden(x0, jac_inv0, target, subject, blended_fn, config)
+    # at most config.chunk rows per run, in a multiple of the workers' count of runs of near-equal size: 144k rows
+    # as 4 runs of 36k on 2 threads, not 65536 + 65536 + 13079 (one thread idle for a third of the time)
+    runs = -(-m // (config.chunk * workers)) * workers
+    chunk = -(-m // runs)
     x, jac_inv = torch.empty_like(x0), x0.new_empty(m, 3, 3)
     conv = torch.empty(m, dtype=torch.bool, device=x0.device)
     iterations = []
@@ -269,7 +275,7 @@ def broyden_rows(
         x[s:e], conv[s:e], jac_inv[s:e] = xs, cs, js
         iterations.append(it)
 
-    run_chunks(part, m, config.chunk, worker_count())
+    run_chunks(part, m, chunk, workers)
     return x, conv, jac_inv, max(iterations)
 
 
