@@ -186,3 +186,6 @@ def test_conv3x3_gradients_equal_conv3d(channels_last):
         grads.append([y.detach()] + [t.grad for t in leaves])
     for ours, ref in zip(*grads):
         assert torch.allclose(ours, ref, atol=1e-4, rtol=1e-5)
+    with torch.no_grad():  # the inference path (no autograd function)
+        torch.testing.assert_close(conv3x3(x, weight, bias), F.conv3d(x, weight, bias, padding=1), atol=1e-4, rtol=1e-5)
+        torch.testing.assert_close(conv3x3(x, weight, None), F.conv3d(x, weight, None, padding=1), atol=1e-4, rtol=1e-5)

@@ -126,3 +126,18 @@ def test_run_chunks_keeps_its_chunks_for_any_worker_count():
         seen: list[tuple[int, int]] = []
         run_chunks(lambda a, b, seen=seen: seen.append((a, b)), 10_000, 4096, workers)
         assert sorted(seen) == [(0, 4096), (4096, 8192), (8192, 10_000)]
+
+
+@pytest.mark.parametrize("total", [1, 700, 1023, 1024, 4096, 4097, 8192, 17763, 74682])
+def test_paired_chunk_gives_an_even_count_of_equal_chunks(total):
+    from gdna_cli.threads import paired_chunk
+
+    size = paired_chunk(total, 4096, 512)
+    pieces = -(-total // size)
+    assert size <= max(4096, total if total < 1024 else 0)
+    if total < 1024:
+        assert pieces == 1
+    else:
+        assert pieces % 2 == 0 and pieces >= 2
+        assert total - (pieces - 1) * size >= size - pieces  # the last chunk is not a remnant
+    assert paired_chunk(4097, 4096, 512) == 2049

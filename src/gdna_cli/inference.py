@@ -54,6 +54,9 @@ class InferenceConfig:
     # 2-core CPU one thread ran the default model's occupancy at 19 us a point in chunks of 4096 to 8192, 20 at 2048
     # and 16384, 21.5 at 32768 (issue 21).
     chunk: int = 4096
+    # Calls of fewer than twice this many points run as one chunk; above, the chunks come in pairs of equal size
+    # (threads.paired_chunk): `gdna sample`'s 40 to 60 MISE calls per avatar then keep both cores busy.
+    smallest_chunk: int = 512
     bf16: bool = False  # bf16 autocast for occupancy queries (CPU or CUDA); normals and weights stay float32
     # Where the vertex normals come from (ours, issue 21). "grid": differences of MISE's own finest values
     # (gdna_cli.model.mise.grid_normals; no network query). "field": the occupancy network's gradient by autograd
@@ -174,6 +177,13 @@ def _autocast(device: torch.device, enabled: bool):
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
+def _run_query_chunks(part: Callable[[int, int], None], total: int, config: InferenceConfig, device: torch.device) -> None:
+    """part(start, stop) over chunks of at most config.chunk points, paired for two threads (threads.paired_chunk)."""
+    from gdna_cli.threads import paired_chunk, run_chunks
+
+    run_chunks(part, total, paired_chunk(total, config.chunk, config.smallest_chunk), _query_workers(device))
+
+
 def _query_workers(device: torch.device) -> int:
     """Python threads for chunked queries: torch's thread count on the CPU (gdna_cli.threads), one elsewhere."""
     from gdna_cli.threads import worker_count
@@ -185,10 +195,10 @@ def occupancy_field(model, betas: torch.Tensor, volume: torch.Tensor,
                     config: InferenceConfig) -> Callable[[np.ndarray], np.ndarray]:
     """The canonical occupancy logit as a numpy field for MISE. betas: (1, 6); volume: (1, C, D, H, W).
 
-    Returns fn(points (N, 3) float64) -> logits (N,) float32. Chunks of config.chunk points run on
-    :func:`gdna_cli.threads.run_chunks`' threads: the logits do not depend on the thread count.
+    Returns fn(points (N, 3) float64) -> logits (N,) float32. Chunks of at most config.chunk points (paired:
+    threads.paired_chunk) run on :func:`gdna_cli.threads.run_chunks`' threads: the logits do not depend on the
+    thread count.
     """
-    from gdna_cli.threads import run_chunks
 
     device = betas.device
 
@@ -201,7 +211,7 @@ def occupancy_field(model, betas: torch.Tensor, volume: torch.Tensor,
                 logit, _ = model.occupancy_logits(x, betas, volume)
                 out[s:e] = logit[0].float().cpu().numpy()
 
-        run_chunks(part, len(points), config.chunk, _query_workers(device))
+        _run_query_chunks(part, len(points), config, device)
         return out
 
     return field
@@ -212,7 +222,6 @@ def occupancy_normals(model, x: np.ndarray, betas: torch.Tensor, volume: torch.T
 
     Points where the gradient vanishes get a zero row (the caller falls back to mesh normals).
     """
-    from gdna_cli.threads import run_chunks
 
     out = np.zeros((len(x), 3), np.float32)
 
@@ -225,7 +234,7 @@ def occupancy_normals(model, x: np.ndarray, betas: torch.Tensor, volume: torch.T
         norm = g.norm(dim=-1, keepdim=True)
         out[s:e] = torch.where(norm > 0, g / norm.clamp_min(1e-30), torch.zeros_like(g)).cpu().numpy()
 
-    run_chunks(part, len(x), config.chunk, _query_workers(betas.device))
+    _run_query_chunks(part, len(x), config, betas.device)
     return out
 
 
@@ -237,7 +246,6 @@ def detail_normals(normal_net, model, x: np.ndarray, coarse: np.ndarray, betas: 
     x, coarse: (V, 3); betas: (1, 6); volume: (1, C, D, H, W); z_detail: (Z,) -> (V, 3) float32. Rows the network
     leaves non-finite or of zero length keep the coarse normal.
     """
-    from gdna_cli.threads import run_chunks
 
     out = np.empty((len(x), 3), np.float32)
     code = torch.as_tensor(np.asarray(z_detail, np.float32), device=betas.device)
@@ -250,7 +258,7 @@ def detail_normals(normal_net, model, x: np.ndarray, coarse: np.ndarray, betas: 
             n = normal_net(query.neutral[0].float(), query.features[0].float(), code.expand(e - s, -1), base)
             out[s:e] = n.float().cpu().numpy()
 
-    run_chunks(part, len(x), config.chunk, _query_workers(betas.device))
+    _run_query_chunks(part, len(x), config, betas.device)
     bad = ~np.isfinite(out).all(1)
     out[bad] = 0
     bad |= ~_is_unit(out)
@@ -261,7 +269,6 @@ def detail_normals(normal_net, model, x: np.ndarray, coarse: np.ndarray, betas: 
 def vertex_skinning_weights(model, x: np.ndarray, betas: torch.Tensor, z_shape: torch.Tensor,
                             config: InferenceConfig) -> np.ndarray:
     """Skinning weights at canonical points. x: (V, 3); betas: (1, 6); z_shape: (1, Z) -> (V, J) float32 rows summing to 1."""
-    from gdna_cli.threads import run_chunks
 
     w = np.empty((len(x), model.skinning.mlp.out.out_features), np.float64)
 
@@ -270,7 +277,7 @@ def vertex_skinning_weights(model, x: np.ndarray, betas: torch.Tensor, z_shape: 
             pts = torch.as_tensor(x[s:e], dtype=torch.float32, device=betas.device)[None]
             w[s:e] = model.skinning_weights(pts, betas, z_shape)[0].float().cpu().numpy()
 
-    run_chunks(part, len(x), config.chunk, _query_workers(betas.device))
+    _run_query_chunks(part, len(x), config, betas.device)
     return (w / w.sum(1, keepdims=True)).astype(np.float32)
 
 

@@ -71,3 +71,15 @@ def run_chunks(fn: Callable[[int, int], None], total: int, chunk: int, workers: 
             fn(s, min(s + chunk, stop))
 
     run_ranges(span, total, workers, multiple=chunk)
+
+
+def paired_chunk(total: int, chunk: int, smallest: int) -> int:
+    """A chunk size for :func:`run_chunks` that splits ``total`` items into an even number of near-equal chunks of at
+    most ``chunk`` items (two threads then get equal work: 4097 items as 2 x 2049, not 4096 + 1), into two from
+    2 x ``smallest`` items up, and into one below. It depends on ``total`` alone, so results stay independent of
+    the worker count."""
+    if total < 2 * smallest:
+        return max(total, 1)
+    pieces = -(-total // chunk)
+    pieces += pieces % 2
+    return -(-total // pieces)

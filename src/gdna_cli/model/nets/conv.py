@@ -1,4 +1,4 @@
-"""A 3x3x3 Conv3d (stride 1, padding 1) whose weight gradient is a few large matrix products on the CPU.
+"""A 3x3x3 Conv3d (stride 1, padding 1) computed as a few large matrix products on the CPU, gradients included.
 
 oneDNN's CPU backward for the weight of a 3D convolution with few channels (the generator's
 32 -> 16 at 32x16x32 voxels) runs at a fraction of its forward's speed. On channels-last
@@ -27,10 +27,40 @@ from torch.autograd.function import once_differentiable
 
 
 def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """F.conv3d(x, weight, bias, padding=1), with the weight gradient of this module on the CPU."""
-    if x.device.type != "cpu" or tuple(weight.shape[2:]) != (3, 3, 3) or not torch.is_grad_enabled():
+    """F.conv3d(x, weight, bias, padding=1); on the CPU as :func:`shifted_products`, with this module's gradients."""
+    if x.device.type != "cpu" or tuple(weight.shape[2:]) != (3, 3, 3):
         return F.conv3d(x, weight, bias, padding=1)
+    if not torch.is_grad_enabled():
+        return shifted_products(x, weight, bias)
     return _Conv3x3.apply(x, weight, bias)
+
+
+def shifted_products(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """A 3x3x3 convolution with padding 1 as 27 matrix products of shifted row blocks (the module docstring's
+    shifts, here for the forward pass): with the input zero-padded and flattened to (voxels, Ci), output row p sums
+    X[p + s(i, j, k)] @ W[:, :, i, j, k].T over the taps. oneDNN's CPU kernel took 55 ms for the generator's
+    32 -> 16 layer at 32x16x32 voxels (batch 1, 2 threads), this 6 ms. Returns a channels-last (B, Co, D, H, W)."""
+    b, ci, d, h, w = x.shape
+    co = weight.shape[0]
+    xp = x.new_zeros(b, d + 2, h + 2, w + 2, ci)
+    xp[:, 1:-1, 1:-1, 1:-1] = x.permute(0, 2, 3, 4, 1)
+    xf = xp.reshape(-1, ci)
+    plane, row = (h + 2) * (w + 2), w + 2
+    length = len(xf) - (2 * plane + 2 * row + 2)  # output rows that every tap can reach
+    taps = weight.permute(2, 3, 4, 1, 0).to(x.dtype)  # (3, 3, 3, Ci, Co)
+    full = x.new_empty(len(xf), co)
+    out = full[:length]
+    if bias is None:
+        out.zero_()
+    else:
+        out.copy_(bias.to(x.dtype).expand(length, co))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                shift = i * plane + j * row + k
+                out.addmm_(xf[shift : shift + length], taps[i, j, k])
+    # row p of padded voxel (n, z, y, x) holds output voxel (n, z, y, x): the block's first D x H x W of them
+    return full.view(b, d + 2, h + 2, w + 2, co)[:, :d, :h, :w].permute(0, 4, 1, 2, 3)
 
 
 def weight_gradient(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
@@ -59,7 +89,7 @@ class _Conv3x3(torch.autograd.Function):
     def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         ctx.save_for_backward(x, weight)
         ctx.has_bias = bias is not None
-        return F.conv3d(x, weight, bias, padding=1)
+        return shifted_products(x, weight, bias)
 
     @staticmethod
     @once_differentiable
@@ -68,8 +98,7 @@ class _Conv3x3(torch.autograd.Function):
         need_x, need_w, need_b = ctx.needs_input_grad
         grad_x = grad_b = grad_w = None
         if need_x:  # the forward convolution of the gradient with the flipped, transposed kernel
-            grad_x = F.conv3d(grad.contiguous(memory_format=torch.channels_last_3d),
-                              weight.flip(2, 3, 4).transpose(0, 1).contiguous(), None, padding=1)
+            grad_x = shifted_products(grad, weight.flip(2, 3, 4).transpose(0, 1), None)
         if need_b and ctx.has_bias:
             grad_b = grad.sum((0, 2, 3, 4))
         if need_w:
