@@ -268,10 +268,10 @@ def test_stacked_lookup_equals_each_subjects_own_volume():
 
 
 
-def test_cell_table_lookup_equals_grid_sample_with_gradients():
-    """The gather lookup (cell_corners + sample_cells) == grid_sample per subject, border clamping included, with
+def test_row_lookup_equals_grid_sample_with_gradients():
+    """The gather lookup (voxel_rows + sample_rows) == grid_sample per subject, border clamping included, with
     the same gradients for the points and the volume; a volume with a side of 1 sample is refused."""
-    from gdna_cli.model.grids import cell_corners, sample_cells, sample_volume
+    from gdna_cli.model.grids import sample_rows, sample_volume, voxel_rows
 
     gen = torch.Generator().manual_seed(1)
     volume = torch.randn(3, 5, 6, 4, 7, generator=gen, dtype=torch.float64, requires_grad=True)
@@ -279,7 +279,7 @@ def test_cell_table_lookup_equals_grid_sample_with_gradients():
     hi = torch.tensor([1.0, 0.5, 2.0], dtype=torch.float64)
     x = ((torch.rand(600, 3, generator=gen, dtype=torch.float64) * 2.6 - 1.3) * hi).requires_grad_(True)
     subject = torch.randint(3, (600,), generator=gen)
-    got = sample_cells(cell_corners(volume), (6, 4, 7), x, subject, lo, hi)
+    got = sample_rows(voxel_rows(volume), (6, 4, 7), x, subject, lo, hi)
     assert got.shape == (600, 5)
     want = torch.zeros_like(got)
     for s in range(3):
@@ -291,10 +291,10 @@ def test_cell_table_lookup_equals_grid_sample_with_gradients():
     w_x, w_v = torch.autograd.grad((want * weight).sum(), (x, volume))
     torch.testing.assert_close(g_x, w_x, atol=1e-10, rtol=1e-10)
     torch.testing.assert_close(g_v, w_v, atol=1e-10, rtol=1e-10)
-    one = sample_cells(cell_corners(volume[:1]), (6, 4, 7), x, None, lo, hi)  # one subject: no subject index
+    one = sample_rows(voxel_rows(volume[:1]), (6, 4, 7), x, None, lo, hi)  # one subject: no subject index
     torch.testing.assert_close(one, sample_volume(volume[:1], x[None], lo, hi)[0], atol=1e-12, rtol=1e-12)
     with pytest.raises(ValueError, match="at least 2"):
-        cell_corners(torch.zeros(1, 2, 3, 1, 3))
+        voxel_rows(torch.zeros(1, 2, 3, 1, 3))
 
 
 

@@ -168,16 +168,17 @@ def test_posed_occupancy_without_gradients_gives_every_candidate(model, monkeypa
     assert not math.isnan(float(query.logits.sum()))
 
 
+@pytest.mark.parametrize("batch", [1, 2])  # one volume: shifted products; more: oneDNN
 @pytest.mark.parametrize("channels_last", [False, True])
-def test_conv3x3_gradients_equal_conv3d(channels_last):
+def test_conv3x3_gradients_equal_conv3d(channels_last, batch):
     from gdna_cli.model.nets.conv import conv3x3
 
     g = torch.Generator().manual_seed(7)
-    x = torch.randn(2, 5, 6, 4, 7, generator=g)
+    x = torch.randn(batch, 5, 6, 4, 7, generator=g)
     if channels_last:
         x = x.contiguous(memory_format=torch.channels_last_3d)
     weight, bias = torch.randn(3, 5, 3, 3, 3, generator=g), torch.randn(3, generator=g)
-    out_grad = torch.randn(2, 3, 6, 4, 7, generator=g)
+    out_grad = torch.randn(batch, 3, 6, 4, 7, generator=g)
     grads = []
     for fn in (conv3x3, lambda a, w, b: F.conv3d(a, w, b, padding=1)):
         leaves = [t.detach().clone().requires_grad_(True) for t in (x, weight, bias)]

@@ -20,7 +20,7 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
-from gdna_cli.model.grids import cell_corners, grid_points, sample_cells
+from gdna_cli.model.grids import grid_points, sample_rows, voxel_rows
 
 # A skinning field: canonical points (M, 3) and the subject of each row (M,) -> weights (M, J).
 WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -106,19 +106,19 @@ class SkinningGrid:
 
     blended: (B, 12, D, H, W) the 3x4 blended transform per voxel; weights: (B, J, D, H, W);
     box_min, box_max: (3,) the grid's extent (x along W, y along H, z along D);
-    cells: (B * cells, 8 * 12) ``blended`` as a :func:`~gdna_cli.model.grids.cell_corners` table (one gather per
-    row for all subjects' rows).
+    rows: (B * D * H * W, 12) ``blended`` as :func:`~gdna_cli.model.grids.voxel_rows` (one gather for all
+    subjects' points).
     """
 
     blended: torch.Tensor
     weights: torch.Tensor
     box_min: torch.Tensor
     box_max: torch.Tensor
-    cells: torch.Tensor | None = None
+    rows: torch.Tensor | None = None
 
     def __post_init__(self):
-        if self.cells is None:
-            self.cells = cell_corners(self.blended)
+        if self.rows is None:
+            self.rows = voxel_rows(self.blended)
 
 
 def per_subject(subject: torch.Tensor):
@@ -143,7 +143,7 @@ def grid_blended_fn(grid: SkinningGrid) -> BlendedFn:
     single = grid.blended.shape[0] == 1
 
     def fn(x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
-        rows = sample_cells(grid.cells, shape, x, None if single else subject, grid.box_min, grid.box_max)
+        rows = sample_rows(grid.rows, shape, x, None if single else subject, grid.box_min, grid.box_max)
         # as a view of a (12, M) tensor: Broyden reads the components as contiguous rows (0.48 s for the benchmark's
         # search against 0.54 s on the (M, 12) rows, and 0.64 s with grid_sample's 3D lookup)
         return rows.T.contiguous().T.view(-1, 3, 4)

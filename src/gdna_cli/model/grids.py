@@ -66,40 +66,39 @@ def sample_stacked(stacked: torch.Tensor, depth: int, x: torch.Tensor, subject: 
     return _lookup_rows(stacked, u.to(stacked.dtype))
 
 
-def cell_corners(volume: torch.Tensor) -> torch.Tensor:
-    """Each cell's 8 corner values in one row, for lookups by gather (:func:`sample_cells`).
+def voxel_rows(volume: torch.Tensor) -> torch.Tensor:
+    """A volume as one row per voxel, for lookups by gather (:func:`sample_rows`).
 
-    volume: (B, C, D, H, W), every side at least 2 -> (B * (D-1) * (H-1) * (W-1), 8 * C): cells in (subject, z, y, x)
-    raster order, a row's values in (dz, dy, dx, channel) order. Eight times the volume's memory.
+    volume: (B, C, D, H, W), every side at least 2 -> (B * D * H * W, C), voxels in (subject, z, y, x) raster order.
     """
     b, c, d, h, w = volume.shape
     if min(d, h, w) < 2:
-        raise ValueError(f"a cell table needs at least 2 samples per side, got {(d, h, w)}")
-    v = volume.permute(0, 2, 3, 4, 1)  # (B, D, H, W, C)
-    corners = [v[:, dz : d - 1 + dz, dy : h - 1 + dy, dx : w - 1 + dx] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)]
-    return torch.stack(corners, dim=-2).reshape(-1, 8 * c)
+        raise ValueError(f"a trilinear lookup by rows needs at least 2 samples per side, got {(d, h, w)}")
+    return volume.permute(0, 2, 3, 4, 1).reshape(-1, c).contiguous()
 
 
-def sample_cells(cells: torch.Tensor, shape: tuple[int, int, int], x: torch.Tensor, subject: torch.Tensor | None,
-                 box_min: torch.Tensor, box_max: torch.Tensor) -> torch.Tensor:
-    """Trilinear values at rows from a :func:`cell_corners` table, clamped at the border like :func:`sample_stacked`.
+def sample_rows(rows: torch.Tensor, shape: tuple[int, int, int], x: torch.Tensor, subject: torch.Tensor | None,
+                box_min: torch.Tensor, box_max: torch.Tensor) -> torch.Tensor:
+    """Trilinear values at points from :func:`voxel_rows`, clamped at the border like :func:`sample_stacked`.
 
-    cells: from a (B, C, D, H, W) volume with (D, H, W) = ``shape``; x: (M, 3); subject: (M,) long, or None for one
-    subject -> (M, C). One gather of each row's cell (8 C contiguous floats) and three lerps, instead of
-    grid_sample's 3D kernel, which PyTorch runs without SIMD on the CPU. Differentiable in x and in ``cells``.
+    rows: of a (B, C, D, H, W) volume with (D, H, W) = ``shape``; x: (M, 3); subject: (M,) long, or None for one
+    subject -> (M, C). One gather of each point's 8 corner rows and three lerps, instead of grid_sample's 3D
+    kernel, which PyTorch runs without SIMD on the CPU (the deformer benchmark's grid search: 0.56 s against
+    0.64 s). Differentiable in x and in ``rows``.
     """
     d, h, w = shape
-    c = cells.shape[1] // 8
+    c = rows.shape[1]
     steps = torch.tensor([w - 1, h - 1, d - 1], dtype=x.dtype, device=x.device)  # cells along x, y, z
     t = ((x - box_min) / (box_max - box_min)).clamp(0.0, 1.0) * steps
     corner = t.detach().floor().minimum(steps - 1.0)
-    f = (t - corner).to(cells.dtype)
+    f = (t - corner).to(rows.dtype)
     ci = corner.long()
-    index = (ci[:, 2] * (h - 1) + ci[:, 1]) * (w - 1) + ci[:, 0]
+    base = (ci[:, 2] * h + ci[:, 1]) * w + ci[:, 0]
     if subject is not None:
-        index = index + subject * ((d - 1) * (h - 1) * (w - 1))
-    # (an embedding gathers rows faster than index_select on the CPU: the search 0.48 s against 0.65 s with it)
-    g = F.embedding(index, cells).view(-1, 2, 2, 2, c)
+        base = base + subject * (d * h * w)
+    offsets = torch.tensor([(dz * h + dy) * w + dx for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)], device=x.device)
+    # (an embedding gathers rows faster than index_select on the CPU)
+    g = F.embedding(base[:, None] + offsets, rows).view(-1, 2, 2, 2, c)  # corners in (dz, dy, dx) order
     g = torch.lerp(g[:, 0], g[:, 1], f[:, 2, None, None, None])
     g = torch.lerp(g[:, 0], g[:, 1], f[:, 1, None, None])
     return torch.lerp(g[:, 0], g[:, 1], f[:, 0, None])

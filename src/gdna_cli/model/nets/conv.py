@@ -1,4 +1,4 @@
-"""A 3x3x3 Conv3d (stride 1, padding 1) computed as a few large matrix products on the CPU, gradients included.
+"""A 3x3x3 Conv3d (stride 1, padding 1) whose weight gradient is a few large matrix products on the CPU.
 
 oneDNN's CPU backward for the weight of a 3D convolution with few channels (the generator's
 32 -> 16 at 32x16x32 voxels) runs at a fraction of its forward's speed. On channels-last
@@ -27,19 +27,28 @@ from torch.autograd.function import once_differentiable
 
 
 def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """F.conv3d(x, weight, bias, padding=1); on the CPU as :func:`shifted_products`, with this module's gradients."""
+    """F.conv3d(x, weight, bias, padding=1); on the CPU with this module's weight gradient, and one volume's
+    convolutions (forward and input gradient) as :func:`shifted_products`."""
     if x.device.type != "cpu" or tuple(weight.shape[2:]) != (3, 3, 3):
         return F.conv3d(x, weight, bias, padding=1)
     if not torch.is_grad_enabled():
-        return shifted_products(x, weight, bias)
+        return _forward(x, weight, bias)
     return _Conv3x3.apply(x, weight, bias)
+
+
+def _forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """The forward convolution on the CPU: :func:`shifted_products` for one volume, where oneDNN is slow (measured,
+    2 threads, 32 -> 16 channels at 32x16x32: 52 ms against 5.5 ms; at batch 2, 5.3 ms against 11.7 ms), else
+    oneDNN's kernel (batch 8: 27 ms against 61 ms)."""
+    if x.shape[0] == 1:
+        return shifted_products(x, weight, bias)
+    return F.conv3d(x.contiguous(memory_format=torch.channels_last_3d), weight, bias, padding=1)
 
 
 def shifted_products(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """A 3x3x3 convolution with padding 1 as 27 matrix products of shifted row blocks (the module docstring's
     shifts, here for the forward pass): with the input zero-padded and flattened to (voxels, Ci), output row p sums
-    X[p + s(i, j, k)] @ W[:, :, i, j, k].T over the taps. oneDNN's CPU kernel took 55 ms for the generator's
-    32 -> 16 layer at 32x16x32 voxels (batch 1, 2 threads), this 6 ms. Returns a channels-last (B, Co, D, H, W)."""
+    X[p + s(i, j, k)] @ W[:, :, i, j, k].T over the taps. Returns a channels-last (B, Co, D, H, W)."""
     b, ci, d, h, w = x.shape
     co = weight.shape[0]
     xp = x.new_zeros(b, d + 2, h + 2, w + 2, ci)
@@ -89,7 +98,7 @@ class _Conv3x3(torch.autograd.Function):
     def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         ctx.save_for_backward(x, weight)
         ctx.has_bias = bias is not None
-        return shifted_products(x, weight, bias)
+        return _forward(x, weight, bias)
 
     @staticmethod
     @once_differentiable
@@ -98,7 +107,7 @@ class _Conv3x3(torch.autograd.Function):
         need_x, need_w, need_b = ctx.needs_input_grad
         grad_x = grad_b = grad_w = None
         if need_x:  # the forward convolution of the gradient with the flipped, transposed kernel
-            grad_x = shifted_products(grad, weight.flip(2, 3, 4).transpose(0, 1), None)
+            grad_x = _forward(grad, weight.flip(2, 3, 4).transpose(0, 1).contiguous(), None)
         if need_b and ctx.has_bias:
             grad_b = grad.sum((0, 2, 3, 4))
         if need_w:
