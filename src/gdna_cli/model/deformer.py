@@ -129,8 +129,10 @@ def per_subject(subject: torch.Tensor):
 
 def blend_rows(weights: torch.Tensor, transforms: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
     """Blended transforms per row. weights: (M, J); transforms: (B, J, 4, 4); subject: (M,) -> (M, 3, 4)."""
-    out = weights.new_empty(len(weights), 3, 4)
     flat = transforms[:, :, :3, :].reshape(transforms.shape[0], transforms.shape[1], 12)
+    if len(flat) == 1:  # one subject: no grouping (torch.unique and an index_put cost 3 % of a refinement)
+        return (weights @ flat[0]).view(-1, 3, 4)
+    out = weights.new_empty(len(weights), 3, 4)
     for s, rows in per_subject(subject):
         out[rows] = (weights[rows] @ flat[s]).reshape(-1, 3, 4)
     return out
