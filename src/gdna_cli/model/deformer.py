@@ -258,15 +258,14 @@ def broyden_rows(
     """:func:`broyden` on chunks of at most ``config.chunk`` rows, each run on its own, the chunks spread over Python
     threads on the CPU (one run elsewhere). Rows do not interact, so the results are :func:`broyden`'s on all rows
     at once, for any chunk size and thread count. Shapes as :func:`broyden`; iterations: the most any chunk ran."""
-    from gdna_cli.threads import run_chunks, worker_count
+    from gdna_cli.threads import paired_chunk, run_chunks, worker_count
 
-    m, workers = len(x0), worker_count()
+    m = len(x0)
     if x0.device.type != "cpu" or m <= config.chunk:
         return broyden(x0, jac_inv0, target, subject, blended_fn, config)
-    # at most config.chunk rows per run, in a multiple of the workers' count of runs of near-equal size: 144k rows
-    # as 4 runs of 36k on 2 threads, not 65536 + 65536 + 13079 (one thread idle for a third of the time)
-    runs = -(-m // (config.chunk * workers)) * workers
-    chunk = -(-m // runs)
+    # an even number of equal runs of at most config.chunk rows: 144k rows as 4 runs of 36k on 2 threads, not
+    # 65536 + 65536 + 13079 (one thread idle for a third of the time)
+    chunk = paired_chunk(m, config.chunk, config.chunk // 2)
     x, jac_inv = torch.empty_like(x0), x0.new_empty(m, 3, 3)
     conv = torch.empty(m, dtype=torch.bool, device=x0.device)
     iterations = []
@@ -277,7 +276,7 @@ def broyden_rows(
         x[s:e], conv[s:e], jac_inv[s:e] = xs, cs, js
         iterations.append(it)
 
-    run_chunks(part, m, chunk, workers)
+    run_chunks(part, m, chunk, worker_count())
     return x, conv, jac_inv, max(iterations)
 
 

@@ -49,25 +49,18 @@ def shifted_products(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     """A 3x3x3 convolution with padding 1 as 27 matrix products of shifted row blocks (the module docstring's
     shifts, here for the forward pass): with the input zero-padded and flattened to (voxels, Ci), output row p sums
     X[p + s(i, j, k)] @ W[:, :, i, j, k].T over the taps. Returns a channels-last (B, Co, D, H, W)."""
-    b, ci, d, h, w = x.shape
+    b, _, d, h, w = x.shape
     co = weight.shape[0]
-    xp = x.new_zeros(b, d + 2, h + 2, w + 2, ci)
-    xp[:, 1:-1, 1:-1, 1:-1] = x.permute(0, 2, 3, 4, 1)
-    xf = xp.reshape(-1, ci)
-    plane, row = (h + 2) * (w + 2), w + 2
-    length = len(xf) - (2 * plane + 2 * row + 2)  # output rows that every tap can reach
-    taps = weight.permute(2, 3, 4, 1, 0).to(x.dtype)  # (3, 3, 3, Ci, Co)
+    xf, shifts, length = _padded_rows(x)
+    taps = weight.permute(2, 3, 4, 1, 0).to(x.dtype).reshape(27, -1, co)  # (27, Ci, Co), in the shifts' order
     full = x.new_empty(len(xf), co)
     out = full[:length]
     if bias is None:
         out.zero_()
     else:
         out.copy_(bias.to(x.dtype).expand(length, co))
-    for i in range(3):
-        for j in range(3):
-            for k in range(3):
-                shift = i * plane + j * row + k
-                out.addmm_(xf[shift : shift + length], taps[i, j, k])
+    for tap, shift in enumerate(shifts):
+        out.addmm_(xf[shift : shift + length], taps[tap])
     # row p of padded voxel (n, z, y, x) holds output voxel (n, z, y, x): the block's first D x H x W of them
     return full.view(b, d + 2, h + 2, w + 2, co)[:, :d, :h, :w].permute(0, 4, 1, 2, 3)
 
@@ -76,21 +69,27 @@ def weight_gradient(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
     """dL/dW of a 3x3x3 convolution with padding 1. x: (B, Ci, D, H, W); grad: (B, Co, D, H, W) -> (Co, Ci, 3, 3, 3)."""
     b, ci, d, h, w = x.shape
     co = grad.shape[1]
-    xp = x.new_zeros(b, d + 2, h + 2, w + 2, ci)
-    xp[:, 1:-1, 1:-1, 1:-1] = x.permute(0, 2, 3, 4, 1)
+    xf, shifts, length = _padded_rows(x)
     gp = grad.new_zeros(b, d + 2, h + 2, w + 2, co)
     gp[:, :d, :h, :w] = grad.permute(0, 2, 3, 4, 1)
-    xf, gf = xp.reshape(-1, ci), gp.reshape(-1, co)
+    gt = gp.reshape(-1, co)[:length].T  # the rows of G that can pair with a tap
+    out = x.new_empty(27, co, ci)
+    for tap, shift in enumerate(shifts):
+        torch.mm(gt, xf[shift : shift + length], out=out[tap])
+    return out.view(3, 3, 3, co, ci).permute(3, 4, 0, 1, 2).contiguous()
+
+
+def _padded_rows(x: torch.Tensor) -> tuple[torch.Tensor, list[int], int]:
+    """The module docstring's geometry. x: (B, C, D, H, W) -> its zero-padded channels-last rows
+    (B * (D+2) * (H+2) * (W+2), C), the row shift s(i, j, k) of each of the 27 taps in (i, j, k) raster order, and
+    the number of rows that every shift can reach."""
+    b, c, d, h, w = x.shape
+    xp = x.new_zeros(b, d + 2, h + 2, w + 2, c)
+    xp[:, 1:-1, 1:-1, 1:-1] = x.permute(0, 2, 3, 4, 1)
+    rows = xp.reshape(-1, c)
     plane, row = (h + 2) * (w + 2), w + 2
-    length = len(xf) - (2 * plane + 2 * row + 2)  # rows of G that can pair with a tap
-    gt = gf[:length].T
-    out = x.new_empty(3, 3, 3, co, ci)
-    for i in range(3):
-        for j in range(3):
-            for k in range(3):
-                shift = i * plane + j * row + k
-                torch.mm(gt, xf[shift : shift + length], out=out[i, j, k])
-    return out.permute(3, 4, 0, 1, 2).contiguous()
+    shifts = [i * plane + j * row + k for i in range(3) for j in range(3) for k in range(3)]
+    return rows, shifts, len(rows) - shifts[-1]
 
 
 class _Conv3x3(torch.autograd.Function):
