@@ -9,6 +9,7 @@ from gdna_cli.formats.poses import (
     PoseSequence,
     library_dir,
     library_names,
+    load_library_pose,
     load_pose,
     parse_frame_slice,
     read_pose_npz,
@@ -134,6 +135,23 @@ def test_library_names_resolve(tmp_path, monkeypatch):
     os.mkdir("folder")
     with pytest.raises(PoseFormatError, match="is a folder"):
         resolve_pose_path("folder")
+    # A folder named like a library pose cannot be a pose: the name means the library's.
+    os.mkdir("sit")
+    assert resolve_pose_path("sit") == library_dir() / "sit.npz"
+
+
+def test_library_pose_ignores_the_working_directory(tmp_path, monkeypatch):
+    """The tool's own library loads (synth's pose sources, the registration's priors) never read the user's files."""
+    monkeypatch.chdir(tmp_path)
+    other = make_seq()
+    write_pose_npz(tmp_path / "walk.npz", other)
+    (tmp_path / "walk").write_bytes(b"not a pose")
+    os.mkdir("sit")
+    walk = load_library_pose("walk")
+    assert walk.num_frames == load_pose(library_dir() / "walk.npz").num_frames != other.num_frames
+    assert load_library_pose("sit").num_frames >= 1
+    with pytest.raises(PoseFormatError, match="unknown library pose 'nosuch'"):
+        load_library_pose("nosuch")
 
 
 def test_unwritable_output_leaves_nothing(tmp_path):

@@ -384,12 +384,12 @@ def subject_done(out: Path, subject: int, k: int) -> bool:
 def make_subject(subject: int, seed: int, k: int, out: Path, config: SynthConfig) -> dict:
     """Build and write one subject's K scans; returns its summary for dataset.json."""
     from gdna_cli.body import RIG, load_body_model
-    from gdna_cli.formats.poses import load_pose
+    from gdna_cli.formats.poses import load_library_pose
 
     start = time.perf_counter()
     body = load_body_model()
     subj = build_canonical(subject, seed, body, config)
-    library = {name: load_pose(name, bone_names=body.bone_names) for name, _ in config.pose_sources}
+    library = {name: load_library_pose(name, bone_names=body.bone_names) for name, _ in config.pose_sources}
     rng = np.random.default_rng([seed, subject, 1])
     idx, w = top_k_weights(subj.weights, GT_TOP_K)
     idx, w = idx.astype(np.uint8), w.astype(np.float32)

@@ -433,7 +433,7 @@ def make_priors(body: BodyModel, config: RegistrationConfig = RegistrationConfig
     key = (id(body), config.limit_poses, config.limit_margin_rad)
     if key in _PRIORS:
         return _PRIORS[key]
-    from gdna_cli.formats.poses import load_pose
+    from gdna_cli.formats.poses import load_library_pose
 
     joints = body.rest(body.neutral_betas()).joints[0]
     idx, flex, side = [], [], []
@@ -445,7 +445,7 @@ def make_priors(body: BodyModel, config: RegistrationConfig = RegistrationConfig
         flex.append(a)
         side.append(torch.linalg.cross(d, a))
     flex_t, side_t, index = torch.stack(flex), torch.stack(side), torch.tensor(idx)
-    library = torch.cat([torch.as_tensor(np.asarray(load_pose(n, bone_names=body.bone_names).rotvec), dtype=torch.float32)
+    library = torch.cat([torch.as_tensor(np.asarray(load_library_pose(n, bone_names=body.bone_names).rotvec), dtype=torch.float32)
                          for n in config.limit_poses])  # (T, J, 3)
     margin = config.limit_margin_rad
     limits = library.norm(dim=-1).amax(0) + margin
@@ -461,7 +461,7 @@ def make_priors(body: BodyModel, config: RegistrationConfig = RegistrationConfig
 
 def start_poses(body: BodyModel, config: RegistrationConfig) -> dict[str, np.ndarray]:
     """The start poses of config.start_poses: library names or names of config.start_bends. Each (J, 3)."""
-    from gdna_cli.formats.poses import load_pose
+    from gdna_cli.formats.poses import load_library_pose
 
     bends = dict(config.start_bends)
     out = {}
@@ -471,7 +471,7 @@ def start_poses(body: BodyModel, config: RegistrationConfig) -> dict[str, np.nda
             for bone, axis, angle in bends[name]:
                 pose[body.bone_index(bone), axis] = angle
         else:
-            pose = np.asarray(load_pose(name).rotvec[0], np.float32)
+            pose = np.asarray(load_library_pose(name).rotvec[0], np.float32)
         out[name] = pose
     if config.library_starts > 0:
         out.update(library_starts(body, config, list(out.values())))
@@ -486,12 +486,12 @@ LIMB_BONES = ("LeftArm", "RightArm", "LeftForeArm", "RightForeArm", "LeftUpLeg",
 def library_starts(body: BodyModel, config: RegistrationConfig, chosen: list[np.ndarray]) -> dict[str, np.ndarray]:
     """config.library_starts library frames farthest (limb rotations, Euclidean) from the
     chosen poses and each other; the root rotation zeroed. Names "library:<pose>[<frame>]"."""
-    from gdna_cli.formats.poses import load_pose
+    from gdna_cli.formats.poses import load_library_pose
 
     limbs = [body.bone_index(b) for b in LIMB_BONES]
     frames, names = [], []
     for n in config.limit_poses:
-        rv = np.asarray(load_pose(n, bone_names=body.bone_names).rotvec, np.float32)
+        rv = np.asarray(load_library_pose(n, bone_names=body.bone_names).rotvec, np.float32)
         frames.append(rv)
         names += [f"library:{n}[{t}]" for t in range(len(rv))]
     lib = np.concatenate(frames)

@@ -135,17 +135,29 @@ def library_names() -> list[str]:
 def resolve_pose_path(spec: str | Path) -> Path:
     """A pose argument to a file: an existing path, else a library name (with or without .npz/.bvh)."""
     path = Path(spec)
-    if path.exists():
+    stem = path.name[: -len(path.suffix)] if path.suffix.lower() in (".npz", ".bvh") else path.name
+    in_library = path.parent == Path(".") and (library_dir() / f"{stem}.npz").exists()
+    if path.is_file() or (path.exists() and not in_library):
         if path.is_dir():
             raise PoseFormatError(f"{spec}: is a folder, expected a pose file (.npz or .bvh)")
         return path
-    stem = path.name[: -len(path.suffix)] if path.suffix.lower() in (".npz", ".bvh") else path.name
-    if path.parent == Path(".") and (library_dir() / f"{stem}.npz").exists():
+    if in_library:  # (a folder of the same name in the working directory cannot be a pose: the library's)
         return library_dir() / f"{stem}.npz"
     names = library_names()
     if path.suffix.lower() in (".npz", ".bvh") or path.parent != Path("."):
         raise PoseFormatError(f"{spec}: no such file, and no library pose {stem!r} (library: {', '.join(names)})")
     raise PoseFormatError(f"unknown pose {str(spec)!r}: not a file and not in the library ({', '.join(names)})")
+
+
+def load_library_pose(name: str, *, bone_names: tuple[str, ...] | None = None) -> PoseSequence:
+    """A built-in library pose by name, whatever files the working directory holds (for the tool's own use:
+    synth's pose sources, the registration's priors and start poses)."""
+    from gdna_cli.body import RIG
+
+    path = library_dir() / f"{name}.npz"
+    if not path.is_file():
+        raise PoseFormatError(f"unknown library pose {name!r} (library: {', '.join(library_names())})")
+    return validate_pose(read_pose_npz(path), rig=RIG, bone_names=bone_names, name=name)
 
 
 def load_pose(spec: str | Path, *, rig: str | None = None, bone_names: tuple[str, ...] | None = None) -> PoseSequence:
