@@ -345,11 +345,15 @@ CPU_SMALL = Config(
     # steps: on a side view of a default-model training scan, 0.38 of the posed queries of 0.1 / 128 / 8, and
     # 99.7 % of the same hits at the same points (0.3 % fewer; the coarse surface of a training scan lies that
     # close to the scan: silhouette IoU ~0.96).
+    # R1 gamma 0.4: StyleGAN2-ADA's heuristic gamma = 0.0002 R^2 / batch for R = 128, batch 8 (the reference's 10
+    # is for its 256^2 maps and wide discriminator). With 10, a discriminator trained alone on real against
+    # coarse maps of the default model's scans kept its logit gap at 0.05 after 200 steps (0.45 with 0.4), and
+    # in 600 steps of the detail stage its loss stayed at 1.36 (2 ln 2 = 1.39): the GAN term carried no signal.
     detail=dataclasses.replace(DetailConfig(), resolution=128, normal_width=128, normal_depth=6, normal_skip=3,
                                normal_encoding_frequencies=6, normal_activation="relu",
                                disc_channels=(8, 16, 32, 64, 128, 128), max_steps=1500, near_margin=0.04,
                                near_cell=0.01, march_steps=64, secant_steps=6, cache_features=True,
-                               normal_mode="residual"),
+                               normal_mode="residual", r1_gamma=0.4),
 )
 PRESETS = {"paper": PAPER, "cpu-small": CPU_SMALL}
 DEFAULT_PRESET = "cpu-small"
