@@ -1,16 +1,28 @@
-"""D-only diagnostic: how fast does the discriminator tell real maps from the coarse (untrained residual) ones?"""
-import dataclasses, sys, time, json
+"""Discriminator-only probe: how fast does the discriminator tell the scans' real maps from the coarse ones?
+
+Usage (from the repository root, after a detail run has cached RUN/correspondences):
+  python docs/runs/detail1500/discriminator_probe.py DATA RUN '[{"gamma": 10, "ch": [8, 16, 32, 64, 128, 128]}]' 200
+Trains each variant's discriminator alone (lazy R1 every 16 steps) on a fixed pool of batches of the training
+scans (real maps against the untrained residual network's, i.e. the coarse normals), then prints its mean logit
+gap and accuracy on the pool's last 8 batches, which it did not train on.
+"""
+import dataclasses
+import json
+import sys
+import time
 from pathlib import Path
+
 import torch
-from gdna_cli.config import load_config
+
 from gdna_cli.body import RIG, load_body_model
-from gdna_cli.formats.modelfile import load_model_file
+from gdna_cli.config import load_config
 from gdna_cli.fileio import file_sha256
-from gdna_cli.train.detail import DetailNetworks, build_data, batches, step_outputs, coarse_rows
-from gdna_cli.train.loop import _training_scans
-from gdna_cli.train.ddp import setup_distributed
+from gdna_cli.formats.modelfile import load_model_file
 from gdna_cli.model.nets.discriminator import NormalMapDiscriminator
-from gdna_cli.train.adversarial import discriminator_loss, r1_penalty, lazy_r1_weight
+from gdna_cli.train.adversarial import discriminator_loss, lazy_r1_weight, r1_penalty
+from gdna_cli.train.ddp import setup_distributed
+from gdna_cli.train.detail import DetailNetworks, batches, build_data, coarse_rows, step_outputs
+from gdna_cli.train.loop import _training_scans
 
 data_dir, run_dir = Path(sys.argv[1]), Path(sys.argv[2])
 variants = json.loads(sys.argv[3])  # [{"gamma":10,"ch":[8,...],"lr":2e-3}, ...]
@@ -20,7 +32,8 @@ config = load_config("cpu-small")
 model_path = Path("src/gdna_cli/assets/models/default.pt")
 mf = load_model_file(model_path, dev)
 config = dataclasses.replace(config, model=mf.config.model)
-core = mf.model.eval(); core.requires_grad_(False)
+core = mf.model.eval()
+core.requires_grad_(False)
 body = load_body_model()
 dist = setup_distributed(dev)
 ds = _training_scans(data_dir, config, body, RIG, dist, False)
@@ -41,7 +54,8 @@ for v in variants:
     torch.manual_seed(1)
     disc = NormalMapDiscriminator(tuple(v["ch"]), 4, 1)
     opt = torch.optim.Adam(disc.parameters(), lr=v.get("lr", 2e-3), betas=(0.0, 0.99))
-    t = time.time(); gaps = []
+    t = time.time()
+    gaps = []
     for s in range(steps):
         real, fake = pool[s % (len(pool) - 8)]
         if s % 16 == 0:
@@ -50,7 +64,9 @@ for v in variants:
             r1, rl = None, disc(real)
         fl = disc(fake)
         loss = discriminator_loss(rl, fl) + (lazy_r1_weight(v["gamma"], 16) * r1 if r1 is not None else 0)
-        opt.zero_grad(); loss.backward(); opt.step()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
     with torch.no_grad():
         for real, fake in pool[-8:]:
             gaps.append(float(disc(real).mean() - disc(fake).mean()))
