@@ -221,6 +221,10 @@ def test_eval_detail_compares_coarse_and_detail_maps_with_the_real_ones(smoke, d
     assert [r["model"] for r in doc["rows"]] == ["coarse", "run (adversarial)"]
     for row in doc["rows"]:
         assert np.isfinite(row["spectrum_distance"]) and 0.0 <= row["two_sample_accuracy"] <= 1.0 and row["patches"] > 4
+        # the stored curves (rings 1 .. patch/2) are the ones the distance was taken between
+        curve, real = np.array(row["spectrum_curve"]), np.array(doc["real_spectrum_curve"])
+        assert curve.shape == real.shape == (2,)
+        assert np.sqrt(((curve - real) ** 2).mean()) == pytest.approx(row["spectrum_distance"], abs=1e-3)
     assert (tmp_path / "eval" / "detail.json").exists() and (tmp_path / "eval" / "contact_sheet.png").exists()
     code, text = run("eval", "detail", data, "--model", coarse_model, "--detail", tmp_path / "nope.pt", "--out",
                      tmp_path / "e2")

@@ -24,7 +24,14 @@ import numpy as np
 import torch
 
 from gdna_cli.errors import GdnaError
-from gdna_cli.evaluate.detail import SpectrumConfig, TwoSampleConfig, foreground_patches, spectrum_distance, two_sample_accuracy
+from gdna_cli.evaluate.detail import (
+    SpectrumConfig,
+    TwoSampleConfig,
+    foreground_patches,
+    spectrum_curve,
+    spectrum_distance,
+    two_sample_accuracy,
+)
 
 RESULT_NAME = "detail.json"
 SHEET_NAME = "contact_sheet.png"
@@ -157,10 +164,12 @@ def run_detail_eval(req: DetailEvalRequest, progress: bool = True) -> dict:
             "spectrum_distance": spectrum_distance(maps, masks, real_maps, real_masks, spectrum),
             "two_sample_accuracy": two_sample_accuracy(patches, real_patches, two_sample) if enough else float("nan"),
             "patches": len(patches),
+            "spectrum_curve": _rounded(spectrum_curve(maps, masks, spectrum)),
         })
     doc = {"heldout": str(req.heldout), "model": str(model_path), "details": [str(p) for p in req.details],
            "scans": heldout.num_scans, "views": req.views, "resolution": req.resolution, "patch": req.patch, "seed": req.seed,
-           "real_patches": len(real_patches), "rows": results}
+           "real_patches": len(real_patches), "real_spectrum_curve": _rounded(spectrum_curve(real_maps, real_masks, spectrum)),
+           "rows": results}
     with atomic_output(Path(req.out) / RESULT_NAME) as tmp:
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
     if req.render:
@@ -176,6 +185,11 @@ def run_detail_eval(req: DetailEvalRequest, progress: bool = True) -> dict:
                 names.append(label)
         save_png(Path(req.out) / SHEET_NAME, contact_sheet(images, names, columns=1 + len(labels)))
     return doc
+
+
+def _rounded(curve: torch.Tensor) -> list[float]:
+    """A spectrum curve (log10 power per ring 1 .. patch/2) for the JSON."""
+    return [round(float(v), 4) for v in curve]
 
 
 def _label(path: Path, detail) -> str:
