@@ -79,7 +79,11 @@ def spectrum_curve(maps: torch.Tensor, masks: torch.Tensor, config: SpectrumConf
 
 def spectrum_distance(a_maps, a_masks, b_maps, b_masks, config: SpectrumConfig = SpectrumConfig()) -> float:
     """RMS difference of the two sets' curves (log10 power units)."""
-    a, b = spectrum_curve(a_maps, a_masks, config), spectrum_curve(b_maps, b_masks, config)
+    return curve_distance(spectrum_curve(a_maps, a_masks, config), spectrum_curve(b_maps, b_masks, config))
+
+
+def curve_distance(a: torch.Tensor, b: torch.Tensor) -> float:
+    """RMS difference of two spectrum curves (rings,) (log10 power units)."""
     return float(torch.sqrt(((a - b) ** 2).mean()))
 
 

@@ -27,9 +27,9 @@ from gdna_cli.errors import GdnaError
 from gdna_cli.evaluate.detail import (
     SpectrumConfig,
     TwoSampleConfig,
+    curve_distance,
     foreground_patches,
     spectrum_curve,
-    spectrum_distance,
     two_sample_accuracy,
 )
 
@@ -154,21 +154,23 @@ def run_detail_eval(req: DetailEvalRequest, progress: bool = True) -> dict:
     two_sample = TwoSampleConfig(seed=req.seed)
     real_maps, real_masks = real.stacked()
     real_patches = _patches(real_maps, real_masks, spectrum, req.seed)
+    real_curve = spectrum_curve(real_maps, real_masks, spectrum)  # once, for every row
     results = []
     for label in labels:
         maps, masks = rows[label].stacked()
         patches = _patches(maps, masks, spectrum, req.seed + 1)
         enough = min(len(patches), len(real_patches)) >= 4
+        curve = spectrum_curve(maps, masks, spectrum)
         results.append({
             "model": label,
-            "spectrum_distance": spectrum_distance(maps, masks, real_maps, real_masks, spectrum),
+            "spectrum_distance": curve_distance(curve, real_curve),
             "two_sample_accuracy": two_sample_accuracy(patches, real_patches, two_sample) if enough else float("nan"),
             "patches": len(patches),
-            "spectrum_curve": _rounded(spectrum_curve(maps, masks, spectrum)),
+            "spectrum_curve": _rounded(curve),
         })
     doc = {"heldout": str(req.heldout), "model": str(model_path), "details": [str(p) for p in req.details],
            "scans": heldout.num_scans, "views": req.views, "resolution": req.resolution, "patch": req.patch, "seed": req.seed,
-           "real_patches": len(real_patches), "real_spectrum_curve": _rounded(spectrum_curve(real_maps, real_masks, spectrum)),
+           "real_patches": len(real_patches), "real_spectrum_curve": _rounded(real_curve),
            "rows": results}
     with atomic_output(Path(req.out) / RESULT_NAME) as tmp:
         tmp.write_text(json.dumps(doc, indent=1) + "\n")

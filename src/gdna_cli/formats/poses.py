@@ -137,12 +137,12 @@ def resolve_pose_path(spec: str | Path) -> Path:
     path = Path(spec)
     stem = path.name[: -len(path.suffix)] if path.suffix.lower() in (".npz", ".bvh") else path.name
     in_library = path.parent == Path(".") and (library_dir() / f"{stem}.npz").exists()
-    if path.is_file() or (path.exists() and not in_library):
-        if path.is_dir():
-            raise PoseFormatError(f"{spec}: is a folder, expected a pose file (.npz or .bvh)")
+    if path.exists() and not path.is_dir():
         return path
     if in_library:  # (a folder of the same name in the working directory cannot be a pose: the library's)
         return library_dir() / f"{stem}.npz"
+    if path.is_dir():
+        raise PoseFormatError(f"{spec}: is a folder, expected a pose file (.npz or .bvh)")
     names = library_names()
     if path.suffix.lower() in (".npz", ".bvh") or path.parent != Path("."):
         raise PoseFormatError(f"{spec}: no such file, and no library pose {stem!r} (library: {', '.join(names)})")
