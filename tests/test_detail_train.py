@@ -160,10 +160,34 @@ def test_correspondences_skin_back_onto_the_rays(smoke, data, coarse_model, body
         assert c.surface_valid.float().mean() > 0.9
 
 
-def test_resume_is_bit_exact(data, coarse_model, tmp_path, one_thread):
+@pytest.mark.parametrize("stop", ["max-steps", "signal"])
+def test_resume_is_bit_exact(data, coarse_model, tmp_path, one_thread, monkeypatch, stop):
+    """A run cut at --max-steps 2, or stopped by SIGTERM in step 2 (the step finishes, its checkpoint is written),
+    resumes to the same weights and losses as an uninterrupted one."""
+    import signal
+
+    import gdna_cli.train.detail as detail
+    from gdna_cli.errors import TrainingStopped
+
     full, part = tmp_path / "full", tmp_path / "part"
     train_detail(data, full, CFG, coarse_model, max_steps=4, progress=False)
-    train_detail(data, part, CFG, coarse_model, max_steps=2, progress=False)
+    if stop == "max-steps":
+        train_detail(data, part, CFG, coarse_model, max_steps=2, progress=False)
+    else:
+        step = detail.detail_step
+
+        def signal_in_step_2(*args):
+            losses = step(*args)
+            if args[6] == 1:  # the 0-based step
+                signal.raise_signal(signal.SIGTERM)
+            return losses
+
+        with monkeypatch.context() as patch:
+            patch.setattr(detail, "detail_step", signal_in_step_2)
+            with pytest.raises(TrainingStopped, match="stopped at step 2 of 4"):
+                train_detail(data, part, CFG, coarse_model, max_steps=4, progress=False)
+        assert not (part / "detail.pt").exists()
+    assert load_detail_checkpoint(part / CHECKPOINT_NAME)["step"] == 2
     train_detail(data, part, CFG, coarse_model, max_steps=4, resume=True, progress=False)
     a, b = load_detail_checkpoint(full / CHECKPOINT_NAME), load_detail_checkpoint(part / CHECKPOINT_NAME)
     assert all(torch.equal(a["nets"][k], b["nets"][k]) for k in a["nets"])

@@ -211,6 +211,79 @@ def test_two_process_ddp_run_ends_with_identical_weights(data, tmp_path):
     assert (run / "model.pt").exists() and (run / "checkpoint.pt").exists()
 
 
+def test_a_stop_signal_ends_the_step_checkpoints_and_resumes_bit_exactly(data, tmp_path, one_thread, monkeypatch):
+    """SIGTERM (as Ctrl-C) mid-run: the step in flight finishes, the checkpoint is that step's, no model file is
+    written, and --resume gives the same losses and weights as an uninterrupted run."""
+    import signal
+
+    import gdna_cli.train.loop as loop
+    from gdna_cli.errors import TrainingStopped
+
+    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, max_steps=10))
+    full = tmp_path / "full"
+    train(data, full, cfg, progress=False)
+    write_log_line = loop._write_log_line
+
+    def signal_at_step_4(log, step, *args):
+        write_log_line(log, step, *args)
+        if step == 4:
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(loop, "_write_log_line", signal_at_step_4)
+    part = tmp_path / "part"
+    with pytest.raises(TrainingStopped, match="stopped at step 4 of 10"):
+        train(data, part, cfg, progress=False)
+    assert load_checkpoint(part / "checkpoint.pt")["step"] == 4
+    assert not (part / "model.pt").exists() and not (part / "metrics.json").exists()
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers before the run are back
+    monkeypatch.setattr(loop, "_write_log_line", write_log_line)
+    train(data, part, cfg, resume=True, progress=False)
+    assert [r["total"] for r in losses(full)] == [r["total"] for r in losses(part)]
+    sa, sb = load_checkpoint(full / "checkpoint.pt"), load_checkpoint(part / "checkpoint.pt")
+    assert all(torch.equal(sa["model"][k], sb["model"][k]) for k in sa["model"])
+
+
+def test_gdna_train_stops_on_sigterm_with_exit_130_and_a_resume_hint(data, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg_path = tmp_path / "stop.toml"
+    cfg_path.write_text(_SUBPROCESS_CONFIG.replace("checkpoint_seconds = 0.0", "checkpoint_seconds = 1e9"))
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-c", "from gdna_cli.cli import main; main()", "train", str(data), "--out", str(run),
+           "--config", str(cfg_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None and not (
+                (run / "log.jsonl").exists() and len(losses(run)) >= 3):
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read()[-2000:]
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    step = load_checkpoint(run / "checkpoint.pt")["step"]  # only the stop wrote it (interval 1e9 s)
+    assert step == max(r["step"] for r in losses(run)) and step >= 3
+    assert f"stopped at step {step} of 10000" in err and "--resume" in err and "Traceback" not in err
+
+
+_SUBPROCESS_CONFIG = (
+    'preset = "cpu-small"\n[train]\nbatch_size = 2\nmax_steps = 10000\nskinning_warmup_steps = 2\n'
+    "occupancy_warmup_steps = 2\neval_points = 500\nlog_every = 1\ncheckpoint_seconds = 0.0\n"
+    "[train.skinning_prior]\ncount = 500\noccupancy_count = 500\n"
+    "[model]\ngenerator_channels = [16, 8]\noccupancy_width = 32\nskinning_width = 32\nskinning_grid = [16, 4, 16]\n"
+    "[sampling]\nnear_count = 4000\nuniform_count = 2000\nsurface_count = 500\nviews = 0\nnear_per_step = 300\n"
+    "uniform_per_step = 50\n"
+)
+
+
 def test_kill_9_loses_at_most_one_checkpoint_interval(data, tmp_path):
     """SIGKILL a running `gdna train`: the checkpoint is whole, within one interval of the last step, and --resume finishes."""
     import os
@@ -220,14 +293,7 @@ def test_kill_9_loses_at_most_one_checkpoint_interval(data, tmp_path):
     import time
 
     cfg_path = tmp_path / "kill.toml"
-    cfg_path.write_text(
-        'preset = "cpu-small"\n[train]\nbatch_size = 2\nmax_steps = 10000\nskinning_warmup_steps = 2\n'
-        "occupancy_warmup_steps = 2\neval_points = 500\nlog_every = 1\ncheckpoint_seconds = 0.0\n"
-        "[train.skinning_prior]\ncount = 500\noccupancy_count = 500\n"
-        "[model]\ngenerator_channels = [16, 8]\noccupancy_width = 32\nskinning_width = 32\nskinning_grid = [16, 4, 16]\n"
-        "[sampling]\nnear_count = 4000\nuniform_count = 2000\nsurface_count = 500\nviews = 0\nnear_per_step = 300\n"
-        "uniform_per_step = 50\n"
-    )
+    cfg_path.write_text(_SUBPROCESS_CONFIG)
     run = tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-c", "from gdna_cli.cli import main; main()", "train", str(data), "--out", str(run),

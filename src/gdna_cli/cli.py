@@ -15,7 +15,7 @@ from pathlib import Path
 
 import typer
 
-from gdna_cli.errors import GdnaError
+from gdna_cli.errors import GdnaError, TrainingStopped
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -105,6 +105,9 @@ def user_errors(func: Callable) -> Callable:
             return result
         except GdnaError as exc:
             fail(str(exc))
+        except TrainingStopped as exc:
+            typer.echo(f"gdna: {exc}", err=True)
+            raise typer.Exit(EXIT_INTERRUPTED) from None
         except KeyboardInterrupt:
             typer.echo("gdna: interrupted", err=True)
             raise typer.Exit(EXIT_INTERRUPTED) from None

@@ -11,3 +11,15 @@ class PoseFormatError(GdnaError):
 
 class BetasError(GdnaError):
     """Body-shape parameters of the wrong shape or outside [0, 1]."""
+
+
+class TrainingStopped(Exception):
+    """A training run stopped on request (Ctrl-C or SIGTERM) after a step, its checkpoint written: exit code 130.
+
+    Not a user error: the run resumes from that checkpoint with ``--resume``, bit-exactly.
+    """
+
+    def __init__(self, step: int, total: int, checkpoint):
+        super().__init__(f"stopped at step {step} of {total}; checkpoint {checkpoint} written, "
+                         f"continue with the same command and --resume")
+        self.step, self.total, self.checkpoint = step, total, checkpoint

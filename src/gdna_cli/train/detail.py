@@ -33,7 +33,7 @@ import torch
 import torch.nn as nn
 
 from gdna_cli.config import Config
-from gdna_cli.errors import GdnaError
+from gdna_cli.errors import GdnaError, TrainingStopped
 from gdna_cli.fileio import atomic_output, ensure_output_dir, file_sha256, load_torch_state
 from gdna_cli.model.nets.discriminator import make_discriminator
 from gdna_cli.model.nets.normals import make_normal_net, posed_normals
@@ -46,6 +46,7 @@ from gdna_cli.train.adversarial import (
     r1_penalty,
 )
 from gdna_cli.train.correspondences import ScanCorrespondences
+from gdna_cli.train.stopping import stop_on_signals
 
 CHECKPOINT_KIND = "gdna-detail-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -562,30 +563,38 @@ def train_detail(data_dir: Path, out_dir: Path, config: Config, coarse_model: Pa
     log = (out_dir / LOG_NAME).open("a") if dist.main else None
     bar = _Bar(progress and dist.main, steps_total, step)
     last_ckpt = time.perf_counter()
-    try:
-        while step < steps_total:
-            epoch, position, items = next(batch_iter)
-            started = time.perf_counter()
-            try:
-                losses = detail_step(core, nets, disc, opt, data, items, step, config, dev, dist.world)
-            except FloatingPointError as exc:
-                raise GdnaError(f"training stopped at step {step + 1}: {exc}; the last good checkpoint is {ckpt_path}") from None
-            step += 1
-            seconds += time.perf_counter() - started
-            if log is not None and (step % config.train.log_every == 0 or step == steps_total):
-                record = {"step": step, "epoch": epoch, "seconds_per_step": seconds / step,
-                          **{k: round(v, 6) for k, v in losses.items()}}
-                log.write(json.dumps(record) + "\n")
-                log.flush()
-            bar.update(step, losses, seconds / max(step, 1))
-            if time.perf_counter() - last_ckpt > config.train.checkpoint_seconds:
-                checkpoint()
-                last_ckpt = time.perf_counter()
-    finally:
-        bar.close()
-        if log is not None:
-            log.close()
-    checkpoint()
+    stopped = False
+    with stop_on_signals() as stop:
+        try:
+            while step < steps_total:
+                if stop.agreed(dist):
+                    stopped = True
+                    break
+                epoch, position, items = next(batch_iter)
+                started = time.perf_counter()
+                try:
+                    losses = detail_step(core, nets, disc, opt, data, items, step, config, dev, dist.world)
+                except FloatingPointError as exc:
+                    raise GdnaError(f"training stopped at step {step + 1}: {exc}; "
+                                    f"the last good checkpoint is {ckpt_path}") from None
+                step += 1
+                seconds += time.perf_counter() - started
+                if log is not None and (step % config.train.log_every == 0 or step == steps_total):
+                    record = {"step": step, "epoch": epoch, "seconds_per_step": seconds / step,
+                              **{k: round(v, 6) for k, v in losses.items()}}
+                    log.write(json.dumps(record) + "\n")
+                    log.flush()
+                bar.update(step, losses, seconds / max(step, 1))
+                if time.perf_counter() - last_ckpt > config.train.checkpoint_seconds:
+                    checkpoint()
+                    last_ckpt = time.perf_counter()
+        finally:
+            bar.close()
+            if log is not None:
+                log.close()
+        checkpoint()
+    if stopped:
+        raise TrainingStopped(step, steps_total, ckpt_path)
     digest = weights_digest(nets)
     if not dist.main:
         return {"rank": dist.rank, "weights_sha256": digest}

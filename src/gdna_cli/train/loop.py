@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from gdna_cli.config import Config
-from gdna_cli.errors import GdnaError
+from gdna_cli.errors import GdnaError, TrainingStopped
 from gdna_cli.fileio import atomic_output, ensure_output_dir
 from gdna_cli.model.targets import body_targets
 from gdna_cli.train.averaging import WeightAverage
@@ -33,6 +33,7 @@ from gdna_cli.train.checkpoints import (
 )
 from gdna_cli.train.coarse import StageOneLoss, learning_rate, make_optimizer, set_learning_rates, warm_up
 from gdna_cli.train.ddp import Distributed, main_first, setup_distributed, wrap_module
+from gdna_cli.train.stopping import stop_on_signals
 
 LOG_NAME = "log.jsonl"
 
@@ -99,27 +100,34 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     bar = _progress(progress and dist.main, steps_total, step)
     last_ckpt = time.perf_counter()
     batches = _batches(loader, epoch, position + 1 if state is not None else 0)
-    try:
-        while step < steps_total:
-            epoch, position, data = next(batches)
-            started = time.perf_counter()
-            losses = _optimise(runner, model, optimizer, average, {k: v.to(dev) for k, v in data.items()}, step, config,
-                               ckpt_path)
-            step += 1
-            seconds += time.perf_counter() - started
-            if log is not None and (step % t.log_every == 0 or step == steps_total):
-                _write_log_line(log, step, epoch, seconds, losses, config)
+    stopped = False
+    with stop_on_signals() as stop:
+        try:
+            while step < steps_total:
+                if stop.agreed(dist):
+                    stopped = True
+                    break
+                epoch, position, data = next(batches)
+                started = time.perf_counter()
+                losses = _optimise(runner, model, optimizer, average, {k: v.to(dev) for k, v in data.items()}, step, config,
+                                   ckpt_path)
+                step += 1
+                seconds += time.perf_counter() - started
+                if log is not None and (step % t.log_every == 0 or step == steps_total):
+                    _write_log_line(log, step, epoch, seconds, losses, config)
+                if bar is not None:
+                    bar.update(step, losses, seconds / max(step, 1))
+                if time.perf_counter() - last_ckpt > t.checkpoint_seconds:
+                    checkpoint()
+                    last_ckpt = time.perf_counter()
+        finally:
             if bar is not None:
-                bar.update(step, losses, seconds / max(step, 1))
-            if time.perf_counter() - last_ckpt > t.checkpoint_seconds:
-                checkpoint()
-                last_ckpt = time.perf_counter()
-    finally:
-        if bar is not None:
-            bar.close()
-        if log is not None:
-            log.close()
-    checkpoint()
+                bar.close()
+            if log is not None:
+                log.close()
+        checkpoint()
+    if stopped:
+        raise TrainingStopped(step, steps_total, ckpt_path)
     if average is not None:  # the model file and the metrics come from the averaged weights
         average.copy_to(model)
     digest = weights_digest(model)
