@@ -43,6 +43,34 @@ def test_layout_and_splits(dataset):
     assert all(len(splits[s]) > 0 for s in ("train", "val", "test"))
 
 
+def test_split_fractions_of_zero_put_every_subject_in_train(dataset, tmp_path):
+    """A re-run with other split fractions skips the made subjects and rewrites only the splits."""
+    import dataclasses
+    import shutil
+
+    from gdna_cli.data.synth import assign_splits
+
+    assert set(assign_splits(10, 0, (0.0, 0.0)).values()) == {"train"}
+    assert sorted(assign_splits(10, 0, (0.1, 0.2)).values()).count("test") == 2
+    assert sorted(assign_splits(3, 0, (0.01, 0.0)).values()) == ["train", "train", "val"]
+    copy = tmp_path / "d"
+    shutil.copytree(dataset, copy)
+    result = synthesize(copy, subjects=3, poses_per_subject=2, seed=7, workers=1, progress=False,
+                        config=dataclasses.replace(FAST, split_fractions=(0.0, 0.0)))
+    assert result["done"] == 0 and result["skipped"] == 3
+    doc = json.loads((copy / "dataset.json").read_text())
+    assert doc["splits"] == {"train": doc["ids"], "val": [], "test": []}
+    assert digest(copy / "scans") == digest(dataset / "scans")
+
+
+def test_cli_split_fractions_that_leave_no_training_subject_are_refused(tmp_path):
+    from cli_helpers import assert_one_line_error, run
+
+    assert_one_line_error(*run("synth", "--out", str(tmp_path / "d"), "--val-fraction", "0.5", "--test-fraction", "0.5"),
+                          "leave no subject for training")
+    assert not (tmp_path / "d").exists()
+
+
 def test_scans_are_watertight_single_components(dataset):
     for ply in sorted((dataset / "scans").glob("*.ply")):
         mesh = trimesh.load(ply, process=False)

@@ -123,14 +123,24 @@ def synth(
     poses_per_subject: int = typer.Option(2, "--poses-per-subject", "-k", min=1, help="Posed scans per person."),
     seed: int = typer.Option(0, "--seed", min=0, help="Random seed (>= 0): the same seed gives the same bytes."),
     workers: int = typer.Option(2, "--workers", "-w", min=1, help="Worker processes."),
+    val_fraction: float = typer.Option(0.1, "--val-fraction", min=0.0, max=0.9, help="Share of the subjects in the val "
+                                       "split (0: none; a training set can be held out with another --seed instead)."),
+    test_fraction: float = typer.Option(0.1, "--test-fraction", min=0.0, max=0.9, help="Share of the subjects in the "
+                                        "test split (0: none). gdna train uses only the train split."),
 ) -> None:
     """Make clothed, posed, watertight synthetic training scans with body parameters and GT.
 
-    Re-running with the same settings resumes: finished subjects are skipped.
+    Re-running with the same settings resumes: finished subjects are skipped (other split fractions only rewrite
+    dataset.json's splits).
     """
-    from gdna_cli.data.synth import synthesize
+    import dataclasses
 
-    result = synthesize(out, subjects, poses_per_subject, seed=seed, workers=workers)
+    from gdna_cli.data.synth import SynthConfig, synthesize
+
+    if val_fraction + test_fraction >= 1.0:
+        fail(f"--val-fraction {val_fraction} and --test-fraction {test_fraction} leave no subject for training")
+    config = dataclasses.replace(SynthConfig(), split_fractions=(val_fraction, test_fraction))
+    result = synthesize(out, subjects, poses_per_subject, seed=seed, workers=workers, config=config)
     typer.echo(
         f"wrote {out} ({subjects * poses_per_subject} scans of {subjects} subjects; {result['done']} subjects made, "
         f"{result['skipped']} already there; {result['seconds_per_subject']:.1f} s per subject)"

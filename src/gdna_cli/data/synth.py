@@ -419,9 +419,8 @@ def make_subject(subject: int, seed: int, k: int, out: Path, config: SynthConfig
 
 def assign_splits(num_subjects: int, seed: int, fractions: tuple[float, float]) -> dict[int, str]:
     order = np.random.default_rng([seed, 2**31 - 1]).permutation(num_subjects)
-    n_val = int(round(fractions[0] * num_subjects)) if num_subjects >= 3 else 0
-    n_test = int(round(fractions[1] * num_subjects)) if num_subjects >= 3 else 0
-    n_val, n_test = max(n_val, 1 if num_subjects >= 3 else 0), max(n_test, 1 if num_subjects >= 3 else 0)
+    # At least one subject for a split of a positive fraction (from 3 subjects on), none for a split of fraction 0.
+    n_val, n_test = (max(int(round(f * num_subjects)), 1) if f > 0 and num_subjects >= 3 else 0 for f in fractions)
     split = {}
     for rank, s in enumerate(order):
         split[int(s)] = "test" if rank < n_test else "val" if rank < n_test + n_val else "train"
