@@ -239,6 +239,43 @@ def test_tracked_roots_follow_a_pose_change_to_the_new_search(model, body):
     assert residual.median() < 1e-4 and (residual < 1e-3).float().mean() > 0.9
 
 
+def test_start_candidates_pre_rank_many_codes_on_a_few_points_then_all_points(model, body, naked, monkeypatch):
+    """With more training codes than pre_score_keep, all codes are ranked on the first pre_score_points, and only the
+    best pre_score_keep of them on all points; with that many or fewer, one ranking on all points. The starts are
+    the prior mean and the codes of lowest loss in the last ranking."""
+    import gdna_cli.fit.latent as latent
+    from gdna_cli.fit.targets import closed_targets
+
+    mf, m = model.modelfile, model.modelfile.model
+    codes = mf.train_latents["z_shape"]
+    betas = torch.tensor([[0.45, 0.6, 0.5, 0.55, 0.5, 0.5]])
+    v, f = naked
+    rng = np.random.default_rng(0)
+    targets = closed_targets(v, f, v[rng.choice(len(v), 800)], (0.005, 0.02), 0, 0.1, rng)
+    x = torch.as_tensor(targets.points, dtype=torch.float32)[None]
+    y = torch.as_tensor(targets.labels, dtype=torch.float32)
+    t0 = latent.canonical_to_posed(body, body.rest(betas).joints, torch.zeros(1, body.num_bones, 3), torch.zeros(1, 3))
+    calls, rank = [], latent.rank_codes
+
+    def spy(model_, codes_, x_, labels_, *args):
+        losses = rank(model_, codes_, x_, labels_, *args)
+        calls.append((codes_, x_.shape[1], losses))
+        return losses
+
+    monkeypatch.setattr(latent, "rank_codes", spy)
+    one = dataclasses.replace(LatentFitConfig(), nearest_codes=1)
+    _, names = latent.start_candidates(mf, m, x, y, t0, betas, one)  # 2 codes, pre_score_keep 16: one ranking
+    assert len(calls) == 1 and calls[0][1] == 800 and torch.equal(calls[0][0], codes)
+    assert names[0] == "prior mean" and names[1].startswith(f"training code {int(calls[0][2].argmin())} ")
+    calls.clear()
+    _, names = latent.start_candidates(mf, m, x, y, t0, betas, dataclasses.replace(one, pre_score_keep=1,
+                                                                                    pre_score_points=40))
+    (pre_codes, pre_points, pre_losses), (kept_codes, points, _) = calls
+    assert torch.equal(pre_codes, codes) and pre_points == 40 and points == 800
+    best = int(pre_losses.argmin())
+    assert torch.equal(kept_codes, codes[best:best + 1]) and names[1].startswith(f"training code {best} ")
+
+
 # --------------------------------------------------------------------------------------
 # End to end on the dev model
 # --------------------------------------------------------------------------------------

@@ -65,6 +65,10 @@ class LatentFitConfig:
     # -- candidates ---------------------------------------------------------------------
     nearest_codes: int = 3  # ours: the training codes of lowest loss at the registered pose, next to the mean
     score_points: int = 4_000  # ours: labelled points that rank the training codes
+    # ours: with more training codes than this, all are first ranked on the first pre_score_points of those points
+    # and only this many of lowest loss on all of them (a model of 256 scans: 256 x 4000 points cost ~20 s a fit)
+    pre_score_keep: int = 16
+    pre_score_points: int = 500
     prune_round: int = 1  # ours: rounds all candidates run before only the best goes on
     candidate_steps: int = 6  # ours: tracked steps per round while several candidates run (steps_per_round after)
     # -- optimisation --------------------------------------------------------------------
@@ -331,16 +335,23 @@ def rank_codes(model, codes: torch.Tensor, x: torch.Tensor, labels: torch.Tensor
 
 
 def start_candidates(modelfile, model, x: torch.Tensor, labels: torch.Tensor, transforms: torch.Tensor,
-                     betas: torch.Tensor, count: int) -> tuple[torch.Tensor, list[str]]:
-    """The prior mean and the ``count`` training codes of lowest loss: eps (B, K) and labels."""
+                     betas: torch.Tensor, config: LatentFitConfig) -> tuple[torch.Tensor, list[str]]:
+    """The prior mean and the ``config.nearest_codes`` training codes of lowest loss on the points x (1, N, 3)
+    (a random draw): eps (B, K) and labels. Past ``pre_score_keep`` codes, a first ranking on the first
+    ``pre_score_points`` points keeps that many for the ranking on all N."""
     prior = tensor_prior(modelfile, x.device)
     mean = prior["mean"][None]
     codes = modelfile.train_latents["z_shape"].to(x.device)
     names = ["prior mean"]
     eps = [torch.zeros(1, prior["scale"].numel(), device=x.device)]
-    if count > 0 and prior["scale"].numel() > 0:
-        losses = rank_codes(model, codes, x, labels, transforms, betas, mean)
-        for i in torch.argsort(losses)[:count].tolist():
+    if config.nearest_codes > 0 and prior["scale"].numel() > 0:
+        pool = torch.arange(len(codes), device=x.device)
+        if len(codes) > config.pre_score_keep:
+            m = config.pre_score_points
+            first = rank_codes(model, codes, x[:, :m], labels[:m], transforms, betas, mean)
+            pool = torch.argsort(first)[:config.pre_score_keep]
+        losses = rank_codes(model, codes[pool], x, labels, transforms, betas, mean)
+        for i in pool[torch.argsort(losses)[:config.nearest_codes]].tolist():
             eps.append(eps_from_code(prior, codes[i:i + 1]))
             names.append(f"training code {i} ({modelfile.train_ids[i]})")
     return torch.cat(eps), names
@@ -601,8 +612,7 @@ def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarra
         ctx.core = body_core(body, betas0.cpu(), config.core_per_bone, config.core_min_depth).to(device)
     pick = torch.randperm(len(pool), generator=gen)[: config.score_points].to(device)
     t0 = canonical_to_posed(body, ctx.joints(betas0), rotvec0, transl0)
-    eps, names = start_candidates(modelfile, model, pool[pick][None], pool_labels[pick], t0, betas0,
-                                  config.nearest_codes)
+    eps, names = start_candidates(modelfile, model, pool[pick][None], pool_labels[pick], t0, betas0, config)
     n = len(eps)
     state = LatentState(eps=eps, off=torch.zeros(n, ctx.prior["mean"].numel(), device=device),
                         betas=betas0.expand(n, -1).clone(), pose=rotvec0.expand(n, -1, -1).clone(),
