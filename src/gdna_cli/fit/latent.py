@@ -316,6 +316,11 @@ def data_loss(logits: torch.Tensor, labels: torch.Tensor, invalid: float) -> tup
 # --------------------------------------------------------------------------------------
 
 
+# ours: codes per generator call when ranking (oneDNN's batched convolutions: 18 ms a code at 8 against 29 ms one
+# at a time, cpu-small, 1 thread)
+RANK_BATCH = 8
+
+
 @torch.no_grad()
 def rank_codes(model, codes: torch.Tensor, x: torch.Tensor, labels: torch.Tensor, transforms: torch.Tensor,
                betas: torch.Tensor, search_code: torch.Tensor) -> torch.Tensor:
@@ -325,12 +330,13 @@ def rank_codes(model, codes: torch.Tensor, x: torch.Tensor, labels: torch.Tensor
     """
     roots = search(model, x, transforms, betas, search_code)
     n, k = x.shape[1], model.init_bones.numel()
+    keep = torch.ones(len(roots.x), dtype=torch.bool)
     out = []
-    for c in range(len(codes)):
-        volume = model.features(codes[c:c + 1])
-        keep = torch.ones(len(roots.x), dtype=torch.bool)
-        logits = point_logits(model, roots, roots.x, keep, betas, volume, (1, n, k))
-        out.append(data_loss(logits, labels, model.config.invalid_logit)[0][0])
+    for start in range(0, len(codes), RANK_BATCH):
+        volumes = model.features(codes[start:start + RANK_BATCH])
+        for volume in volumes.split(1):
+            logits = point_logits(model, roots, roots.x, keep, betas, volume, (1, n, k))
+            out.append(data_loss(logits, labels, model.config.invalid_logit)[0][0])
     return torch.stack(out)
 
 
