@@ -33,7 +33,7 @@ import torch
 import torch.nn as nn
 
 from gdna_cli.config import Config
-from gdna_cli.errors import GdnaError, TrainingStopped
+from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir, file_sha256, load_torch_state
 from gdna_cli.model.nets.discriminator import make_discriminator
 from gdna_cli.model.nets.normals import make_normal_net, posed_normals
@@ -563,13 +563,9 @@ def train_detail(data_dir: Path, out_dir: Path, config: Config, coarse_model: Pa
     log = (out_dir / LOG_NAME).open("a") if dist.main else None
     bar = _Bar(progress and dist.main, steps_total, step)
     last_ckpt = time.perf_counter()
-    stopped = False
     with stop_on_signals() as stop:
         try:
-            while step < steps_total:
-                if stop.agreed(dist):
-                    stopped = True
-                    break
+            while stop.another_step(step, steps_total, dist):
                 epoch, position, items = next(batch_iter)
                 started = time.perf_counter()
                 try:
@@ -593,8 +589,7 @@ def train_detail(data_dir: Path, out_dir: Path, config: Config, coarse_model: Pa
             if log is not None:
                 log.close()
         checkpoint()
-    if stopped:
-        raise TrainingStopped(step, steps_total, ckpt_path)
+    stop.raise_if_stopped(step, steps_total, ckpt_path)
     digest = weights_digest(nets)
     if not dist.main:
         return {"rank": dist.rank, "weights_sha256": digest}

@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from gdna_cli.config import Config
-from gdna_cli.errors import GdnaError, TrainingStopped
+from gdna_cli.errors import GdnaError
 from gdna_cli.fileio import atomic_output, ensure_output_dir
 from gdna_cli.model.targets import body_targets
 from gdna_cli.train.averaging import WeightAverage
@@ -100,13 +100,9 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     bar = _progress(progress and dist.main, steps_total, step)
     last_ckpt = time.perf_counter()
     batches = _batches(loader, epoch, position + 1 if state is not None else 0)
-    stopped = False
     with stop_on_signals() as stop:
         try:
-            while step < steps_total:
-                if stop.agreed(dist):
-                    stopped = True
-                    break
+            while stop.another_step(step, steps_total, dist):
                 epoch, position, data = next(batches)
                 started = time.perf_counter()
                 losses = _optimise(runner, model, optimizer, average, {k: v.to(dev) for k, v in data.items()}, step, config,
@@ -126,8 +122,7 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
             if log is not None:
                 log.close()
         checkpoint()
-    if stopped:
-        raise TrainingStopped(step, steps_total, ckpt_path)
+    stop.raise_if_stopped(step, steps_total, ckpt_path)
     if average is not None:  # the model file and the metrics come from the averaged weights
         average.copy_to(model)
     digest = weights_digest(model)

@@ -11,17 +11,20 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+from pathlib import Path
 
 import torch
 
+from gdna_cli.errors import TrainingStopped
 from gdna_cli.train.ddp import Distributed
 
 
 class StopFlag:
-    """Whether a stop was requested (see :func:`stop_on_signals`)."""
+    """Whether a stop was requested (see :func:`stop_on_signals`), and whether the loop stopped for it."""
 
     def __init__(self) -> None:
         self.requested = False
+        self.stopped = False
 
     def agreed(self, dist: Distributed) -> bool:
         """The flag, the same on every rank of ``dist`` (any rank's request stops them all)."""
@@ -30,6 +33,16 @@ class StopFlag:
         flag = torch.tensor([1.0 if self.requested else 0.0])
         torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
         return bool(flag.item() > 0)
+
+    def another_step(self, step: int, total: int, dist: Distributed) -> bool:
+        """Whether the loop runs step ``step + 1``: steps are left and no rank was asked to stop (then ``stopped``)."""
+        self.stopped = step < total and self.agreed(dist)
+        return step < total and not self.stopped
+
+    def raise_if_stopped(self, step: int, total: int, checkpoint: Path) -> None:
+        """:class:`TrainingStopped` when the loop stopped on a signal (after its checkpoint was written)."""
+        if self.stopped:
+            raise TrainingStopped(step, total, checkpoint)
 
 
 @contextlib.contextmanager
