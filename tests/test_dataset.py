@@ -122,3 +122,17 @@ def test_dataset_without_cache_refuses_when_not_preparing(tmp_path: Path, body) 
     data = _dataset(tmp_path, body, 1)
     with pytest.raises(GdnaError, match="no up-to-date cache"):
         ScanDataset(data, config=SMALL, body=body, prepare=False)
+
+
+def test_subset_keeps_the_chosen_scans_with_their_params_and_caches(small_ds: ScanDataset) -> None:
+    import numpy as np
+
+    assert small_ds.num_scans >= 2
+    pick = [small_ds.num_scans - 1, 0]
+    part = small_ds.subset(pick)
+    assert part.ids == [small_ds.ids[i] for i in pick] and part.num_scans == 2 and small_ds.num_scans > 1
+    for name in ("betas", "rotvec", "transl", "rest_joints", "bone_transforms"):
+        assert torch.equal(getattr(part, name), getattr(small_ds, name)[pick])
+    assert part.cache_paths == {i: small_ds.cache_paths[i] for i in part.ids}
+    for j, i in enumerate(pick):  # the cached arrays of each position are its own scan's
+        assert np.array_equal(part._arrays(j)["near_points"], small_ds._arrays(i)["near_points"])

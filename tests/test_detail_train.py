@@ -195,6 +195,30 @@ def test_resume_is_bit_exact(data, coarse_model, tmp_path, one_thread, monkeypat
     assert [r["total"] for r in log_of(full)] == [r["total"] for r in log_of(part)]
 
 
+def test_max_scans_trains_on_a_fixed_draw_of_the_training_scans(data, coarse_model, tmp_path, one_thread):
+    """detail.max_scans 1 of the 2 training scans: one z_detail, the same scan on every run; a checkpoint written
+    before the field existed resumes (its runs used all scans, the default 0)."""
+    from gdna_cli.train.checkpoints import save_checkpoint
+
+    cfg = dataclasses.replace(CFG, detail=dataclasses.replace(CFG.detail, max_scans=1, batch_size=1))
+    runs = [tmp_path / "a", tmp_path / "b"]
+    for folder in runs:
+        train_detail(data, folder, cfg, coarse_model, max_steps=2, progress=False)
+    ids = [load_detail_checkpoint(folder / CHECKPOINT_NAME)["ids"] for folder in runs]
+    assert len(ids[0]) == 1 and ids[0] == ids[1]
+    written = load_detail_file(runs[0] / "detail.pt")
+    assert written.z_detail.shape[0] == 1 and written.train_ids == ids[0]
+    old = tmp_path / "old"
+    train_detail(data, old, CFG, coarse_model, max_steps=2, progress=False)
+    state = load_detail_checkpoint(old / CHECKPOINT_NAME)
+    del state["config"]["detail"]["max_scans"]
+    save_checkpoint(old / CHECKPOINT_NAME, state)
+    train_detail(data, old, CFG, coarse_model, max_steps=3, resume=True, progress=False)
+    assert load_detail_checkpoint(old / CHECKPOINT_NAME)["step"] == 3
+    with pytest.raises(GdnaError, match="max_scans must be >= 0"):
+        dataclasses.replace(CFG.detail, max_scans=-1)
+
+
 def test_no_adversarial_trains_without_a_discriminator(data, coarse_model, tmp_path):
     """Also cpu-small's choices: a residual normal network (it starts at the coarse normals) on cached features."""
     cfg = dataclasses.replace(CFG, detail=dataclasses.replace(CFG.detail, adversarial=False, normal_mode="residual",

@@ -242,6 +242,10 @@ class DetailConfig:
     # (the reference solves 2000 of its 100k for every step; frozen coarse networks make them cacheable).
     surface_points: int = 20_000
     surface_per_step: int = 2000  # reference: the cosine normal loss on 2000 surface points per scan
+    # Ours: train on at most this many of the training scans, a fixed draw (0: all). Each scan's correspondence cache
+    # costs ~45 s on 2 cores and, with cache_features, ~36 MB of memory at 128^2: a stage-one set of 256 scans would
+    # need 3 hours and 9 GB before the first step.
+    max_scans: int = 0
     # Ours: keep the frozen occupancy features f at every cached point in memory (half precision, ~36 MB per
     # scan at 128^2) instead of recomputing them every step (a fifth of a cpu-small step).
     cache_features: bool = False
@@ -274,6 +278,8 @@ class DetailConfig:
                      "surface_per_step", "mbstd_group", "r1_interval", "batch_size", "max_steps"):
             if int(getattr(self, name)) < 1:
                 raise GdnaError(f"detail config: {name} must be >= 1, got {getattr(self, name)}")
+        if int(self.max_scans) < 0:
+            raise GdnaError(f"detail config: max_scans must be >= 0 (0: every training scan), got {self.max_scans}")
         for name in ("near_margin", "near_cell", "lr", "disc_lr", "grad_clip"):
             if not float(getattr(self, name)) > 0:
                 raise GdnaError(f"detail config: {name} must be > 0, got {getattr(self, name)}")

@@ -8,6 +8,7 @@ loader workers or DDP ranks; call :func:`set_loader_epoch` at the start of every
 from __future__ import annotations
 
 import collections
+import copy
 from pathlib import Path
 from typing import Any
 
@@ -123,6 +124,17 @@ class ScanDataset(torch.utils.data.Dataset):
                 joints.append(rest.cpu())
         self.rest_joints = torch.cat(joints)  # (N, J, 3)
         self.bone_transforms = torch.cat(transforms)  # (N, J, 4, 4)
+
+    def subset(self, indices: list[int]) -> ScanDataset:
+        """The same dataset restricted to the scans at ``indices`` (in that order), sharing the caches."""
+        part = copy.copy(self)
+        part._open = collections.OrderedDict()  # keyed by position
+        part.entries = [self.entries[i] for i in indices]
+        part.cache_paths = {e.id: self.cache_paths[e.id] for e in part.entries}
+        rows = torch.as_tensor(indices, dtype=torch.long)
+        for name in ("betas", "rotvec", "transl", "rest_joints", "bone_transforms"):
+            setattr(part, name, getattr(self, name)[rows])
+        return part
 
     # -- sizes and epochs ----------------------------------------------------------------
     @property

@@ -58,6 +58,7 @@ MODEL_FILE_NAME = "model.pt"  # the stage-one model with the detail network (for
 CURVES = ("total", "normal", "gan", "latent", "d_loss", "r1", "angle_deg")
 # Training views shown in preview.png (rows: real, coarse, detail).
 PREVIEW_VIEWS = 4
+DETAIL_SCANS_STREAM = 4049  # the random stream of the max_scans draw (apart from every other draw of the seed)
 
 
 class DetailNetworks(nn.Module):
@@ -377,7 +378,7 @@ def load_detail_checkpoint(path: Path) -> dict:
 def open_detail_run(out_dir: Path, config: Config, resume: bool, coarse_sha256: str) -> dict | None:
     path = out_dir / CHECKPOINT_NAME
     state = load_detail_checkpoint(path) if resume else None
-    if state is not None and state["config"] != config.to_dict():
+    if state is not None and _with_detail_defaults(state["config"]) != config.to_dict():
         raise GdnaError(f"{path}: was trained with another config; resume with the same --config (and --no-adversarial)")
     if state is not None and state["coarse_model_sha256"] != coarse_sha256:
         raise GdnaError(f"{path}: was trained on another stage-one model than this --model")
@@ -386,9 +387,26 @@ def open_detail_run(out_dir: Path, config: Config, resume: bool, coarse_sha256: 
     return state
 
 
+def _with_detail_defaults(saved: dict) -> dict:
+    """A checkpoint's config with the [detail] fields added since it was written at their defaults (those defaults
+    are what the run used)."""
+    from gdna_cli.config import DetailConfig
+
+    return {**saved, "detail": {**dataclasses.asdict(DetailConfig()), **saved.get("detail", {})}}
+
+
 # --------------------------------------------------------------------------------------
 # Building the data
 # --------------------------------------------------------------------------------------
+
+
+def detail_scans(dataset, max_scans: int, seed: int):
+    """The training scans the detail stage uses: all of them, or ``max_scans`` drawn once from ``seed`` (kept in the
+    dataset's order), so that a resumed run and its checkpoint's ids see the same ones."""
+    if max_scans <= 0 or dataset.num_scans <= max_scans:
+        return dataset
+    pick = np.random.default_rng([seed, DETAIL_SCANS_STREAM]).choice(dataset.num_scans, max_scans, replace=False)
+    return dataset.subset(sorted(int(i) for i in pick))
 
 
 def coarse_rows(train_ids: list[str], ids: list[str], model_path: Path) -> list[int]:
@@ -523,7 +541,8 @@ def train_detail(data_dir: Path, out_dir: Path, config: Config, coarse_model: Pa
     core = modelfile.model.eval()
     core.requires_grad_(False)
     body = load_body_model()
-    dataset = _training_scans(data_dir, config, body, RIG, dist, progress)
+    dataset = detail_scans(_training_scans(data_dir, config, body, RIG, dist, progress), d.max_scans,
+                           config.train.seed)
     rows = coarse_rows(modelfile.train_ids, dataset.ids, model_path)
     if state is not None and state["ids"] != dataset.ids:
         raise GdnaError(f"{out_dir / CHECKPOINT_NAME}: was trained on other scans than {data_dir}")
