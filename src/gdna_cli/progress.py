@@ -8,6 +8,7 @@ that ends sooner prints nothing.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import sys
 import time
 
@@ -57,6 +58,7 @@ class LineProgress:
     def __init__(self, stream, interval: float = LINE_INTERVAL_S, clock=time.monotonic):
         self.stream, self.interval, self.clock = stream, interval, clock
         self.tasks: dict[int, _Task] = {}
+        self._ids = itertools.count()
 
     def __enter__(self) -> LineProgress:
         return self
@@ -73,7 +75,7 @@ class LineProgress:
 
     def add_task(self, description: str, total: float | None = None, completed: float = 0, info: str = "",
                  **fields) -> int:
-        task_id = len(self.tasks) and max(self.tasks) + 1
+        task_id = next(self._ids)
         self.tasks[task_id] = _Task(description, total, completed, info, self.clock())
         return task_id
 

@@ -66,7 +66,7 @@ class LatentFitConfig:
     nearest_codes: int = 3  # ours: the training codes of lowest loss at the registered pose, next to the mean
     score_points: int = 4_000  # ours: labelled points that rank the training codes
     # ours: with more training codes than this, all are first ranked on the first pre_score_points of those points
-    # and only this many of lowest loss on all of them (a model of 256 scans: 256 x 4000 points cost ~20 s a fit)
+    # and only this many of lowest loss on all of them (256 codes x 4000 points: 28 s a fit, 1 thread; docs/fitting.md)
     pre_score_keep: int = 16
     pre_score_points: int = 500
     prune_round: int = 1  # ours: rounds all candidates run before only the best goes on

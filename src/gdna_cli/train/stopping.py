@@ -30,7 +30,10 @@ class StopFlag:
         """The flag, the same on every rank of ``dist`` (any rank's request stops them all)."""
         if dist.world <= 1:
             return self.requested
-        flag = torch.tensor([1.0 if self.requested else 0.0])
+        # nccl reduces only CUDA tensors, gloo CPU ones
+        nccl = torch.distributed.get_backend() == "nccl"
+        device = torch.device("cuda", torch.cuda.current_device()) if nccl else torch.device("cpu")
+        flag = torch.tensor([1.0 if self.requested else 0.0], device=device)
         torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
         return bool(flag.item() > 0)
 
