@@ -175,6 +175,17 @@ def test_code_coordinates_round_trip_and_off_span_part_is_orthogonal(model):
     assert torch.allclose(off @ prior["basis"].T, torch.zeros(3, len(prior["scale"])), atol=1e-5)
 
 
+def test_code_bound_pulls_far_codes_back_to_the_ball_and_leaves_near_ones():
+    from gdna_cli.fit.latent import bound_code
+
+    eps = torch.tensor([[3.0, 4.0, 0.0, 0.0], [0.5, -0.5, 0.5, 0.5], [0.0, 0.0, 0.0, 0.0]])
+    out = bound_code(eps.clone(), 1.5)
+    assert torch.allclose(out.norm(dim=1)[0], torch.tensor(3.0))  # 1.5 sd x sqrt(4): the ball's radius
+    assert torch.allclose(out[0] / out[0].norm(), eps[0] / eps[0].norm())  # same direction
+    assert torch.equal(out[1:], eps[1:])  # inside the ball, and the mean, stay put
+    assert torch.equal(bound_code(eps.clone(), 0.0), eps)  # 0: no bound
+
+
 @pytest.mark.parametrize("betas", [[0.5] * 6, [0.0] * 6, [1.0] * 6, [0.3, 0.7, 0.1, 0.9, 0.2, 0.8]])
 def test_body_core_lies_inside_the_naked_canonical_body(body, betas):
     """The core points the fit holds inside: on the bones, below the skin by the configured depth,

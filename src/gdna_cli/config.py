@@ -129,6 +129,15 @@ class PriorSampling:
     jitter: float = 0.01  # isotropic Gaussian jitter
     occupancy_count: int = 20_000  # ours: naked-body occupancy samples per scan for the occupancy warm-up
     occupancy_sigma: float = 0.03  # their Gaussian offset from the body surface (m)
+    # Ours: how the prior's weights spread off the body. 0 = the weights of the closest body point,
+    # which tie each side of a skirt to one leg with a sharp switch between the legs. Above 0, a
+    # point at distance d from the body takes the area-weighted Gaussian average of the body's
+    # vertex weights with sigma = spread_min + spread * d ("diffused" skinning): the same on the
+    # body, a smooth blend of both legs between them.
+    spread: float = 0.0
+    spread_min: float = 0.02  # sigma at the body (m): about the spacing of the vertices below
+    spread_vertices: int = 3000  # body vertices drawn by area to diffuse over (of Anny's 13k: 2.5 cm apart)
+    spread_blend: float = 0.01  # closest-point weights within this of the body, diffused beyond twice it (m)
 
 
 @dataclasses.dataclass(frozen=True)

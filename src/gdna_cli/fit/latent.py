@@ -84,6 +84,10 @@ class LatentFitConfig:
     lr_transl: float = 0.003  # ours: as the registration's refine stage (m)
     lr_decay: float = 0.8  # ours: every round's rates are this times the previous round's
     weight_prior: float = 1e-3  # ours: weight of the code's Mahalanobis term |eps|^2
+    # ours: after every step the code is put back inside the ball of this many prior standard deviations per
+    # direction (sqrt(|eps|^2 / K)): run v5-long's 256 training codes lie at 0.77-1.40; on held-out seed 4321
+    # its two diverged fits ended at 2.48 and 2.26, the good ones at <= 1.36 (docs/runs/fit4321_v5long). 0: no bound.
+    max_code_sd: float = 1.5
     # ours: standard deviation of the code off the training codes' span (0: the code stays in the span);
     # its Mahalanobis term |off / off_span_sd|^2 has weight_prior too.
     off_span_sd: float = 0.0
@@ -191,6 +195,14 @@ def code_from_eps(prior: dict, eps: torch.Tensor, off: torch.Tensor | None = Non
 def off_span(prior: dict, off: torch.Tensor) -> torch.Tensor:
     """The part (B, Z) of off (B, Z) orthogonal to the prior's span."""
     return off - (off @ prior["basis"].T) @ prior["basis"]
+
+
+def bound_code(eps: torch.Tensor, max_sd: float) -> torch.Tensor:
+    """Scale each row of eps (B, K) in place back into the ball sqrt(|eps|^2 / K) <= max_sd (0: no bound)."""
+    if max_sd > 0 and eps.shape[1] > 0:
+        limit = max_sd * eps.shape[1] ** 0.5
+        eps.mul_((limit / eps.norm(dim=1, keepdim=True).clamp_min(1e-12)).clamp(max=1.0))
+    return eps
 
 
 def eps_from_code(prior: dict, z: torch.Tensor) -> torch.Tensor:
@@ -579,6 +591,7 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
         opt.step()
         with torch.no_grad():
             state.betas.clamp_(0.0, 1.0)
+            bound_code(state.eps, c.max_code_sd)
         roots.x = torch.where(torch.isfinite(new_x).all(-1, keepdim=True), new_x.detach(), roots.x)
     for p, _ in groups:
         p.requires_grad_(False)
@@ -619,6 +632,7 @@ def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarra
     pick = torch.randperm(len(pool), generator=gen)[: config.score_points].to(device)
     t0 = canonical_to_posed(body, ctx.joints(betas0), rotvec0, transl0)
     eps, names = start_candidates(modelfile, model, pool[pick][None], pool_labels[pick], t0, betas0, config)
+    bound_code(eps, config.max_code_sd)
     n = len(eps)
     state = LatentState(eps=eps, off=torch.zeros(n, ctx.prior["mean"].numel(), device=device),
                         betas=betas0.expand(n, -1).clone(), pose=rotvec0.expand(n, -1, -1).clone(),

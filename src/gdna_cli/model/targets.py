@@ -4,9 +4,10 @@
 - bone points and joint points with their weights (the reference's first-epoch auxiliaries);
 - shaped and neutral canonical body vertices (the body-size warp loss);
 - a volumetric skinning prior (ours): points around the canonical body with the body model's
-  weights at their closest body point. Loose clothes and hair lie off the body, where the
-  reference's skinning field is unconstrained at first; the prior gives the field the body's
-  weights there, so the first correspondences are meaningful.
+  weights at their closest body point, or diffused into space (``PriorSampling.spread``). Loose
+  clothes and hair lie off the body, where the reference's skinning field is unconstrained at
+  first; the prior gives the field the body's weights there, so the first correspondences are
+  meaningful.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 
 from gdna_cli.config import PriorSampling
-from gdna_cli.geometry import barycentric, inside, signed_distance, vertex_normals
+from gdna_cli.geometry import barycentric, face_cross_products, inside, signed_distance, vertex_normals
 
 
 @dataclasses.dataclass
@@ -43,12 +44,60 @@ class BodyTargets:
         return BodyTargets(**{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)})
 
 
-def closest_point_weights(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """The body's skinning weights at the closest body point of each point. (N, 3) -> (N, J)."""
-    _, face, closest = signed_distance(vertices, faces, points)
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V,): a third of the area of the faces around each vertex."""
+    area = 0.5 * np.linalg.norm(face_cross_products(vertices, faces), axis=1)
+    out = np.zeros(len(vertices))
+    np.add.at(out, faces.ravel(), np.repeat(area / 3.0, 3))
+    return out
+
+
+def diffused_weights(vertices: np.ndarray, weights: np.ndarray, points: np.ndarray, distance: np.ndarray,
+                     spread: float, spread_min: float, neighbours: int = 128) -> np.ndarray:
+    """The vertex weights averaged around each point, wider the farther it lies. (N, 3) -> (N, J).
+
+    Vertex i of the point's ``neighbours`` closest counts with exp(-(d_i^2 - d_min^2) / (2 sigma^2)),
+    sigma = spread_min + spread * d, where d (N,) is the point's distance to the body and d_min its
+    distance to the closest vertex: between the legs that is a blend of both. The vertices (V, 3) with
+    weights (V, J) should each stand for the same area of the surface.
+    """
+    import scipy.sparse as sp
+    from scipy.spatial import cKDTree
+
+    k = min(neighbours, len(vertices))
+    dist, idx = cKDTree(vertices).query(points, k=k)
+    dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
+    sigma = spread_min + spread * distance[:, None]
+    logits = -(dist ** 2 - dist[:, :1] ** 2) / (2.0 * sigma ** 2)
+    share = np.exp(logits - logits.max(1, keepdims=True))
+    share /= share.sum(1, keepdims=True)
+    rows = np.repeat(np.arange(len(points)), k)
+    return sp.csr_matrix((share.ravel(), (rows, idx.ravel())), shape=(len(points), len(vertices))) @ weights
+
+
+def prior_weights(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, points: np.ndarray,
+                  sampling: PriorSampling, rng: np.random.Generator) -> np.ndarray:
+    """The prior's weights (N, J) at points (N, 3) around one canonical body (V, 3).
+
+    Closest body point at ``spread`` 0. Otherwise, from ``spread_blend`` off the body on, the weights
+    diffused over ``spread_vertices`` vertices drawn by area (closest point on the body, a linear
+    blend of the two within ``spread_blend``, so nothing jumps).
+    """
+    dist, face, closest = signed_distance(vertices, faces, points)
     tri = faces[face]
     bary = barycentric(closest, vertices[tri[:, 0]], vertices[tri[:, 1]], vertices[tri[:, 2]])
-    return (weights[tri] * bary[..., None]).sum(1)
+    near = (weights[tri] * bary[..., None]).sum(1)
+    if sampling.spread <= 0:
+        return near
+    d = np.abs(dist)
+    t = np.clip(d / sampling.spread_blend - 1.0, 0.0, 1.0)[:, None]
+    far = np.flatnonzero(t[:, 0] > 0)
+    if len(far):
+        area = vertex_areas(vertices, faces)
+        pick = rng.choice(len(vertices), min(sampling.spread_vertices, len(vertices)), replace=False, p=area / area.sum())
+        spread = diffused_weights(vertices[pick], weights[pick], points[far], d[far], sampling.spread, sampling.spread_min)
+        near[far] = (1.0 - t[far]) * near[far] + t[far] * spread
+    return near
 
 
 def skinning_prior(
@@ -68,7 +117,7 @@ def skinning_prior(
         offset = rng.uniform(-sampling.inside, sampling.outside, (sampling.count, 1))
         x = verts[s, pick] + offset * normals[pick] + rng.normal(0.0, sampling.jitter, (sampling.count, 3))
         pts.append(x)
-        wts.append(closest_point_weights(verts[s], f, w, x))
+        wts.append(prior_weights(verts[s], f, w, x, sampling, rng))
     return torch.from_numpy(np.stack(pts)).float(), torch.from_numpy(np.stack(wts)).float()
 
 
