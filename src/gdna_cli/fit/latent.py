@@ -85,8 +85,8 @@ class LatentFitConfig:
     lr_decay: float = 0.8  # ours: every round's rates are this times the previous round's
     weight_prior: float = 1e-3  # ours: weight of the code's Mahalanobis term |eps|^2
     # ours: after every step the code is put back inside the ball of this many prior standard deviations per
-    # direction (sqrt(|eps|^2 / K)): run v5-long's 256 training codes lie at 0.77-1.40; on held-out seed 4321
-    # its two diverged fits ended at 2.48 and 2.26, the good ones at <= 1.36 (docs/runs/fit4321_v5long). 0: no bound.
+    # direction (sqrt(|eps|^2 / K)), just wider than the farthest training code (run v5-long: 256 codes at 0.77 to
+    # 1.40). Seen on held-out seed 4321: two fits diverged to 2.48 and 2.26 (docs/runs/fit4321_v5long). 0: no bound.
     max_code_sd: float = 1.5
     # ours: standard deviation of the code off the training codes' span (0: the code stays in the span);
     # its Mahalanobis term |off / off_span_sd|^2 has weight_prior too.
