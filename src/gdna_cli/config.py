@@ -137,6 +137,7 @@ class PriorSampling:
     spread: float = 0.0
     spread_min: float = 0.02  # sigma at the body (m): about the spacing of the vertices below
     spread_vertices: int = 3000  # body vertices drawn by area to diffuse over (of Anny's 13k: 2.5 cm apart)
+    spread_neighbours: int = 128  # of those, the nearest that take part (~11 cm around; 0.9 s for 20k points)
     spread_blend: float = 0.01  # closest-point weights within this of the body, diffused beyond twice it (m)
 
 

@@ -80,8 +80,8 @@ def prior_weights(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, 
     """The prior's weights (N, J) at points (N, 3) around one canonical body (V, 3).
 
     Closest body point at ``spread`` 0. Otherwise, from ``spread_blend`` off the body on, the weights
-    diffused over ``spread_vertices`` vertices drawn by area (closest point on the body, a linear
-    blend of the two within ``spread_blend``, so nothing jumps).
+    diffused over the ``spread_neighbours`` nearest of ``spread_vertices`` vertices drawn by area, and a
+    linear blend of the two between ``spread_blend`` and twice that, so nothing jumps.
     """
     dist, face, closest = signed_distance(vertices, faces, points)
     tri = faces[face]
@@ -95,7 +95,8 @@ def prior_weights(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, 
     if len(far):
         area = vertex_areas(vertices, faces)
         pick = rng.choice(len(vertices), min(sampling.spread_vertices, len(vertices)), replace=False, p=area / area.sum())
-        spread = diffused_weights(vertices[pick], weights[pick], points[far], d[far], sampling.spread, sampling.spread_min)
+        spread = diffused_weights(vertices[pick], weights[pick], points[far], d[far], sampling.spread, sampling.spread_min,
+                                  sampling.spread_neighbours)
         near[far] = (1.0 - t[far]) * near[far] + t[far] * spread
     return near
 
