@@ -441,3 +441,17 @@ def test_warm_up_steps_draw_a_bounded_set_of_scans():
     picks = [warmup_subjects(256, 16, g, torch.device("cpu")) for _ in range(50)]
     assert all(len(p) == 16 and len(set(p.tolist())) == 16 and int(p.max()) < 256 for p in picks)
     assert len(set(torch.cat(picks).tolist())) > 200  # the draws cover the scans
+
+
+def test_loss_plot_gives_each_curve_its_own_colour_whichever_curves_are_logged(tmp_path):
+    import json
+
+    from PIL import Image
+
+    from gdna_cli.train.plots import COLOURS, CURVES, write_loss_plot
+
+    log = tmp_path / "log.jsonl"
+    log.write_text("\n".join(json.dumps({"step": s, "total": 1.0 / s, "warp": 1e-3 / s}) for s in range(1, 20)))
+    pixels = {tuple(p) for p in np.asarray(Image.open(write_loss_plot(log, tmp_path / "loss.png")).convert("RGB")).reshape(-1, 3)}
+    assert COLOURS[CURVES.index("warp")] in pixels  # warp keeps its colour without body_skinning before it
+    assert COLOURS[CURVES.index("body_skinning")] not in pixels

@@ -53,7 +53,8 @@ def write_loss_plot(log_path: Path, out_path: Path, curves: tuple[str, ...] = CU
     for i, (name, v) in enumerate(series.items()):
         ok = np.isfinite(v) & (v > 0)
         pts = [xy(s, val) for s, val in zip(steps[ok], v[ok])]
-        colour = COLOURS[i % len(COLOURS)]
+        # one colour per curve name, whichever curves a run logs, so plots of two runs compare at a glance
+        colour = COLOURS[curves.index(name) % len(COLOURS)]
         if len(pts) > 1:
             draw.line(pts, fill=colour, width=2)
         draw.line([x1 + 12, y1 + 17 + 16 * i, x1 + 32, y1 + 17 + 16 * i], fill=colour, width=2)
