@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from gdna_cli.config import PriorSampling
-from gdna_cli.geometry import vertex_normals
-from gdna_cli.model.targets import diffused_weights, prior_weights, vertex_areas
+from gdna_cli.geometry import vertex_areas, vertex_normals
+from gdna_cli.model.targets import diffused_weights, prior_weights
 
 
 @pytest.fixture(scope="module")

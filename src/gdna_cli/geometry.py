@@ -1,4 +1,4 @@
-"""Mesh geometry helpers: face cross products, vertex normals, area-uniform surface samples, barycentric
+"""Mesh geometry helpers: face cross products, vertex areas and normals, area-uniform surface samples, barycentric
 coordinates, inside/outside by generalised winding numbers (libigl), and the top-k skinning weights."""
 
 from __future__ import annotations
@@ -94,6 +94,14 @@ def face_cross_products(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F, 3): cross product of each face's edges (counter-clockwise: outward); its norm is twice the face area."""
     tri = vertices[faces]
     return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V,): a third of the area of the faces around each vertex."""
+    area = 0.5 * np.linalg.norm(face_cross_products(vertices, faces), axis=1)
+    out = np.zeros(len(vertices))
+    np.add.at(out, faces.ravel(), np.repeat(area / 3.0, 3))
+    return out
 
 
 def vertex_normals(

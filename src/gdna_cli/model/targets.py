@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from gdna_cli.config import PriorSampling
-from gdna_cli.geometry import barycentric, face_cross_products, inside, signed_distance, vertex_normals
+from gdna_cli.geometry import barycentric, inside, signed_distance, vertex_areas, vertex_normals
 
 
 @dataclasses.dataclass
@@ -42,14 +42,6 @@ class BodyTargets:
 
     def to(self, device: torch.device | str) -> BodyTargets:
         return BodyTargets(**{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)})
-
-
-def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V,): a third of the area of the faces around each vertex."""
-    area = 0.5 * np.linalg.norm(face_cross_products(vertices, faces), axis=1)
-    out = np.zeros(len(vertices))
-    np.add.at(out, faces.ravel(), np.repeat(area / 3.0, 3))
-    return out
 
 
 def diffused_weights(vertices: np.ndarray, weights: np.ndarray, points: np.ndarray, distance: np.ndarray,
