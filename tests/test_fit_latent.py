@@ -329,11 +329,14 @@ def test_latent_loss_decreases(full):
     history = result.latent.history
     winner = history[0]["labels"].index(result.latent.label)
     assert result.latent.loss < history[0]["loss_start"][winner]
-    # every round lowers the objective it optimises, on its own points (the data term alone may rise a
-    # little while the prior and the probes pull: on the dev model 1.28 -> 1.35 in one round)
+    # no round raises the objective it optimises, on its own points (a round whose Adam steps all overshoot
+    # puts back its start: with 5 steps a round this happened to round 3 of 3 after the skinning grid's lookup
+    # changed in the 7th decimal), and the first one lowers it (the data term alone may rise a little while the
+    # prior and the probes pull: on the dev model 1.28 -> 1.35 in one round)
     rounds = [(r["loss_start"][r["labels"].index(result.latent.label)], r["loss"][r["labels"].index(result.latent.label)])
               for r in history]
-    assert all(end < start for start, end in rounds), rounds
+    assert all(end <= start for start, end in rounds), rounds
+    assert rounds[0][1] < rounds[0][0], rounds
 
 
 def test_fitted_avatar_reposes_to_a_library_pose_as_a_valid_glb(full, tmp_path):

@@ -383,16 +383,14 @@ def refine_roots(roots: Roots, x_posed: torch.Tensor, weights_fn: WeightsFn, tra
     target = x_posed[:, :, None, :].expand(b, n, k, 3).reshape(-1, 3)[rows]
     x, converged, jac_inv, iters = broyden_rows(roots.x.reshape(-1, 3)[rows], roots.jac_inv.reshape(-1, 3, 3)[rows],
                                                 target, subject, field_blended_fn(weights_fn, transforms), config)
-    out_x, out_j = roots.x.reshape(-1, 3).clone(), roots.jac_inv.reshape(-1, 3, 3).clone()
+    out_x, out_j = roots.x.reshape(-1, 3).clone(), roots.jac_inv.reshape(-1, 9).clone()
     valid = torch.zeros(b * n * k, dtype=torch.bool, device=x.device)
-    out_x[rows], out_j[rows], valid[rows] = x, jac_inv, converged
-    out_x, out_j, valid = out_x.reshape(b, n, k, 3), out_j.reshape(b, n, k, 3, 3), valid.reshape(b, n, k)
-    if rep is not None:  # repeats take their representative's result
-        out_x = torch.where(roots.valid[..., None], torch.gather(out_x, 2, rep[..., None].expand(b, n, k, 3)), out_x)
-        out_j = torch.where(roots.valid[..., None, None],
-                            torch.gather(out_j, 2, rep[..., None, None].expand(b, n, k, 3, 3)), out_j)
-        valid = roots.valid & torch.gather(valid, 2, rep)
-    return Roots(out_x, valid, out_j, iters)
+    out_x[rows], out_j[rows], valid[rows] = x, jac_inv.reshape(-1, 9), converged
+    if rep is not None:  # valid repeats take their representative's result (rows only: 0.04 s of 0.6 s for 900k)
+        repeats = (roots.valid & ~refine).reshape(-1).nonzero(as_tuple=True)[0]
+        source = repeats - repeats % k + rep.reshape(-1)[repeats]
+        out_x[repeats], out_j[repeats], valid[repeats] = out_x[source], out_j[source], valid[source]
+    return Roots(out_x.reshape(b, n, k, 3), valid.reshape(b, n, k), out_j.reshape(b, n, k, 3, 3), iters)
 
 
 def root_representatives(x: torch.Tensor, valid: torch.Tensor, tol: float) -> torch.Tensor:
@@ -400,11 +398,17 @@ def root_representatives(x: torch.Tensor, valid: torch.Tensor, tol: float) -> to
 
     x: (B, N, K, 3); valid: (B, N, K) -> (B, N, K) long candidate indices.
     """
-    k = x.shape[2]
-    close = (torch.cdist(x, x) < tol) & valid[..., None, :]  # (B, N, K, K): [j, i] root i valid and near root j
-    earlier = torch.ones(k, k, dtype=torch.bool, device=x.device).tril(-1)  # [j, i]: i < j
-    first = torch.where(close & earlier, torch.arange(k, device=x.device), k).min(-1).values
-    return torch.where(valid & (first < k), first, torch.arange(k, device=x.device))
+    b, n, k, _ = x.shape
+    xc = x.permute(2, 3, 0, 1).contiguous()  # (K, 3, B, N): each candidate's components as contiguous rows
+    first = []
+    for j in range(k):  # the K (K - 1) / 2 pairs by component rows: 3x faster than cdist's (B, N, K, K) here
+        rep = torch.full((b, n), j, dtype=torch.long, device=x.device)
+        for i in range(j - 1, -1, -1):  # the earliest close valid candidate wins
+            d = xc[j] - xc[i]
+            close = (d[0] * d[0]).addcmul_(d[1], d[1]).addcmul_(d[2], d[2]) < tol * tol
+            rep = torch.where(close & valid[..., i], i, rep)
+        first.append(rep)
+    return torch.where(valid, torch.stack(first, -1), torch.arange(k, device=x.device))
 
 
 def is_representative(rep: torch.Tensor) -> torch.Tensor:

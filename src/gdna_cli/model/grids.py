@@ -82,26 +82,25 @@ def sample_rows(rows: torch.Tensor, shape: tuple[int, int, int], x: torch.Tensor
     """Trilinear values at points from :func:`voxel_rows`, clamped at the border like :func:`sample_stacked`.
 
     rows: of a (B, C, D, H, W) volume with (D, H, W) = ``shape``; x: (M, 3); subject: (M,) long, or None for one
-    subject -> (M, C). One gather of each point's 8 corner rows and three lerps, instead of grid_sample's 3D
-    kernel, which PyTorch runs without SIMD on the CPU (the deformer benchmark's grid search: 0.56 s against
-    0.64 s). Differentiable in x and in ``rows``.
+    subject -> (M, C). Each point's 8 corner rows summed with their trilinear weights by one ``embedding_bag``
+    call, which never writes the (M, 8, C) corners out (issue 21: 5 ms against 13 ms for a gather of the corners
+    and three lerps, at 65536 points, C = 12, one thread; PyTorch runs grid_sample's 3D kernel without SIMD on
+    the CPU). Differentiable in x and in ``rows``.
     """
     d, h, w = shape
-    c = rows.shape[1]
     steps = torch.tensor([w - 1, h - 1, d - 1], dtype=x.dtype, device=x.device)  # cells along x, y, z
     t = ((x - box_min) / (box_max - box_min)).clamp(0.0, 1.0) * steps
     corner = t.detach().floor().minimum(steps - 1.0)
-    f = (t - corner).to(rows.dtype)
+    fx, fy, fz = (t - corner).to(rows.dtype).unbind(1)
     ci = corner.long()
     base = (ci[:, 2] * h + ci[:, 1]) * w + ci[:, 0]
     if subject is not None:
         base = base + subject * (d * h * w)
     offsets = torch.tensor([(dz * h + dy) * w + dx for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)], device=x.device)
-    # (an embedding gathers rows faster than index_select on the CPU)
-    g = F.embedding(base[:, None] + offsets, rows).view(-1, 2, 2, 2, c)  # corners in (dz, dy, dx) order
-    g = torch.lerp(g[:, 0], g[:, 1], f[:, 2, None, None, None])
-    g = torch.lerp(g[:, 0], g[:, 1], f[:, 1, None, None])
-    return torch.lerp(g[:, 0], g[:, 1], f[:, 0, None])
+    gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+    yx = (gy * gx, gy * fx, fy * gx, fy * fx)
+    weights = torch.stack([gz * a for a in yx] + [fz * a for a in yx], 1)  # (M, 8), corners in (dz, dy, dx) order
+    return F.embedding_bag(base[:, None] + offsets, rows, per_sample_weights=weights, mode="sum")
 
 
 # PyTorch's CPU 3D grid_sample runs its batch entries in parallel and each entry serially: rows

@@ -29,7 +29,7 @@ def make_activation(name: str, softplus_beta: float) -> nn.Module:
     if name == "softplus":
         return nn.Softplus(beta=softplus_beta)
     if name == "relu":
-        return nn.ReLU()
+        return nn.ReLU(inplace=True)  # on a fresh linear output: 4 ms of 29 per 4096 occupancy queries (issue 21)
     raise ValueError(f"unknown activation {name!r}")
 
 
