@@ -19,6 +19,9 @@ model uses: posed occupancy is the max over a point's valid roots (gDNA), so eac
 root (the occupancy network evaluated at every valid root of both searches, not timed) is compared,
 with the occupancy's inside/outside sign. Several roots of a point are often far apart (a thigh
 point's root on the other leg), and a root one search finds and the other misses seldom wins.
+The grid's roots before refinement are scored the same way (not timed): they are what
+``GDNAModel.posed_occupancy`` uses (training, as Fast-SNARF; the stage-one metrics), while the detail
+stage's correspondences and this benchmark's (a) refine them.
 Targets (issue 21): (a) at most 1.2 s for 100k points on 2 threads; at least 99.5 % of the points
 (b) solves also solved by (a), and for at least 99.5 % of the points both solve the winning roots
 within 1 mm; peak memory under 1 GB.
@@ -160,11 +163,17 @@ def main() -> None:
         volume = model.features(z)
         win_ours, logit_ours = winning_roots(model, refined.x, refined.valid, betas, volume)
         win_snarf, logit_snarf = winning_roots(model, slow.x, slow.valid, betas, volume)
+        win_grid, logit_grid = winning_roots(model, fast.x, fast.valid, betas, volume)
     both_solved = snarf_solved & refined.valid.any(-1)
     winner_agree = float(((win_ours - win_snarf).norm(dim=-1)[both_solved] < AGREEMENT_TOL).float().mean())
     sign_agree = float(((logit_ours > 0) == (logit_snarf > 0))[both_solved].float().mean())
     print(f"per point, the winning (max-occupancy) roots within 1 mm: {winner_agree:.4f}; occupancy sign agrees: "
           f"{sign_agree:.4f} (of the {int(both_solved.sum())} points both solve)")
+    grid_solved = snarf_solved & fast.valid.any(-1)
+    grid_agree = float(((win_grid - win_snarf).norm(dim=-1)[grid_solved] < AGREEMENT_TOL).float().mean())
+    grid_sign = float(((logit_grid > 0) == (logit_snarf > 0))[grid_solved].float().mean())
+    print(f"the grid's roots before refinement (the posed occupancy of training and the stage-one metrics): winning roots "
+          f"within 1 mm {grid_agree:.4f}, occupancy sign {grid_sign:.4f}")
     print(f"peak RSS after (a): {mem_ours:.2f} GB; after (b): {mem_snarf:.2f} GB")
     figures = {"benchmark": "deformer", "points": args.points, "init_bones": k, "threads": args.threads,
                "repeats": max(1, args.repeats),
@@ -173,6 +182,7 @@ def main() -> None:
                "roots_within_1mm": round(agree, 4),
                "snarf_solved_by_ours": round(solved_by_ours, 5), "snarf_roots_found_by_ours": round(roots_found, 4),
                "winning_roots_within_1mm": round(winner_agree, 5), "occupancy_sign_agreement": round(sign_agree, 5),
+               "grid_winning_roots_within_1mm": round(grid_agree, 5), "grid_occupancy_sign_agreement": round(grid_sign, 5),
                "peak_rss_gb_ours": round(mem_ours, 3),
                "meets_targets": bool(t_ours <= TARGET_SECONDS and solved_by_ours >= TARGET_SOLVED
                                      and winner_agree >= TARGET_AGREEMENT and mem_ours < TARGET_PEAK_GB)}

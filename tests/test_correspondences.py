@@ -9,6 +9,7 @@ import torch
 
 from gdna_cli.config import DetailConfig
 from gdna_cli.devmodels import TINY
+from gdna_cli.model import deformer
 from gdna_cli.model.fields import GDNAModel
 from gdna_cli.render import CHANNEL_MAX, encode_normals
 from gdna_cli.train.correspondences import (
@@ -59,7 +60,16 @@ def test_correspond_picks_the_root_of_largest_occupancy_and_its_inverse_transpos
     best = logits.argmax(-1)
     expect = roots.x[0, torch.arange(500), best]
     assert valid.float().mean() > 0.5
-    assert torch.allclose(canonical[valid], expect[valid])
+    # the grid's root of largest occupancy, refined on the skinning field: near it (this random tiny model's 16 x 4 x 16
+    # grid is coarse: up to 5.4 cm), and a root of the field itself where the grid's root is not
+    assert float((canonical[valid] - expect[valid]).norm(dim=-1).max()) < 0.1
+    with torch.no_grad():
+        weights = model.skinning_weights(canonical[None], subject.betas, subject.z_shape)
+        skinned = deformer.skin_points(canonical[None], weights, subject.transforms)[0]
+        grid_skinned = deformer.skin_points(expect[None], model.skinning_weights(expect[None], subject.betas,
+                                                                                 subject.z_shape), subject.transforms)[0]
+    residual, grid_residual = (skinned - x).norm(dim=-1)[valid], (grid_skinned - x).norm(dim=-1)[valid]
+    assert float((residual < model.broyden.tol).float().mean()) > 0.99 > float((grid_residual < model.broyden.tol).float().mean())
     # M = R^-T: M^T R = I for the blended rotation R at the root
     w = model.skinning_weights(canonical[None], subject.betas, subject.z_shape).detach()
     rot = (w[0] @ subject.transforms[0, :, :3, :3].reshape(len(BONES), 9)).reshape(-1, 3, 3)

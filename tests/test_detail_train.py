@@ -142,16 +142,21 @@ def test_correspondences_skin_back_onto_the_rays(smoke, data, coarse_model, body
         for v in range(2):
             rows = slice(int(offsets[v]), int(offsets[v + 1]))
             x = c.pixel_canonical[rows]
-            with torch.no_grad():  # the search's own forward map: the blended transforms of the skinning grid
-                grid = deformer.build_skinning_grid(core.weights_fn(dataset.betas[s:s + 1], core.z_shape.weight[s:s + 1]),
-                                                    transforms[s:s + 1], core.box_min, core.box_max, CFG.model.skinning_grid)
-                blended = deformer.grid_blended_fn(grid)(x, torch.zeros(len(x), dtype=torch.long))
-            posed = deformer.apply_affine(blended, x)
+            subject = torch.zeros(len(x), dtype=torch.long)
+            with torch.no_grad():
+                weights_fn = core.weights_fn(dataset.betas[s:s + 1], core.z_shape.weight[s:s + 1])
+                # the forward map of the model itself (the roots are refined on the skinning field), and that of the
+                # skinning grid the search ran on (a root the refinement lost keeps the grid's)
+                grid = deformer.build_skinning_grid(weights_fn, transforms[s:s + 1], core.box_min, core.box_max,
+                                                    CFG.model.skinning_grid)
+                maps = [deformer.blend_rows(weights_fn(x, subject), transforms[s:s + 1], subject),
+                        deformer.grid_blended_fn(grid)(x, subject)]
             cam = view_camera(arrays["view_yaws_deg"][v], arrays["view_center"], float(arrays["view_half_extent"]), 16, "cpu")
             origins, dirs = orthographic_rays(cam, 1.0)
             o, dv = origins[c.pixel_index[rows]], dirs[c.pixel_index[rows]]
-            off_ray = torch.linalg.cross(posed - o, dv).norm(dim=-1)
-            assert float(off_ray.max()) < 1e-3  # Broyden's tolerance is 1e-4
+            field_off, grid_off = (torch.linalg.cross(deformer.apply_affine(b, x) - o, dv).norm(dim=-1) for b in maps)
+            assert float(torch.minimum(field_off, grid_off).max()) < 1e-3  # Broyden's tolerance is 1e-4
+            assert float((field_off < 1e-3).float().mean()) > 0.99
             mask = torch.zeros(256, dtype=torch.bool)
             mask[c.pixel_index[rows]] = True
             inter = float((mask.reshape(16, 16) & real_mask[v]).sum())

@@ -8,7 +8,11 @@ For every scan, once:
   through the frozen posed occupancy (:func:`gdna_cli.model.raycast.march` over the deformer), only near the
   scan and its posed body (:class:`gdna_cli.model.raycast.ProximityGrid`); with ``detail.shared_mask`` only
   the pixels of the real silhouette (grown by one pixel) are cast, as no other pixel is ever compared;
-- each hit's canonical root is the candidate of largest occupancy (as the posed occupancy itself takes);
+- each hit's canonical root is the candidate of largest occupancy (as the posed occupancy itself takes),
+  refined by Broyden on the skinning field itself from the grid's root
+  (:func:`gdna_cli.model.deformer.refine_roots`: the grid's roots are a few mm off where the weights change
+  within a voxel; on the deformer benchmark the winning roots are within 1 mm of the SNARF-style search's
+  for 92.0 % of the points from the grid, 99.56 % refined); a root the refinement loses keeps the grid's;
   with it are cached the inverse-transpose of the blended bone rotation there (canonical -> posed normals)
   and the coarse canonical normal (the occupancy gradient);
 - the same for ``detail.surface_points`` of the scan's cached surface points (the cosine loss).
@@ -41,7 +45,9 @@ from gdna_cli.config import DetailConfig
 from gdna_cli.model import deformer
 from gdna_cli.model.raycast import OrthoCamera, ProximityGrid, march, orthographic_rays
 
-CORRESPONDENCE_VERSION = 2  # 2: a hit without a valid root at the secant estimate takes the bracket's inside end
+# 2: a hit without a valid root at the secant estimate takes the bracket's inside end; 3: the chosen root refined on
+# the skinning field (deformer.refine_roots)
+CORRESPONDENCE_VERSION = 3
 CORRESPONDENCE_DIRNAME = "correspondences"
 # Ours: a pixel of a cached (multisampled) real map is fully covered when its decoded normal has unit length
 # within this tolerance; edge pixels blend toward the black background and come out shorter.
@@ -165,8 +171,12 @@ def _correspond_chunk(model, subject: PosedSubject, grid: deformer.SkinningGrid,
         _, roots, logits = posed_query(model, subject, grid, x)
         best = logits.argmax(-1)
         rows = torch.arange(m, device=x.device)
-        canonical = roots.x[0, rows, best]
         valid = roots.valid[0, rows, best] & (logits[rows, best] > model.config.invalid_logit)
+        chosen = deformer.Roots(roots.x[:, rows, best, None], valid[None, :, None], roots.jac_inv[:, rows, best, None],
+                                roots.iterations)
+        refined = deformer.refine_roots(chosen, x[None], model.weights_fn(subject.betas, subject.z_shape),
+                                        subject.transforms, model.broyden)
+        canonical = torch.where(refined.valid[0], refined.x[0, :, 0], chosen.x[0, :, 0])
         weights = model.skinning_weights(canonical[None], subject.betas, subject.z_shape)
         rot = deformer.blend_transforms(weights, subject.transforms)[0, :, :, :3]
         inverse, info = torch.linalg.inv_ex(rot)
