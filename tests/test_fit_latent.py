@@ -363,7 +363,43 @@ def test_a_cube_is_fitted_but_said_to_be_poor(model, capsys):
                         config=FAST_LATENT, log=notice)
     assert result.poor and result.metrics["poor_fit"]
     assert any("distance" in r for r in result.metrics["poor_fit_reasons"])
-    assert "poor fit:" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "poor fit:" in err
+    # fitted again only when the first start was a training code (the dev model's codes and its mean are close here)
+    retry = result.metrics["latent"]["retry"]
+    assert (retry is None) == (result.metrics["latent"]["start"] == "prior mean" and "fitting again" not in err)
+
+
+def test_a_poor_fit_from_a_training_code_is_fitted_again_from_the_mean(model, capsys, monkeypatch):
+    import trimesh
+
+    import gdna_cli.fit.latent as latent
+    from gdna_cli.fit.full import fit_loaded
+    from gdna_cli.fit.scan import notice, scan_from_arrays
+
+    real, configs = latent.fit_latent, []
+
+    def from_a_code_first(*args, **kwargs):  # the first fit as if a training code had won the start
+        configs.append(args[7])
+        fit = real(*args, **kwargs)
+        return fit if len(configs) > 1 else dataclasses.replace(fit, label="training code 0 (s0000_p00)")
+
+    monkeypatch.setattr(latent, "fit_latent", from_a_code_first)
+    cube = trimesh.creation.box((0.8, 0.8, 1.7)).subdivide().subdivide().subdivide()
+    scan = scan_from_arrays(cube.vertices, cube.faces, fast_registration(), name="cube.ply")
+    result = fit_loaded(scan, model.modelfile, model.model_id, registration_config=fast_registration(),
+                        config=FAST_LATENT, log=notice)
+    assert "fitting again from the prior mean" in capsys.readouterr().err
+    assert len(configs) == 2 and configs[0].nearest_codes == FAST_LATENT.nearest_codes and configs[1].nearest_codes == 0
+    retry = result.metrics["latent"]["retry"]
+    assert retry["first_start"].startswith("training code") and retry["start"] == "prior mean"
+    kept, other = (retry["fit"], retry["first_fit"]) if retry["kept"] == "again" else (retry["first_fit"], retry["fit"])
+    assert kept == result.metrics["fit"] and kept["chamfer_m"] <= other["chamfer_m"]
+    assert "latent (again)" in result.metrics["seconds"] and result.poor  # a cube stays a poor fit
+    monkeypatch.setattr(latent, "fit_latent", real)
+    off = fit_loaded(scan, model.modelfile, model.model_id, registration_config=fast_registration(),
+                     config=dataclasses.replace(FAST_LATENT, retry_poor_from_mean=False), log=notice)
+    assert off.metrics["latent"]["retry"] is None
 
 
 # --------------------------------------------------------------------------------------

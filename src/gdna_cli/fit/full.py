@@ -31,13 +31,26 @@ import torch
 from gdna_cli.errors import GdnaError
 from gdna_cli.fit.command import Registration, register_loaded
 from gdna_cli.fit.config import RegistrationConfig
-from gdna_cli.fit.latent import LatentFit, LatentFitConfig
+from gdna_cli.fit.latent import MEAN_LABEL, LatentFit, LatentFitConfig
 from gdna_cli.fit.scan import RawScan, inlier_mask, notice
 
 FIT_FORMAT_VERSION = 1
 METRICS_NAME = "metrics.json"
 # The files of one fitted scan; metrics.json last (a folder's fits are resumed by it).
 FIT_FILES = ("fitted.ply", "avatar.ply", "body.ply", "body.npz", "overlay.png", METRICS_NAME)
+
+
+@dataclasses.dataclass
+class _Attempt:
+    """One latent fit of a scan, meshed and measured (fit_loaded may make two)."""
+
+    latent: LatentFit
+    detail_fit: object
+    avatar: object
+    fitted_norm: np.ndarray
+    normals_norm: np.ndarray
+    fit_metrics: dict
+    reasons: list
 
 
 @dataclasses.dataclass
@@ -253,38 +266,55 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
     body = load_body_model("cpu")
     labelled, space = labelled_points(reg, config, registration_config, rng, log)
     lap("targets")
-    bars.start("fit latent", config.rounds)
-    latent = fit_latent(modelfile, body, labelled.points, labelled.labels, reg.betas, reg.rotvec, reg.transl, config,
-                        progress=lambda r, n, loss: bars.advance("fit latent"), space=space)
-    lap("latent")
-    detail_fit = None
-    if modelfile.detail is not None:
-        from gdna_cli.fit.detail import DetailFitConfig, fit_detail_code
-
-        detail_config = DetailFitConfig()
-        picked, _ = scan_samples(reg, detail_config.points, registration_config, np.random.default_rng(detail_config.seed))
-        detail_fit = fit_detail_code(modelfile, body, latent.z_shape, latent.betas, latent.rotvec, latent.transl,
-                                     picked.points, picked.normals, detail_config)
-        lap("detail")
-    bars.start("mesh", 1)
-    avatar = make_fitted_avatar(modelfile, body, latent, config, model_id, scan.path.name,
-                                None if detail_fit is None else detail_fit.z_detail)
-    posed_v, posed_n = repose(avatar, latent.rotvec[None], latent.transl[None])
-    fitted_norm, normals_norm = posed_v[0].astype(np.float64), posed_n[0].astype(np.float64)
-    fitted_scan, normals_scan = to_scan(reg, fitted_norm, normals_norm)
-    bars.advance("mesh")
-    lap("mesh")
-    bars.start("metrics", 1)
+    # the metric samples come first (the latent fit draws from its own seeded streams, so they are the same draw)
     samples, scan_norm = scan_samples(reg, config.metric_samples, registration_config, rng)
     scan_mesh = None if reg.scan.faces is None else (scan_norm, reg.scan.faces)
     mpu = float(reg.metrics["metres_per_unit"])
-    fit_m = compare_surfaces(samples, scan_mesh, fitted_norm, avatar.faces, config.metric_samples, rng, mpu)
     body_m = compare_surfaces(samples, scan_mesh, reg.body_norm.astype(np.float64), reg.faces,
                               config.metric_samples, rng, mpu)
-    bars.advance("metrics")
-    lap("metrics")
     prior_dims = int(modelfile.prior("pca")["z_shape"]["scale"].numel())
-    reasons = poor_fit_reasons(fit_m, latent, config, prior_dims, body_m)
+
+    def attempt(cfg: LatentFitConfig, tag: str = "") -> _Attempt:
+        bars.start("fit latent" + tag, cfg.rounds)
+        latent = fit_latent(modelfile, body, labelled.points, labelled.labels, reg.betas, reg.rotvec, reg.transl, cfg,
+                            progress=lambda r, n, loss: bars.advance("fit latent" + tag), space=space)
+        lap("latent" + tag)
+        detail_fit = None
+        if modelfile.detail is not None:
+            from gdna_cli.fit.detail import DetailFitConfig, fit_detail_code
+
+            detail_config = DetailFitConfig()
+            picked, _ = scan_samples(reg, detail_config.points, registration_config, np.random.default_rng(detail_config.seed))
+            detail_fit = fit_detail_code(modelfile, body, latent.z_shape, latent.betas, latent.rotvec, latent.transl,
+                                         picked.points, picked.normals, detail_config)
+            lap("detail" + tag)
+        bars.start("mesh" + tag, 1)
+        avatar = make_fitted_avatar(modelfile, body, latent, cfg, model_id, scan.path.name,
+                                    None if detail_fit is None else detail_fit.z_detail)
+        posed_v, posed_n = repose(avatar, latent.rotvec[None], latent.transl[None])
+        bars.advance("mesh" + tag)
+        lap("mesh" + tag)
+        bars.start("metrics" + tag, 1)
+        fitted = posed_v[0].astype(np.float64)
+        fit_m = compare_surfaces(samples, scan_mesh, fitted, avatar.faces, cfg.metric_samples, rng, mpu)
+        bars.advance("metrics" + tag)
+        lap("metrics" + tag)
+        return _Attempt(latent, detail_fit, avatar, fitted, posed_n[0].astype(np.float64), fit_m,
+                        poor_fit_reasons(fit_m, latent, cfg, prior_dims, body_m))
+
+    first = best = attempt(config)
+    retried = None
+    if first.reasons and config.retry_poor_from_mean and first.latent.label != MEAN_LABEL:
+        log(f"{scan.path.name}: poor fit from {first.latent.label}; fitting again from the prior mean")
+        again = attempt(dataclasses.replace(config, nearest_codes=0), " (again)")
+        keep = again.fit_metrics["chamfer_m"] < first.fit_metrics["chamfer_m"]
+        best = again if keep else first
+        retried = {"kept": "again" if keep else "first", "start": again.latent.label, "fit": again.fit_metrics,
+                   "poor_fit_reasons": again.reasons, "first_start": first.latent.label, "first_fit": first.fit_metrics,
+                   "first_poor_fit_reasons": first.reasons}
+    latent, detail_fit, avatar, fit_m, reasons = best.latent, best.detail_fit, best.avatar, best.fit_metrics, best.reasons
+    fitted_norm, normals_norm = best.fitted_norm, best.normals_norm
+    fitted_scan, normals_scan = to_scan(reg, fitted_norm, normals_norm)
     seconds["total"] = round(time.perf_counter() - start, 2)
     cpu["total"] = round(time.process_time() - cpu_start, 2)
     metrics = {
@@ -305,7 +335,7 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         # one thread; on a loaded machine the wall seconds above grow, these do not.
         "cpu_seconds": cpu,
         "latent": {"start": latent.label, "loss": round(latent.loss, 6), "code_sd": round(latent.code_sd, 3),
-                   "points": int(len(labelled.points)), "rounds": latent.history},
+                   "points": int(len(labelled.points)), "rounds": latent.history, "retry": retried},
         "registration": reg.metrics,
         "notices": list(scan.notices),
     }

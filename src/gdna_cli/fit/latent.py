@@ -130,6 +130,10 @@ class LatentFitConfig:
     # ours: ... or the fit is farther from the scan than the registered body alone by more than this (m) both ways
     # (on held-out seed 4321 with model v4, 7 of 20 fits were, by 1 to 21 mm: docs/runs/fit4321_v4b).
     poor_versus_body_m: float = 0.001
+    # ours: a poor fit (the reasons above) that started from a training code is fitted again from the prior mean
+    # alone, and the one of lower Chamfer distance to the scan is kept (issue 18: on held-out seed 4321, 3 of the
+    # 5 poor fits of v5-long started from one long-coat code and ran to the code bound)
+    retry_poor_from_mean: bool = True
     seed: int = 0
 
 
@@ -328,6 +332,7 @@ def data_loss(logits: torch.Tensor, labels: torch.Tensor, invalid: float) -> tup
 # --------------------------------------------------------------------------------------
 
 
+MEAN_LABEL = "prior mean"  # the start candidate at the prior's mean
 # ours: codes per generator call when ranking (oneDNN's batched convolutions: 18 ms a code at 8 against 29 ms one
 # at a time, cpu-small, 1 thread)
 RANK_BATCH = 8
@@ -360,7 +365,7 @@ def start_candidates(modelfile, model, x: torch.Tensor, labels: torch.Tensor, tr
     prior = tensor_prior(modelfile, x.device)
     mean = prior["mean"][None]
     codes = modelfile.train_latents["z_shape"].to(x.device)
-    names = ["prior mean"]
+    names = [MEAN_LABEL]
     eps = [torch.zeros(1, prior["scale"].numel(), device=x.device)]
     if config.nearest_codes > 0 and prior["scale"].numel() > 0:
         pool = torch.arange(len(codes), device=x.device)
