@@ -459,6 +459,10 @@ def test_cli_fit_and_eval_fit_on_a_dataset_folder(tmp_path, naked, dev_model_fil
     assert code == 0, out
     doc = json.loads((tmp_path / "e" / "fit_eval.json").read_text())
     assert doc["scans"] == 1 and set(doc["summary"]) == {"fit", "body_only", "seconds"}
+    metrics = json.loads((tmp_path / "e" / "a" / "metrics.json").read_text())
+    retried = metrics["latent"]["retry"] is not None
+    assert doc["fitted_again"] == ({"a": metrics["latent"]["retry"]["kept"]} if retried else {})
+    assert doc["per_scan"]["a"]["start"] == metrics["latent"]["start"]
     assert (tmp_path / "e" / "a" / "fitted.ply").is_file()
     again = run("eval", "fit", tmp_path / "data", "--model", dev_model_file, "--out", tmp_path / "e")
     assert again[0] == 0 and "body only" in again[1]

@@ -89,10 +89,13 @@ def run_fit_eval(req: FitEvalRequest, show_progress: bool = True) -> dict:
         "scans": len(per_scan),
         "skipped": counts["skipped"],
         "poor_fits": sorted(k for k, d in per_scan.items() if d["poor_fit"]),
+        # poor fits from a training code fitted again from the prior mean (LatentFitConfig.retry_poor_from_mean)
+        "fitted_again": {k: _retry(d)["kept"] for k, d in sorted(per_scan.items()) if _retry(d)},
         "summary": summarise(per_scan),
         "per_scan": {k: {"fit": d["fit"], "body_only": d["body_only"], "seconds": d["seconds"],
                          "cpu_seconds": d.get("cpu_seconds", {}), "poor_fit": d["poor_fit"],
-                         "poor_fit_reasons": d["poor_fit_reasons"]} for k, d in sorted(per_scan.items())},
+                         "poor_fit_reasons": d["poor_fit_reasons"], "start": d.get("latent", {}).get("start")}
+                     for k, d in sorted(per_scan.items())},
     }
     if req.out is not None:
         from gdna_cli.fileio import atomic_output
@@ -100,6 +103,11 @@ def run_fit_eval(req: FitEvalRequest, show_progress: bool = True) -> dict:
         with atomic_output(Path(req.out) / RESULT_NAME) as tmp:
             tmp.write_text(json.dumps(doc, indent=2) + "\n")
     return doc
+
+
+def _retry(metrics: dict) -> dict | None:
+    """A fit's second attempt from the prior mean (metrics.json latent.retry), None when there was none."""
+    return (metrics.get("latent") or {}).get("retry")
 
 
 def result_table(doc: dict):
@@ -124,4 +132,8 @@ def result_table(doc: dict):
     if reg is not None:
         table.add_row("seconds of the registration", "", "", f"{reg['mean']:.1f}", f"{reg['median']:.1f}")
     table.caption = (f"poor fits: {', '.join(doc['poor_fits'])}" if doc["poor_fits"] else "no poor fits")
+    again = doc.get("fitted_again") or {}
+    if again:
+        kept = sum(v == "again" for v in again.values())
+        table.caption += f"; fitted again from the prior mean: {len(again)} (the second fit kept for {kept})"
     return table
