@@ -1,4 +1,14 @@
-import json, glob, sys, numpy as np
+"""Per-scan table of a `gdna eval fit --out DIR` folder, with both attempts of fits retried from the prior mean.
+
+Usage: python per_scan.py DIR
+"""
+
+import glob
+import json
+import sys
+
+import numpy as np
+
 root = sys.argv[1]
 rows = []
 for f in sorted(glob.glob(f"{root}/s*/metrics.json")):
