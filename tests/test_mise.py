@@ -164,3 +164,17 @@ def test_grid_normals_fall_back_to_one_sided_differences_and_say_when_there_are_
     values[:] = np.arange(5, dtype=np.float32)[None, None, :] * -1.0  # a linear field decreasing along z
     np.testing.assert_allclose(grid_normals(values, np.array([[1.0, 3.0, 2.5], [4.0, 4.0, 4.0]])),
                                [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], atol=1e-6)  # also at the grid's far corner
+
+
+def test_flat_grid_unique_and_coords_match_numpy():
+    from gdna_cli.model.mise import _FlatGrid
+
+    grid = _FlatGrid((5, 7, 9))
+    rng = np.random.default_rng(0)
+    flat = rng.integers(0, grid.size, 1000)  # many repeats
+    np.testing.assert_array_equal(grid.unique(flat), np.unique(flat))
+    np.testing.assert_array_equal(grid.unique(flat[:1]), flat[:1])
+    idx = grid.coords(flat)
+    np.testing.assert_array_equal(idx, np.stack(np.unravel_index(flat, grid.shape), -1))
+    np.testing.assert_array_equal(grid.offsets(idx), flat)
+    np.testing.assert_array_equal(grid.axis_coord(flat, 1), idx[:, 1])

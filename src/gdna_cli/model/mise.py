@@ -186,6 +186,47 @@ def _evaluate_missing(values: np.ndarray, known: np.ndarray, pts: np.ndarray, ev
     known.reshape(-1)[flat] = True
 
 
+class _FlatGrid:
+    """The finest grid addressed by flat indices (C order): a point (i, j, k) is i s0 + j s1 + k. Cells are named by
+    their lower corner. One index per point keeps the tracking's lookups single takes from 1-D arrays."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        self.shape = shape
+        self.strides = np.array([shape[1] * shape[2], shape[2], 1], np.int64)
+        self.size = int(np.prod(shape))
+        self.values = np.full(self.size, np.nan, np.float32)
+        self.known = np.zeros(self.size, bool)
+        self._owner = np.empty(self.size, np.int32)  # scratch of :meth:`unique`; only entries written are read
+
+    def offsets(self, idx: np.ndarray) -> np.ndarray:
+        """Flat offsets of index offsets idx (..., 3)."""
+        return idx @ self.strides
+
+    def coords(self, flat: np.ndarray) -> np.ndarray:
+        """(N,) flat -> (N, 3) indices."""
+        return np.stack(np.unravel_index(flat, self.shape), -1)
+
+    def unique(self, flat: np.ndarray) -> np.ndarray:
+        """Sorted unique values of flat indices (N,): each index's last writer in the scratch names it once."""
+        order = np.arange(len(flat), dtype=np.int32)
+        self._owner[flat] = order
+        first = flat[self._owner[flat] == order]
+        first.sort()
+        return first
+
+    def evaluate_missing(self, flat: np.ndarray, evaluate) -> None:
+        """Evaluate the points flat (N,) (repeats allowed) not yet known, in place. evaluate(idx (K, 3)) -> (K,)."""
+        flat = flat[~self.known[flat]]
+        if len(flat) == 0:
+            return
+        flat = self.unique(flat)
+        self.values[flat] = evaluate(self.coords(flat))
+        self.known[flat] = True
+
+    def axis_coord(self, flat: np.ndarray, axis: int) -> np.ndarray:
+        return (flat // self.strides[axis]) % self.shape[axis]
+
+
 def _tracked_levels(evaluate, base_cells: np.ndarray, steps: int, fine_step: float, level: float,
                     distance_band: float | None, band_levels: int | None, lipschitz_band: float | None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -196,62 +237,55 @@ def _tracked_levels(evaluate, base_cells: np.ndarray, steps: int, fine_step: flo
     evaluated), the known mask and the (K, 3) evaluated finest cells (lower corners; every corner known).
     """
     stride = 2**steps
-    shape = tuple(int(n) * stride + 1 for n in base_cells)
-    values = np.full(shape, np.nan, np.float32)
-    known = np.zeros(shape, bool)
+    grid = _FlatGrid(tuple(int(n) * stride + 1 for n in base_cells))
     fine = functools.partial(evaluate, step=fine_step)
     coarse = np.stack(np.meshgrid(*[np.arange(n + 1) for n in base_cells], indexing="ij"), -1).reshape(-1, 3) * stride
-    _evaluate_missing(values, known, coarse, fine)
-    cells = np.stack(np.meshgrid(*[np.arange(n) for n in base_cells], indexing="ij"), -1).reshape(-1, 3) * stride
+    grid.evaluate_missing(grid.offsets(coarse), fine)
+    cells = grid.offsets(np.stack(np.meshgrid(*[np.arange(n) for n in base_cells], indexing="ij"), -1).reshape(-1, 3)
+                         * stride)
     for lvl in range(steps):
-        corner_vals = _at(values, cells[:, None, :] + _CORNERS[None] * stride)  # (M, 8), all known
+        corner_vals = grid.values[cells[:, None] + grid.offsets(_CORNERS * stride)]  # (M, 8), all known
         split, sign = _split(corner_vals, level, lvl, stride * fine_step, distance_band, band_levels, lipschitz_band)
         if not sign.any() and int(base_cells.max()) * 2**lvl < _WHOLE_SPLIT_CELLS:
             split = np.ones(len(cells), bool)  # nothing to follow yet: a coarse start that missed the surface
         parents, corner_vals, band_only = cells[split], corner_vals[split], ~sign[split]
         half = stride // 2
         # The 27 sub-points' values: exact where known, else the parent's trilinear interpolation.
-        sub = parents[:, None, :] + _SUBPOINTS[None] * half
-        predicted = np.where(known[tuple(sub.transpose(2, 0, 1))], _at(values, sub), corner_vals @ _TRILINEAR.T)
+        sub = parents[:, None] + grid.offsets(_SUBPOINTS * half)
+        predicted = np.where(grid.known[sub], grid.values[sub], corner_vals @ _TRILINEAR.T)
         child_in = predicted[:, _CHILD_CORNERS] > level  # (M, 8 children, 8 corners)
         keep = (child_in.any(2) != child_in.all(2)) | band_only[:, None]
-        frontier = (parents[:, None, :] + _CORNERS[None] * half)[keep]
-        done = np.zeros([int(n) * 2 ** (lvl + 1) for n in base_cells], bool)  # this level's cells
+        frontier = (parents[:, None] + grid.offsets(_CORNERS * half))[keep]
+        done = np.zeros(grid.size, bool)  # this level's cells, by lower corner
+        corners = grid.offsets(_CORNERS * half)
         reached = []
         while len(frontier):
-            done[tuple((frontier // half).T)] = True
+            done[frontier] = True
             reached.append(frontier)
-            _evaluate_missing(values, known, (frontier[:, None, :] + _CORNERS[None] * half).reshape(-1, 3), fine)
-            frontier = _surface_neighbours(values, frontier, done, half, level)
-        cells = np.concatenate(reached) if reached else np.zeros((0, 3), np.int64)
+            grid.evaluate_missing((frontier[:, None] + corners).reshape(-1), fine)
+            frontier = _surface_neighbours(grid, frontier, done, half, level)
+        cells = np.concatenate(reached) if reached else np.zeros(0, np.int64)
         stride = half
-    return values, known, cells
+    return grid.values.reshape(grid.shape), grid.known.reshape(grid.shape), grid.coords(cells)
 
 
-def _at(values: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """values at integer grid indices idx (..., 3) -> (...)."""
-    return values[tuple(np.moveaxis(idx, -1, 0))]
-
-
-def _surface_neighbours(values: np.ndarray, cells: np.ndarray, done: np.ndarray, size: int, level: float) -> np.ndarray:
-    """The face neighbours of cells (K, 3) (lower corners on the finest grid, edge ``size``, every corner known)
-    that are not ``done`` (indexed by cell) and share a face whose corners straddle the level. -> (L, 3) unique."""
-    inside = _at(values, cells[:, None, :] + _CORNERS[None] * size) > level  # (K, 8)
+def _surface_neighbours(grid: _FlatGrid, cells: np.ndarray, done: np.ndarray, size: int, level: float) -> np.ndarray:
+    """The face neighbours of cells (K,) (flat lower corners, edge ``size``, every corner known) that are not ``done``
+    (by lower corner) and share a face whose corners straddle the level. -> (L,) sorted unique."""
+    inside = grid.values[cells[:, None] + grid.offsets(_CORNERS * size)] > level  # (K, 8)
     mixed = inside.any(1) != inside.all(1)  # only a cell the surface crosses has such a face
     cells, inside = cells[mixed], inside[mixed]
     found = []
     for axis in range(3):
-        for direction, corners in ((1, _FACE_CORNERS[axis][1]), (-1, _FACE_CORNERS[axis][0])):
-            face = inside[:, corners]
-            nb = cells[face.any(1) != face.all(1)]
-            nb[:, axis] += direction * size
-            nb = nb[(nb[:, axis] >= 0) & (nb[:, axis] // size < done.shape[axis])]
-            found.append(nb[~done[tuple((nb // size).T)]])
+        coord = grid.axis_coord(cells, axis)
+        last = grid.shape[axis] - 1 - size  # the lower corner of the last cell along the axis
+        for direction, face_corners in ((1, _FACE_CORNERS[axis][1]), (-1, _FACE_CORNERS[axis][0])):
+            face = inside[:, face_corners]
+            crossed = (face.any(1) != face.all(1)) & (coord + direction * size >= 0) & (coord + direction * size <= last)
+            nb = cells[crossed] + direction * size * grid.strides[axis]
+            found.append(nb[~done[nb]])
     found = np.concatenate(found)
-    if len(found) == 0:
-        return found
-    flat = _unique_flat(found // size, done.shape)
-    return np.stack(np.unravel_index(flat, done.shape), -1) * size
+    return grid.unique(found) if len(found) else found
 
 
 def _mesh_cells(values: np.ndarray, known: np.ndarray, cells: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
@@ -380,19 +414,17 @@ def _point_gradient(values: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """Differences of the grid values at grid points idx (V, 3) along each axis -> (V, 3), in value units per cell:
     central where both neighbours are known, one-sided where one is, NaN where neither."""
     shape = np.array(values.shape)
-    centre = values[tuple(idx.T)].astype(np.float64)
+    flat_values = values.reshape(-1)
+    strides = np.array([shape[1] * shape[2], shape[2], 1], np.int64)
+    flat = idx @ strides
+    centre = flat_values[flat].astype(np.float64)
     out = np.full((len(idx), 3), np.nan)
     for axis in range(3):
-        up, down = idx.copy(), idx.copy()
-        up[:, axis] = np.minimum(idx[:, axis] + 1, shape[axis] - 1)
-        down[:, axis] = np.maximum(idx[:, axis] - 1, 0)
-        hi = np.where(up[:, axis] != idx[:, axis], values[tuple(up.T)], np.nan).astype(np.float64)
-        lo = np.where(down[:, axis] != idx[:, axis], values[tuple(down.T)], np.nan).astype(np.float64)
+        hi = np.where(idx[:, axis] < shape[axis] - 1, flat_values[np.minimum(flat + strides[axis], flat_values.size - 1)],
+                      np.nan).astype(np.float64)
+        lo = np.where(idx[:, axis] > 0, flat_values[np.maximum(flat - strides[axis], 0)], np.nan).astype(np.float64)
         has_hi, has_lo = np.isfinite(hi), np.isfinite(lo)
-        both, only_hi, only_lo = has_hi & has_lo, has_hi & ~has_lo, ~has_hi & has_lo
-        out[both, axis] = 0.5 * (hi[both] - lo[both])
-        out[only_hi, axis] = hi[only_hi] - centre[only_hi]
-        out[only_lo, axis] = centre[only_lo] - lo[only_lo]
+        out[:, axis] = np.where(has_hi & has_lo, 0.5 * (hi - lo), np.where(has_hi, hi - centre, centre - lo))
     return out
 
 
@@ -411,7 +443,7 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     face_label = labels[faces[:, 0]]
     best = np.bincount(face_label).argmax()
     keep_faces = faces[face_label == best]
-    used = np.unique(keep_faces)
+    used = np.flatnonzero(np.bincount(keep_faces.reshape(-1), minlength=n))  # sorted, as np.unique
     remap = np.full(n, -1, np.int64)
     remap[used] = np.arange(len(used))
     return vertices[used], remap[keep_faces]
