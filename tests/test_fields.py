@@ -190,3 +190,19 @@ def test_conv3x3_gradients_equal_conv3d(channels_last, batch):
     with torch.no_grad():  # the inference path (no autograd function)
         torch.testing.assert_close(conv3x3(x, weight, bias), F.conv3d(x, weight, bias, padding=1), atol=1e-4, rtol=1e-5)
         torch.testing.assert_close(conv3x3(x, weight, None), F.conv3d(x, weight, None, padding=1), atol=1e-4, rtol=1e-5)
+
+
+def test_softplus_without_a_graph_matches_torch():
+    from gdna_cli.model.nets.mlp import Softplus
+
+    act = Softplus(beta=100.0)
+    x = torch.cat([torch.linspace(-2, 2, 20001), torch.tensor([0.0, 0.2, -0.2, 1e-8, -1e-8, 50.0, -50.0])])
+    ref = torch.nn.functional.softplus(x.double(), 100.0)
+    with torch.no_grad():
+        fast = act(x)
+    assert fast.dtype == torch.float32
+    assert float((fast.double() - ref).abs().max()) < 2e-8  # torch's own float32 softplus is within 1.6e-8
+    xg = x.clone().requires_grad_(True)  # with a graph: torch's (its gradient is sigmoid(beta x))
+    act(xg).sum().backward()
+    torch.testing.assert_close(xg.grad, torch.sigmoid(100.0 * x))
+    assert act(x.bfloat16()).dtype == torch.bfloat16

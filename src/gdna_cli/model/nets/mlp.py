@@ -25,9 +25,27 @@ def encoded_size(frequencies: int) -> int:
     return 3 + 6 * frequencies
 
 
+class Softplus(nn.Softplus):
+    """``nn.Softplus`` (threshold 20), evaluated without a graph as relu(x) - log(sigmoid(beta |x|)) / beta.
+
+    The same function: log(1 + e^(beta x)) / beta = relu(x) + log(1 + e^(-beta |x|)) / beta, and
+    log(1 + e^-a) = -log(sigmoid(a)). Above the threshold sigmoid rounds to 1, so the result is x, as torch's.
+    torch's sigmoid kernel is faster than its exp, and its log than log1p: 1.53 against 2.04 ms for 8192 x 64
+    float32 on one Zen 3 core, within 7.7e-9 of float64 against F.softplus's 1.6e-8 (issue 21). Softplus is 68 %
+    of the skinning field's time, which the root search and every vertex's weights evaluate. Where a graph is
+    recorded, and for other dtypes, it is F.softplus.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (x.requires_grad and torch.is_grad_enabled()) or x.dtype not in (torch.float32, torch.float64):
+            return super().forward(x)
+        out = x.abs().mul_(self.beta).sigmoid_().log_().mul_(-1.0 / self.beta)
+        return out.add_(x.relu())
+
+
 def make_activation(name: str, softplus_beta: float) -> nn.Module:
     if name == "softplus":
-        return nn.Softplus(beta=softplus_beta)
+        return Softplus(beta=softplus_beta)
     if name == "relu":
         return nn.ReLU(inplace=True)  # on a fresh linear output: 4 ms of 29 per 4096 occupancy queries (issue 21)
     raise ValueError(f"unknown activation {name!r}")
