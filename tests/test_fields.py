@@ -196,11 +196,14 @@ def test_softplus_without_a_graph_matches_torch():
     from gdna_cli.model.nets.mlp import Softplus
 
     act = Softplus(beta=100.0)
-    x = torch.cat([torch.linspace(-2, 2, 20001), torch.tensor([0.0, 0.2, -0.2, 1e-8, -1e-8, 50.0, -50.0])])
+    from gdna_cli.model.nets.mlp import SOFTPLUS_PIECE
+
+    x = torch.cat([torch.linspace(-2, 2, SOFTPLUS_PIECE + 20001),  # two pieces
+                   torch.tensor([0.0, 0.2, -0.2, 1e-8, -1e-8, 50.0, -50.0])]).reshape(2, -1)
     ref = torch.nn.functional.softplus(x.double(), 100.0)
     with torch.no_grad():
         fast = act(x)
-    assert fast.dtype == torch.float32
+    assert fast.dtype == torch.float32 and fast.shape == x.shape
     assert float((fast.double() - ref).abs().max()) < 2e-8  # torch's own float32 softplus is within 1.6e-8
     xg = x.clone().requires_grad_(True)  # with a graph: torch's (its gradient is sigmoid(beta x))
     act(xg).sum().backward()

@@ -25,22 +25,32 @@ def encoded_size(frequencies: int) -> int:
     return 3 + 6 * frequencies
 
 
+# Elements per pass of Softplus's graph-free form: 1 MB of float32 stays in cache between its five passes (on
+# 221k x 64 elements, one pass over the whole tensor took 127 ms against F.softplus's 86; in pieces of this size 86).
+SOFTPLUS_PIECE = 262144
+
+
 class Softplus(nn.Softplus):
     """``nn.Softplus`` (threshold 20), evaluated without a graph as relu(x) - log(sigmoid(beta |x|)) / beta.
 
     The same function: log(1 + e^(beta x)) / beta = relu(x) + log(1 + e^(-beta |x|)) / beta, and
     log(1 + e^-a) = -log(sigmoid(a)). Above the threshold sigmoid rounds to 1, so the result is x, as torch's.
-    torch's sigmoid kernel is faster than its exp, and its log than log1p: 1.53 against 2.04 ms for 8192 x 64
-    float32 on one Zen 3 core, within 7.7e-9 of float64 against F.softplus's 1.6e-8 (issue 21). Softplus is 68 %
-    of the skinning field's time, which the root search and every vertex's weights evaluate. Where a graph is
-    recorded, and for other dtypes, it is F.softplus.
+    Its values stay normal, where F.softplus's exp(beta x) of a large negative x is a denormal: without
+    ``torch.set_flush_denormal`` (as in ``gdna sample``) F.softplus took 2.9 ms for 8192 x 64 float32 on one
+    Zen 3 core against 1.6 ms for this, with flushing 1.7 against 1.5 (issue 21). Softplus is most of the
+    skinning field's time, which the root search and every vertex's weights evaluate. Within 7.7e-9 of float64
+    (F.softplus: 1.6e-8). Where a graph is recorded, and for other dtypes, it is F.softplus.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (x.requires_grad and torch.is_grad_enabled()) or x.dtype not in (torch.float32, torch.float64):
             return super().forward(x)
-        out = x.abs().mul_(self.beta).sigmoid_().log_().mul_(-1.0 / self.beta)
-        return out.add_(x.relu())
+        flat = x.reshape(-1)
+        out = torch.empty_like(flat)
+        for start in range(0, flat.numel(), SOFTPLUS_PIECE):
+            piece, into = flat[start : start + SOFTPLUS_PIECE], out[start : start + SOFTPLUS_PIECE]
+            torch.abs(piece, out=into).mul_(self.beta).sigmoid_().log_().mul_(-1.0 / self.beta).add_(piece.relu())
+        return out.view(x.shape)
 
 
 def make_activation(name: str, softplus_beta: float) -> nn.Module:
