@@ -348,8 +348,37 @@ def geman_mcclure(d: torch.Tensor, sigma: float) -> torch.Tensor:
     return d2 / (d2 + sigma * sigma)
 
 
+# Threads for the registration's KD-tree work (scipy releases the GIL in it). The torch side stays on one thread
+# (fit.full, cli: small batched tensors, as fast on one), but the trees and queries, 45 % of a registration on one
+# thread, run two at a time: 36 -> 31 s on a scan of the held-out set, the same fit. A scipy ``workers`` argument
+# was slower (42 s): it starts threads per call, and the calls are many and small.
+KD_THREADS = 2
+
+
+@functools.lru_cache(maxsize=1)
+def _kd_pool():
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(KD_THREADS, thread_name_prefix="gdna-kdtree")
+
+
 def nearest(query: np.ndarray, tree) -> np.ndarray:
+    """Index of each query point's nearest neighbour in ``tree`` (one thread)."""
     return tree.query(query, k=1, workers=1)[1]
+
+
+def nearest_split(query: np.ndarray, tree) -> np.ndarray:
+    """:func:`nearest` with the queries split over the KD threads (each answer does not depend on the split)."""
+    parts = np.array_split(query, KD_THREADS)
+    return np.concatenate(list(_kd_pool().map(lambda q: nearest(q, tree), parts)))
+
+
+def nearest_each(query: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(B, M) index of each query point's nearest neighbour among each set of points (B, n, 3); a tree per set, the
+    sets spread over the KD threads."""
+    from scipy.spatial import cKDTree
+
+    return np.stack(list(_kd_pool().map(lambda p: nearest(query, cKDTree(p)), points)))
 
 
 @dataclasses.dataclass
@@ -571,25 +600,22 @@ def stage_losses(problem: Problem, config: RegistrationConfig, stage: StageConfi
                  tip_pts: torch.Tensor | None = None) -> torch.Tensor:
     """(B,) loss of every hypothesis. pts: (B, n, 3) body points; scan_sub: (M, 3) scan samples;
     tip_pts: (B, E, 3) the body's tips (with stage.weight_tips > 0 and scan tips found)."""
-    from scipy.spatial import cKDTree
 
     b, n, _ = pts.shape
     if stage.grid_distance:
         d_bs = grid_distance(problem, pts)
     else:
-        nn = torch.from_numpy(nearest(pts.detach().reshape(-1, 3).numpy(), scan_tree)).reshape(b, n)
+        nn = torch.from_numpy(nearest_split(pts.detach().reshape(-1, 3).numpy(), scan_tree)).reshape(b, n)
         d_bs = (pts - problem.points[nn]).norm(dim=-1)  # (B, n)
     w = inside_weight(problem, pts.detach())
     sig_out = stage.sigma * config.outside_sigma_factor
     body_term = (config.weight_outside * (1 - w) * geman_mcclure(d_bs, sig_out)
                  + config.weight_inside * w * geman_mcclure(d_bs, stage.sigma)).mean(1)
-    sb = []
-    sub = scan_sub.numpy()
-    for i in range(b):
-        idx = torch.from_numpy(nearest(sub, cKDTree(pts[i].detach().numpy())))
-        d = (scan_sub - pts[i, idx]).norm(dim=-1)
-        sb.append(geman_mcclure(d, stage.sigma * config.scan_sigma_factor).mean())
-    scan_term = config.weight_scan_to_body * torch.stack(sb)
+    sub, body_np = scan_sub.numpy(), pts.detach().numpy()
+    idx = torch.from_numpy(nearest_each(sub, body_np))  # (B, M)
+    rows = (idx + n * torch.arange(b)[:, None]).reshape(-1)  # into the (B n, 3) points
+    d = (scan_sub[None] - pts.reshape(-1, 3).index_select(0, rows).reshape(b, -1, 3)).norm(dim=-1)  # (B, M) at once
+    scan_term = config.weight_scan_to_body * geman_mcclure(d, stage.sigma * config.scan_sigma_factor).mean(1)
     total = body_term + scan_term + pose_prior(state, config, priors)
     if tip_pts is not None:
         total = total + stage.weight_tips * tips_term(tip_pts, problem.tips, config.tip_sigma, config.tip_tolerance)
