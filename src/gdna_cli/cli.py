@@ -355,8 +355,8 @@ def _fit_body_only(scan: Path, out: Path | None, units: str, up: str, front: str
     """gdna fit --body-only: the registration alone."""
     import torch
 
-    # The registration is bound by KD-tree queries and small batched tensors: one thread is as
-    # fast and leaves the other cores to the user (measured with py-spy on the 2-core machine).
+    # The registration's torch side is small batched tensors: one thread is as fast (measured with py-spy on the
+    # 2-core machine); its KD-tree work runs on fit.register.KD_THREADS threads of its own.
     torch.set_num_threads(1)
     from gdna_cli.fit.command import check_output_dir, register_folder, register_scan, write_registration
 
