@@ -1,7 +1,7 @@
 """Benchmark one stage-one training step of cpu-small: this tree against a baseline commit, side by side.
 
 Usage: python benchmarks/train_step.py [DATA] [--steps 10] [--warmup 2] [--threads 2]
-       [--checkpoint RUN/checkpoint.pt] [--baseline REV | --no-baseline] [--bf16]
+       [--checkpoint RUN/checkpoint.pt] [--baseline REV | --no-baseline] [--bf16] [--grid-band M]
 
 Batch 8 scans x 2250 posed points (2000 near + 250 uniform), the full step: skinning grid,
 root search, implicit correction, occupancy, auxiliaries, warp loss, backward, clipping and
@@ -125,6 +125,8 @@ def main() -> None:
     ap.add_argument("--baseline", default=BASELINE, help=f"git revision to compare against (default {BASELINE})")
     ap.add_argument("--no-baseline", action="store_true", help="time the current tree only")
     ap.add_argument("--bf16", action="store_true", help="also time the current step under bfloat16 autocast")
+    ap.add_argument("--grid-band", type=float, default=0.0,
+                    help="also time the current step with train.skinning_grid_band at this many m (experimental)")
     args = ap.parse_args()
 
     import torch
@@ -183,6 +185,9 @@ def main() -> None:
         if args.bf16:
             bf16 = dataclasses.replace(config, train=dataclasses.replace(t, bf16_autocast=True))
             variants.append(("current bf16", current, bf16))
+        if args.grid_band > 0:
+            banded = dataclasses.replace(config, train=dataclasses.replace(t, skinning_grid_band=args.grid_band))
+            variants.append((f"current band {args.grid_band:g} m", current, banded))
         runners = [Runner(name, tree, weights, targets, cfg, optimizer_state, body.num_bones, dataset.num_scans,
                           body.bone_names) for name, tree, cfg in variants]
         for i, data_batch in enumerate(batches[: args.warmup + args.steps]):

@@ -412,3 +412,37 @@ def test_broyden_in_chunks_on_threads_gives_the_roots_of_one_run():
             assert torch.equal(a, b)
         assert parts[3] == whole[3]
     assert whole[1].float().mean() > 0.99  # the toy problem converges: the comparison is of real roots
+
+
+def test_banded_skinning_grid_matches_the_whole_grid_in_the_band():
+    import numpy as np
+
+    from gdna_cli.model.deformer import build_skinning_grid, stack_bands, voxel_band
+    from gdna_cli.model.grids import grid_points
+
+    torch.manual_seed(0)
+    box_min, box_max, shape = torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0]), (6, 5, 4)
+    lin = torch.nn.Linear(3, 4)
+
+    def weights_fn(x, subject):
+        return torch.softmax(lin(x) + subject[:, None].float(), -1)
+
+    transforms = torch.eye(4).repeat(2, 4, 1, 1)
+    transforms[1, :, :3, 3] = torch.randn(4, 3)
+    grid = grid_points(box_min, box_max, shape).numpy()
+    bodies = [np.array([[0.5, 0.2, -0.3]]), np.array([[-0.6, 0.0, 0.4], [-0.2, 0.1, 0.5]])]
+    bands = [voxel_band(grid, v, 0.8) for v in bodies]
+    with torch.no_grad():
+        whole = build_skinning_grid(weights_fn, transforms, box_min, box_max, shape)
+        banded = build_skinning_grid(weights_fn, transforms, box_min, box_max, shape,
+                                     stack_bands(bands, len(grid), torch.device("cpu")))
+        everything = build_skinning_grid(weights_fn, transforms, box_min, box_max, shape,
+                                         stack_bands([voxel_band(grid, v, 10.0) for v in bodies], len(grid),
+                                                     torch.device("cpu")))
+    torch.testing.assert_close(everything.blended, whole.blended)
+    for i, (rows, source) in enumerate(bands):
+        assert 0 < len(rows) < len(grid)
+        flat_w, flat_banded = whole.weights[i].reshape(4, -1), banded.weights[i].reshape(4, -1)
+        torch.testing.assert_close(flat_banded[:, rows], flat_w[:, rows])  # in the band: the field's own weights
+        torch.testing.assert_close(flat_banded, flat_w[:, source])  # elsewhere: the nearest band voxel's
+        assert (source[rows] == rows).all()

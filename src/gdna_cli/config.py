@@ -215,6 +215,10 @@ class TrainConfig:
     seed: int = 0
     workers: int = 0  # DataLoader workers
     bf16_autocast: bool = False  # ours: generator and occupancy net under bfloat16 autocast (benchmarks/train_step.py)
+    # Ours (issue 17, experimental): the per-step skinning grid's field evaluated only at voxels within this many
+    # m of each scan's canonical body, the others taking their nearest such voxel's weights (0: every voxel).
+    # 20 cm: a quarter of the voxels, the grid build 0.32 -> 0.10 s for 8 subjects (docs/runs/grid-band-2026-12-18).
+    skinning_grid_band: float = 0.0
     eval_points: int = 20_000  # held-out posed query points per scan for posed IoU
     # Ours: the model file and metrics come from an exponential moving average of the weights
     # with this decay per step (0 = the raw weights of the last step, as the reference).

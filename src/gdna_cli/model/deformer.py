@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -174,18 +175,53 @@ def chunked_rows(fn: WeightsFn, x: torch.Tensor, subject: torch.Tensor, chunk: i
     return torch.cat([fn(x[i : i + chunk], subject[i : i + chunk]) for i in range(0, len(x), chunk)])
 
 
+@dataclasses.dataclass
+class GridBand:
+    """The voxels of a batch's skinning grids at which the field is evaluated: rows (K,) into the (B G) voxels, and
+    for every voxel the evaluated one it takes its weights from, source (B G,)."""
+
+    rows: torch.Tensor
+    source: torch.Tensor
+
+
+def voxel_band(grid: np.ndarray, vertices: np.ndarray, band: float) -> tuple[np.ndarray, np.ndarray]:
+    """The voxels within ``band`` of a body (at least the nearest one), and each voxel's nearest of them.
+
+    grid: (G, 3) voxel centres; vertices: (V, 3) the subject's canonical body -> rows (K,), source (G,)."""
+    from scipy.spatial import cKDTree
+
+    distance = cKDTree(vertices).query(grid)[0]
+    rows = np.flatnonzero(distance < band)
+    if len(rows) == 0:
+        rows = np.array([int(distance.argmin())])
+    return rows, rows[cKDTree(grid[rows]).query(grid)[1]]
+
+
+def stack_bands(bands: list[tuple[np.ndarray, np.ndarray]], voxels: int, device: torch.device) -> GridBand:
+    """One GridBand for a batch from its subjects' :func:`voxel_band` (each over ``voxels`` voxels)."""
+    rows = np.concatenate([r + i * voxels for i, (r, _) in enumerate(bands)])
+    source = np.concatenate([s + i * voxels for i, (_, s) in enumerate(bands)])
+    return GridBand(torch.from_numpy(rows).to(device), torch.from_numpy(source).to(device))
+
+
 def build_skinning_grid(
-    weights_fn: WeightsFn, transforms: torch.Tensor, box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, int, int]
+    weights_fn: WeightsFn, transforms: torch.Tensor, box_min: torch.Tensor, box_max: torch.Tensor, shape: tuple[int, int, int],
+    band: GridBand | None = None,
 ) -> SkinningGrid:
     """Evaluate the skinning field on a grid once per subject and precompute blended transforms.
 
-    transforms: (B, J, 4, 4); box: (3,) corners; shape: (D, H, W) voxels along z, y, x.
+    transforms: (B, J, 4, 4); box: (3,) corners; shape: (D, H, W) voxels along z, y, x. band: evaluate the
+    field only at band.rows, every other voxel taking its source voxel's weights (None: at every voxel).
     """
     b = transforms.shape[0]
     pts = grid_points(box_min, box_max, shape)  # (G, 3)
     g = len(pts)
     subject = torch.arange(b, device=pts.device).repeat_interleave(g)
-    w = chunked_rows(weights_fn, pts.repeat(b, 1), subject)  # (B*G, J)
+    if band is None:
+        w = chunked_rows(weights_fn, pts.repeat(b, 1), subject)  # (B*G, J)
+    else:
+        evaluated = chunked_rows(weights_fn, pts.repeat(b, 1)[band.rows], subject[band.rows])
+        w = evaluated.new_zeros(b * g, evaluated.shape[1]).index_copy_(0, band.rows, evaluated)[band.source]
     blended = blend_rows(w, transforms, subject).reshape(b, g, 12)
     w = w.reshape(b, g, -1)
     to_grid = lambda t: t.transpose(1, 2).reshape(b, t.shape[-1], *shape).contiguous()  # noqa: E731

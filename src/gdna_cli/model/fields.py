@@ -130,12 +130,13 @@ class GDNAModel(nn.Module):
     # -- posed queries -------------------------------------------------------------------
     def posed_occupancy(
         self, x_posed: torch.Tensor, transforms: torch.Tensor, betas: torch.Tensor, z_shape: torch.Tensor,
-        volume: torch.Tensor, with_gradients: bool = True, bf16: bool = False,
+        volume: torch.Tensor, with_gradients: bool = True, bf16: bool = False, grid_band: deformer.GridBand | None = None,
     ) -> PosedQuery:
         """Occupancy of posed points: the max over valid canonical roots (SNARF/gDNA).
 
         x_posed: (B, N, 3); transforms: (B, J, 4, 4) canonical -> posed; betas: (B, 6); z_shape: (B, Z).
-        ``bf16`` runs the occupancy network under bfloat16 autocast (the root search stays float32).
+        ``bf16`` runs the occupancy network under bfloat16 autocast (the root search stays float32). ``grid_band``:
+        the skinning grid's field evaluated near the bodies only (:func:`deformer.build_skinning_grid`).
 
         With gradients, the max passes its gradient to one candidate per point: the roots of
         points with several distinct roots are evaluated first without gradients to find it,
@@ -147,7 +148,8 @@ class GDNAModel(nn.Module):
         """
         weights_fn = self.weights_fn(betas, z_shape)
         with torch.no_grad():
-            grid = deformer.build_skinning_grid(weights_fn, transforms, self.box_min, self.box_max, self.config.skinning_grid)
+            grid = deformer.build_skinning_grid(weights_fn, transforms, self.box_min, self.box_max, self.config.skinning_grid,
+                                                grid_band)
             roots = deformer.search_roots(x_posed, transforms, self.init_bones, deformer.grid_blended_fn(grid), self.broyden)
         b, n, k, _ = roots.x.shape
         unique = deformer.unique_roots(roots.x, roots.valid, self.config.duplicate_root_tol)  # (B, N, K)

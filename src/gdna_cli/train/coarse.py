@@ -26,8 +26,10 @@ from gdna_cli.model.targets import BodyTargets
 # --------------------------------------------------------------------------------------
 
 
-def step_losses(core, batch: dict, targets: BodyTargets, config: Config, step: int, generator: torch.Generator) -> dict:
-    """All stage-one losses for one batch at a step (0-based).
+def step_losses(core, batch: dict, targets: BodyTargets, config: Config, step: int, generator: torch.Generator,
+                grid_band=None) -> dict:
+    """All stage-one losses for one batch at a step (0-based). grid_band: the batch's skinning-grid band
+    (:class:`StageOneLoss`; None: the whole grid).
 
     batch: "index" (B,), "betas" (B, 6), "bone_transforms" (B, J, 4, 4), "points" (B, N, 3),
     "occupancy" (B, N). Returns a dict of scalar tensors incl. 'total' and 'valid_roots' (the
@@ -36,7 +38,7 @@ def step_losses(core, batch: dict, targets: BodyTargets, config: Config, step: i
     t = config.train
     index = batch["index"]
     betas = batch["betas"]
-    losses, found, z, volume = occupancy_loss(core, batch, targets, t.bf16_autocast)
+    losses, found, z, volume = occupancy_loss(core, batch, targets, t.bf16_autocast, grid_band)
     total = t.w_occupancy * losses["occupancy"]
     if step < t.aux_steps:
         losses.update(auxiliary_losses(core, targets, index, betas, z, volume))
@@ -52,7 +54,7 @@ def step_losses(core, batch: dict, targets: BodyTargets, config: Config, step: i
     return losses
 
 
-def occupancy_loss(core, batch: dict, targets: BodyTargets, bf16: bool
+def occupancy_loss(core, batch: dict, targets: BodyTargets, bf16: bool, grid_band=None
                    ) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Posed occupancy BCE over the points with a valid root.
 
@@ -66,7 +68,7 @@ def occupancy_loss(core, batch: dict, targets: BodyTargets, bf16: bool
     z = core.z_shape(index)
     with torch.autocast(betas.device.type, dtype=torch.bfloat16, enabled=bf16):
         volume = core.features(z).float()
-    query = core.posed_occupancy(batch["points"], transforms, betas, z, volume, bf16=bf16)
+    query = core.posed_occupancy(batch["points"], transforms, betas, z, volume, bf16=bf16, grid_band=grid_band)
     found = query.roots.valid.any(-1)
     losses = {"occupancy": F.binary_cross_entropy_with_logits(query.logits[found], batch["occupancy"][found])}
     return losses, found, z, volume
@@ -116,9 +118,28 @@ class StageOneLoss(torch.nn.Module):
         self.targets = targets
         self.config = config
         self.generator = generator
+        self.bands = scan_grid_bands(core, targets, config.train.skinning_grid_band)
 
     def forward(self, batch: dict, step: int) -> dict:
-        return step_losses(self.core, batch, self.targets, self.config, step, self.generator)
+        band = None
+        if self.bands is not None:
+            from gdna_cli.model.deformer import stack_bands
+
+            band = stack_bands([self.bands[int(i)] for i in batch["index"]], self.bands[0][1].shape[0],
+                               batch["points"].device)
+        return step_losses(self.core, batch, self.targets, self.config, step, self.generator, band)
+
+
+def scan_grid_bands(core, targets: BodyTargets, band: float) -> list | None:
+    """Per training scan, the skinning grid's voxels within ``band`` m of its canonical body and each voxel's nearest
+    of them (deformer.voxel_band); None for band 0 (the whole grid)."""
+    if band <= 0:
+        return None
+    from gdna_cli.model.deformer import voxel_band
+    from gdna_cli.model.grids import grid_points
+
+    grid = grid_points(core.box_min, core.box_max, core.config.skinning_grid).cpu().numpy()
+    return [voxel_band(grid, v.cpu().numpy(), band) for v in targets.body_vertices]
 
 
 # --------------------------------------------------------------------------------------
