@@ -1,5 +1,6 @@
-"""Experiment (issue 17, not in the product): the skinning grid evaluated only within BAND m of each subject's
-canonical body, every other voxel taking its nearest evaluated voxel's weights, against the whole grid.
+"""Experiment (issue 17; the product's option train.skinning_grid_band): the skinning grid evaluated only within
+BAND m of each subject's canonical body, every other voxel taking its nearest evaluated voxel's weights
+(deformer.voxel_band, build_skinning_grid's band), against the whole grid.
 
 Run from the repository root: python docs/runs/grid-band-2026-12-18/band.py 0.2
 The default model's first 8 training subjects, posed by 8 frames of "walk"; 2000 points near each body (3 cm noise)
@@ -13,9 +14,7 @@ from __future__ import annotations
 import sys
 import time
 
-import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from gdna_cli.body import load_body_model
 from gdna_cli.formats.modelfile import load_model_file
@@ -25,37 +24,6 @@ from gdna_cli.model.grids import grid_points
 
 SUBJECTS = 8
 NEAR, UNIFORM = 2000, 250
-
-
-def band_maps(body, betas: torch.Tensor, pts: np.ndarray, band: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rows of the (B G) grid points to evaluate, and for every row the evaluated row it takes its weights from."""
-    g, sel, src = len(pts), [], []
-    for i in range(len(betas)):
-        v = body.canonical_vertices(betas[i : i + 1])[0].numpy()
-        idx = np.flatnonzero(cKDTree(v).query(pts)[0] < band)
-        nearest = idx[cKDTree(pts[idx]).query(pts)[1]]
-        sel.append(torch.from_numpy(idx + i * g))
-        src.append(torch.from_numpy(nearest + i * g))
-    return torch.cat(sel), torch.cat(src)
-
-
-def band_grid(weights_fn, transforms, box_min, box_max, shape, maps) -> deformer.SkinningGrid:
-    """deformer.build_skinning_grid with the field evaluated at the rows ``maps`` selects only."""
-    sel, src = maps
-    b = transforms.shape[0]
-    pts = grid_points(box_min, box_max, shape)
-    g = len(pts)
-    rows, subject = pts.repeat(b, 1), torch.arange(b).repeat_interleave(g)
-    w_sel = deformer.chunked_rows(weights_fn, rows[sel], subject[sel])
-    w = torch.zeros(b * g, w_sel.shape[1])
-    w[sel] = w_sel
-    w = w[src]
-    blended = deformer.blend_rows(w, transforms, subject).reshape(b, g, 12)
-
-    def to_grid(t: torch.Tensor) -> torch.Tensor:
-        return t.transpose(1, 2).reshape(b, t.shape[-1], *shape).contiguous()
-
-    return deformer.SkinningGrid(to_grid(blended), to_grid(w.reshape(b, g, -1)), box_min, box_max)
 
 
 def main() -> None:
@@ -69,12 +37,10 @@ def main() -> None:
     rot = torch.from_numpy(load_pose("walk", rig=mf.rig).rotvec[::4][:SUBJECTS]).float()
     gen = torch.Generator().manual_seed(0)
     shape = model.config.skinning_grid
-    maps = band_maps(body, betas, grid_points(model.box_min, model.box_max, shape).numpy(), band)
-    whole_build = deformer.build_skinning_grid
-
-    def banded(weights_fn, transforms, box_min, box_max, grid_shape):
-        return band_grid(weights_fn, transforms, box_min, box_max, grid_shape, maps)
-
+    grid = grid_points(model.box_min, model.box_max, shape).numpy()
+    bands = [deformer.voxel_band(grid, body.canonical_vertices(betas[i : i + 1])[0].numpy(), band)
+             for i in range(SUBJECTS)]
+    maps = deformer.stack_bands(bands, len(grid), torch.device("cpu"))
     with torch.no_grad():
         rest = body.rest(betas)
         transforms = body.bone_transforms(rest.joints, rot) @ torch.linalg.inv(body.canonical_transforms(rest.joints))
@@ -85,16 +51,16 @@ def main() -> None:
         x = torch.cat([near, lo + (hi - lo) * torch.rand(SUBJECTS, UNIFORM, 3, generator=gen)], 1)
         volume = model.features(z)
         logits, seconds = {}, {}
-        for name, build in (("whole", whole_build), ("band", banded)) * 2:
+        for name, grid_band in (("whole", None), ("band", maps)) * 2:
             start = time.perf_counter()
-            build(model.weights_fn(betas, z), transforms, model.box_min, model.box_max, shape)
+            deformer.build_skinning_grid(model.weights_fn(betas, z), transforms, model.box_min, model.box_max, shape,
+                                         grid_band)
             seconds[name] = time.perf_counter() - start
-            deformer.build_skinning_grid = build
-            logits[name] = model.posed_occupancy(x, transforms, betas, z, volume, with_gradients=False).logits
-        deformer.build_skinning_grid = whole_build
+            logits[name] = model.posed_occupancy(x, transforms, betas, z, volume, with_gradients=False,
+                                                 grid_band=grid_band).logits
     a, b = logits["whole"], logits["band"]
     agree = (a > 0) == (b > 0)
-    print(f"band {band} m: evaluated {len(maps[0]) / len(maps[1]) * 100:.1f} % of the grid; build {seconds['whole']:.3f} s "
+    print(f"band {band} m: evaluated {len(maps.rows) / len(maps.source) * 100:.1f} % of the grid; build {seconds['whole']:.3f} s "
           f"whole, {seconds['band']:.3f} s band; sign agreement near {agree[:, :NEAR].float().mean():.5f}, uniform "
           f"{agree[:, NEAR:].float().mean():.5f}; |logit difference| > 0.01 for {((a - b).abs() > 0.01).float().mean():.4f}")
 

@@ -600,7 +600,6 @@ def stage_losses(problem: Problem, config: RegistrationConfig, stage: StageConfi
                  tip_pts: torch.Tensor | None = None) -> torch.Tensor:
     """(B,) loss of every hypothesis. pts: (B, n, 3) body points; scan_sub: (M, 3) scan samples;
     tip_pts: (B, E, 3) the body's tips (with stage.weight_tips > 0 and scan tips found)."""
-
     b, n, _ = pts.shape
     if stage.grid_distance:
         d_bs = grid_distance(problem, pts)

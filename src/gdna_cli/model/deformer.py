@@ -178,7 +178,7 @@ def chunked_rows(fn: WeightsFn, x: torch.Tensor, subject: torch.Tensor, chunk: i
 @dataclasses.dataclass
 class GridBand:
     """The voxels of a batch's skinning grids at which the field is evaluated: rows (K,) into the (B G) voxels, and
-    for every voxel the evaluated one it takes its weights from, source (B G,)."""
+    for every voxel the evaluated one it takes its weights from, source (B G,) as positions in ``rows``."""
 
     rows: torch.Tensor
     source: torch.Tensor
@@ -200,7 +200,7 @@ def voxel_band(grid: np.ndarray, vertices: np.ndarray, band: float) -> tuple[np.
 def stack_bands(bands: list[tuple[np.ndarray, np.ndarray]], voxels: int, device: torch.device) -> GridBand:
     """One GridBand for a batch from its subjects' :func:`voxel_band` (each over ``voxels`` voxels)."""
     rows = np.concatenate([r + i * voxels for i, (r, _) in enumerate(bands)])
-    source = np.concatenate([s + i * voxels for i, (_, s) in enumerate(bands)])
+    source = np.searchsorted(rows, np.concatenate([s + i * voxels for i, (_, s) in enumerate(bands)]))  # rows: sorted
     return GridBand(torch.from_numpy(rows).to(device), torch.from_numpy(source).to(device))
 
 
@@ -220,8 +220,7 @@ def build_skinning_grid(
     if band is None:
         w = chunked_rows(weights_fn, pts.repeat(b, 1), subject)  # (B*G, J)
     else:
-        evaluated = chunked_rows(weights_fn, pts.repeat(b, 1)[band.rows], subject[band.rows])
-        w = evaluated.new_zeros(b * g, evaluated.shape[1]).index_copy_(0, band.rows, evaluated)[band.source]
+        w = chunked_rows(weights_fn, pts[band.rows % g], band.rows // g)[band.source]
     blended = blend_rows(w, transforms, subject).reshape(b, g, 12)
     w = w.reshape(b, g, -1)
     to_grid = lambda t: t.transpose(1, 2).reshape(b, t.shape[-1], *shape).contiguous()  # noqa: E731

@@ -186,13 +186,18 @@ def _evaluate_missing(values: np.ndarray, known: np.ndarray, pts: np.ndarray, ev
     known.reshape(-1)[flat] = True
 
 
+def _c_strides(shape: tuple[int, ...]) -> np.ndarray:
+    """Flat-index strides (3,) of a C-ordered 3D grid: point (i, j, k) is at i s0 + j s1 + k."""
+    return np.array([shape[1] * shape[2], shape[2], 1], np.int64)
+
+
 class _FlatGrid:
     """The finest grid addressed by flat indices (C order): a point (i, j, k) is i s0 + j s1 + k. Cells are named by
     their lower corner. One index per point keeps the tracking's lookups single takes from 1-D arrays."""
 
     def __init__(self, shape: tuple[int, ...]):
         self.shape = shape
-        self.strides = np.array([shape[1] * shape[2], shape[2], 1], np.int64)
+        self.strides = _c_strides(shape)
         self.size = int(np.prod(shape))
         self.values = np.full(self.size, np.nan, np.float32)
         self.known = np.zeros(self.size, bool)
@@ -255,9 +260,9 @@ def _tracked_levels(evaluate, base_cells: np.ndarray, steps: int, fine_step: flo
         predicted = np.where(grid.known[sub], grid.values[sub], corner_vals @ _TRILINEAR.T)
         child_in = predicted[:, _CHILD_CORNERS] > level  # (M, 8 children, 8 corners)
         keep = (child_in.any(2) != child_in.all(2)) | band_only[:, None]
-        frontier = (parents[:, None] + grid.offsets(_CORNERS * half))[keep]
-        done = np.zeros(grid.size, bool)  # this level's cells, by lower corner
         corners = grid.offsets(_CORNERS * half)
+        frontier = (parents[:, None] + corners)[keep]
+        done = np.zeros(grid.size, bool)  # this level's cells, by lower corner
         reached = []
         while len(frontier):
             done[frontier] = True
@@ -415,7 +420,7 @@ def _point_gradient(values: np.ndarray, idx: np.ndarray) -> np.ndarray:
     central where both neighbours are known, one-sided where one is, NaN where neither."""
     shape = np.array(values.shape)
     flat_values = values.reshape(-1)
-    strides = np.array([shape[1] * shape[2], shape[2], 1], np.int64)
+    strides = _c_strides(values.shape)
     flat = idx @ strides
     centre = flat_values[flat].astype(np.float64)
     out = np.full((len(idx), 3), np.nan)
