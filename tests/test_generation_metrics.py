@@ -158,6 +158,38 @@ def test_pca_draws_stay_in_the_span_and_respect_the_truncation():
     np.testing.assert_array_equal(draw_latent(prior, sample_rng(3, 4), 1.0), draw_latent(prior, sample_rng(3, 4), 1.0))
 
 
+def test_code_mixture_keeps_the_codes_covariance_and_draws_near_them():
+    from gdna_cli.inference import draw_latent, sample_rng
+    from gdna_cli.model.prior import code_mixture_from_codes, latent_prior_from_codes, prior_covariance
+
+    codes = torch.randn(12, 8, generator=torch.Generator().manual_seed(2)) * torch.linspace(0.5, 2.0, 8)
+    wide = code_mixture_from_codes(codes, bandwidth=0.5)
+    pca = latent_prior_from_codes(codes)
+    assert wide["kind"] == "code-mixture" and all(torch.equal(wide[k], pca[k]) for k in ("mean", "basis", "scale"))
+    # the whitened codes map back onto the codes
+    back = wide["mean"].double() + (wide["whitened"].double() * wide["scale"].double()) @ wide["basis"].double()
+    np.testing.assert_allclose(back, codes.double(), atol=1e-4)
+    draws = np.stack([draw_latent(wide, sample_rng(0, k), None) for k in range(6000)])
+    # the shrinkage keeps the mean and covariance of the codes (the PCA Gaussian's), within sampling error
+    cov = prior_covariance(pca).numpy()
+    np.testing.assert_allclose(np.cov(draws, rowvar=False), cov, atol=0.08 * np.abs(cov).max())
+    np.testing.assert_allclose(draws.mean(0), codes.mean(0).numpy(), atol=0.1)
+    # a narrow kernel draws about a training code: each draw's nearest code is far nearer than the codes' spacing
+    narrow = code_mixture_from_codes(codes, bandwidth=0.05)
+    near = np.stack([draw_latent(narrow, sample_rng(1, k), None) for k in range(200)])
+    to_code = np.linalg.norm(near[:, None] - codes.numpy()[None], axis=2)
+    spacing = np.linalg.norm(codes.numpy()[:, None] - codes.numpy()[None], axis=2)
+    assert to_code.min(1).max() < 0.2 * spacing[spacing > 0].min()
+    # the truncation bounds every whitened coordinate of the draw, also for codes beyond it
+    assert wide["whitened"].abs().max() > 1.0
+    basis, scale, mean = (wide[k].numpy().astype(np.float64) for k in ("basis", "scale", "mean"))
+    u = np.stack([(draw_latent(wide, sample_rng(2, k), 0.7) - mean) @ basis.T / scale for k in range(300)])
+    assert np.abs(u).max() <= 0.7 + 1e-4
+    np.testing.assert_array_equal(draw_latent(wide, sample_rng(3, 4), 1.0), draw_latent(wide, sample_rng(3, 4), 1.0))
+    with pytest.raises(ValueError, match="bandwidth"):
+        code_mixture_from_codes(codes, bandwidth=0.0)
+
+
 def test_model_files_store_the_prior_and_version_1_files_compute_it(dev_model_file, tmp_path):
     from gdna_cli.errors import GdnaError
     from gdna_cli.formats.modelfile import MODEL_FORMAT_VERSION, default_model_path, load_model_file
@@ -175,6 +207,9 @@ def test_model_files_store_the_prior_and_version_1_files_compute_it(dev_model_fi
     mf = load_model_file(tmp_path / "v1.pt")
     assert all(torch.equal(mf.latent_prior["z_shape"][k], stored[k]) for k in ("mean", "basis", "scale"))
     assert mf.prior("diagonal") is mf.latent_gaussian and mf.prior("pca") is mf.latent_prior
+    mixture = mf.prior("mixture")["z_shape"]
+    assert mixture["kind"] == "code-mixture" and mixture["whitened"].shape == (len(old["train_latents"]["z_shape"]),
+                                                                               stored["scale"].shape[0])
     with pytest.raises(GdnaError, match="--prior"):
         mf.prior("flat")
     # the shipped default model: its stored prior is the PCA Gaussian of its own training codes

@@ -499,8 +499,9 @@ def eval_generation(
     truncation: float | None = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
                                                "standard deviations, as gdna sample."),
     prior: str = typer.Option("pca", "--prior", help="pca: the Gaussian in the span of the training codes (what gdna "
-                              "sample draws from); diagonal: the per-dimension Gaussian it drew from before model files "
-                              "version 2."),
+                              "sample draws from); mixture: Gaussian kernels around the training codes in that span, "
+                              "with their covariance; diagonal: the per-dimension Gaussian it drew from before model "
+                              "files version 2."),
     device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
     bf16: bool | None = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast for the occupancy queries "
                                         "(default: where the hardware has native bf16, as gdna sample)."),

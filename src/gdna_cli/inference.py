@@ -146,12 +146,43 @@ def draw_latent(prior: dict, rng: np.random.Generator, truncation: float | None)
     eps (K,), so T keeps its meaning (T standard deviations along each principal direction). -> (Z,) float32.
     """
     mean = np.asarray(prior["mean"], np.float64)
+    if "whitened" in prior:
+        return _draw_from_code_mixture(prior, rng, truncation)
     if "basis" in prior:
         basis = np.asarray(prior["basis"], np.float64).reshape(-1, mean.shape[0])
         scale = np.asarray(prior["scale"], np.float64)
         return (mean + (scale * _truncated_normal(rng, len(scale), truncation)) @ basis).astype(np.float32)
     std = np.asarray(prior["std"], np.float64)
     return (mean + std * _truncated_normal(rng, mean.shape[0], truncation)).astype(np.float32)
+
+
+def _truncated_normal_between(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Standard normal draws, each truncated to its [lo, hi] (K,), by the inverse CDF (exact, no rejection loop).
+
+    Intervals on the positive side are drawn mirrored, where the CDF keeps its precision."""
+    from scipy.special import ndtr, ndtri
+
+    flip = lo > 0
+    lo_, hi_ = np.where(flip, -hi, lo), np.where(flip, -lo, hi)
+    p_lo, p_hi = ndtr(lo_), ndtr(hi_)
+    draw = np.clip(ndtri(p_lo + (p_hi - p_lo) * rng.random(lo.shape[0])), lo_, hi_)
+    return np.where(flip, -draw, draw)
+
+
+def _draw_from_code_mixture(prior: dict, rng: np.random.Generator, truncation: float | None) -> np.ndarray:
+    """A code from :func:`gdna_cli.model.prior.code_mixture_from_codes`'s mixture: u = a w_j + h eps, z = mean +
+    (scale u) @ basis; with a truncation T, eps is drawn so that |u_k| <= T. -> (Z,) float32."""
+    mean = np.asarray(prior["mean"], np.float64)
+    basis = np.asarray(prior["basis"], np.float64).reshape(-1, mean.shape[0])
+    scale = np.asarray(prior["scale"], np.float64)
+    whitened = np.asarray(prior["whitened"], np.float64).reshape(-1, scale.shape[0])
+    h = float(prior["bandwidth"])
+    centre = (1.0 - h * h) ** 0.5 * whitened[rng.integers(whitened.shape[0])]
+    if truncation is None:
+        u = centre + h * rng.standard_normal(scale.shape[0])
+    else:
+        u = centre + h * _truncated_normal_between(rng, (-truncation - centre) / h, (truncation - centre) / h)
+    return (mean + (scale * u) @ basis).astype(np.float32)
 
 
 def draw_betas(train_betas: np.ndarray, rng: np.random.Generator, config: InferenceConfig) -> np.ndarray:
@@ -445,8 +476,9 @@ def sample_avatar(modelfile, body, index: int, seed: int, *, truncation: float |
                   detail_index: int | None = None, detail: bool = True) -> Avatar:
     """Sample ``index`` of a run: draw latents (and betas unless given (6,)), mesh, query, build the avatar.
 
-    prior: "pca" (the Gaussian in the span of the training codes, the default) or "diagonal" (the
-    per-dimension Gaussian sampling used before model file version 2); see ``ModelFile.prior``.
+    prior: "pca" (the Gaussian in the span of the training codes, the default), "mixture" (Gaussian kernels around
+    the training codes in that span) or "diagonal" (the per-dimension Gaussian sampling used before model file
+    version 2); see ``ModelFile.prior``.
     shape_index, detail_index: take the shape (z_shape, betas) or the detail code of another sample of the run
     (None: ``index``'s); ``gdna sample --same-shape`` passes shape_index 0. detail: False samples a model with a
     detail network with its coarse normals (the same geometry).

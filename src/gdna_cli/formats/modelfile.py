@@ -77,14 +77,20 @@ class ModelFile:
             self.latent_prior = latent_priors(self.train_latents)
 
     def prior(self, kind: str = "pca") -> dict:
-        """{z_shape, z_detail} of the prior named ``kind``: "pca" (latent_prior) or "diagonal" (latent_gaussian)."""
+        """{z_shape, z_detail} of the prior named ``kind``: "pca" (latent_prior), "mixture" (kernels around the
+        training codes in the same span, computed from train_latents) or "diagonal" (latent_gaussian)."""
         if kind not in LATENT_PRIORS:
             raise GdnaError(f"--prior {kind!r}: choose {', '.join(LATENT_PRIORS)}")
+        if kind == "mixture":
+            from gdna_cli.model.prior import code_mixture_from_codes
+
+            return {name: code_mixture_from_codes(self.train_latents[name]) for name in ("z_shape", "z_detail")}
         return self.latent_prior if kind == "pca" else self.latent_gaussian
 
 
-# The latent priors a model file offers: "pca", the default (model.prior), and the per-dimension "diagonal".
-LATENT_PRIORS = ("pca", "diagonal")
+# The latent priors a model file offers: "pca", the default (model.prior), "mixture" (model.prior's
+# code_mixture_from_codes) and the per-dimension "diagonal".
+LATENT_PRIORS = ("pca", "mixture", "diagonal")
 
 
 DEFAULT_MODEL_NAME = "default.pt"  # shipped in gdna_cli/assets/models/ (see its README.md)

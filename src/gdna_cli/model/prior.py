@@ -13,6 +13,18 @@ so every draw lies in the affine span of the training codes, with their spread a
 principal direction. ``scale_k`` are standard deviations (unbiased covariance, as the diagonal
 Gaussian's ``std``), so a truncation ``|eps_k| <= T`` keeps its meaning: T standard deviations.
 
+The second prior, ``code_mixture_from_codes``, draws near the training codes themselves: a Gaussian kernel
+around each training code (a smoothed bootstrap), shrunk towards the mean so that the covariance stays the
+codes' own. In the PCA Gaussian's whitened coordinates w (w_j of training code j, unit variance along every
+direction), a draw is
+
+    u = a * w_j + h * eps,   j uniform over the codes,   eps_k ~ N(0, 1),   a = sqrt(1 - h^2),
+
+and z = mean + (scale * u) @ basis: the mean and covariance of the PCA Gaussian, but mass only where the codes
+are. h (the bandwidth) -> 1 is the PCA Gaussian again, h -> 0 a training code. A truncation T keeps its meaning,
+|u_k| <= T standard deviations along each principal direction: eps_k is drawn from the normal truncated to the
+interval that puts u_k there.
+
 Pure torch, no I/O: the model file stores the dict as plain tensors (formats.modelfile).
 """
 
@@ -21,6 +33,10 @@ from __future__ import annotations
 import torch
 
 PRIOR_KIND = "pca-gaussian"
+MIXTURE_KIND = "code-mixture"
+# The code mixture's default bandwidth h (in standard deviations of each principal direction): chosen before any
+# measurement as halfway between the codes themselves (0) and the PCA Gaussian (1); docs/generation.md measures it.
+MIXTURE_BANDWIDTH = 0.5
 # Principal directions whose standard deviation is below this fraction of the largest one are
 # dropped: they are round-off of the rank S - 1 covariance (e.g. 1.5e-7 against 2.4 on v4's codes).
 RELATIVE_TOLERANCE = 1e-5
@@ -66,3 +82,21 @@ def prior_covariance(prior: dict) -> torch.Tensor:
     """The prior's covariance (Z, Z): basis^T diag(scale^2) basis."""
     b = prior["basis"].double()
     return (b.T * prior["scale"].double() ** 2) @ b
+
+
+def code_mixture_from_codes(codes: torch.Tensor, bandwidth: float | None = None,
+                            rel_tol: float = RELATIVE_TOLERANCE) -> dict:
+    """Shrunk Gaussian-kernel mixture over codes (S, Z), in the PCA span of :func:`latent_prior_from_codes`.
+
+    Returns that prior's {mean (Z,), basis (K, Z), scale (K,)} with "kind" "code-mixture", "whitened" (S, K): each
+    code's coordinates along the basis in units of scale, and "bandwidth" () the kernel's h in (0, 1] (None:
+    MIXTURE_BANDWIDTH).
+    """
+    bandwidth = MIXTURE_BANDWIDTH if bandwidth is None else bandwidth
+    if not 0 < float(bandwidth) <= 1:
+        raise ValueError(f"mixture bandwidth must be in (0, 1], got {bandwidth}")
+    pca = latent_prior_from_codes(codes, rel_tol)
+    c = codes.detach().to("cpu", torch.float64)
+    whitened = ((c - pca["mean"].double()) @ pca["basis"].double().T) / pca["scale"].double()
+    return {**pca, "kind": MIXTURE_KIND, "whitened": whitened.float().contiguous(),
+            "bandwidth": torch.tensor(float(bandwidth))}
