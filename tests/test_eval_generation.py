@@ -44,6 +44,16 @@ def test_eval_generation_writes_the_json_table_and_contact_sheet(dev_model_file,
     assert Image.open(out / "contact_sheet.png").size[0] > 3 * 64  # held-out person and two samples
 
 
+def test_eval_generation_with_the_code_mixture_prior(dev_model_file, people, tmp_path):
+    out = tmp_path / "eval"
+    code, text = run("eval", "generation", people, "--model", dev_model_file, "--count", 2, "--out", out,
+                     "--resolution", 32, "--no-render", "--prior", "mixture", "--truncation", 1.0)
+    assert code == 0, text
+    doc = json.loads((out / "generation.json").read_text())
+    assert doc["prior"] == "mixture" and doc["truncation"] == 1.0
+    assert all(math.isfinite(doc["samples"][k]) for k in ROW_KEYS)
+
+
 def test_eval_generation_bad_input_is_one_line(dev_model_file, people, tmp_path):
     out = tmp_path / "eval"
     base = ("eval", "generation", people, "--model", dev_model_file, "--out", out)

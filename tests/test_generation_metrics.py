@@ -188,6 +188,12 @@ def test_code_mixture_keeps_the_codes_covariance_and_draws_near_them():
     np.testing.assert_array_equal(draw_latent(wide, sample_rng(3, 4), 1.0), draw_latent(wide, sample_rng(3, 4), 1.0))
     with pytest.raises(ValueError, match="bandwidth"):
         code_mixture_from_codes(codes, bandwidth=0.0)
+    # identical codes (stage one's z_detail, all zero): the mean, and the stream is left untouched
+    flat = code_mixture_from_codes(torch.zeros(5, 8))
+    assert flat["whitened"].shape == (5, 0)
+    rng = sample_rng(0, 0)
+    assert np.array_equal(draw_latent(flat, rng, None), np.zeros(8, np.float32))
+    assert rng.random() == sample_rng(0, 0).random()
 
 
 def test_model_files_store_the_prior_and_version_1_files_compute_it(dev_model_file, tmp_path):

@@ -175,7 +175,9 @@ def _draw_from_code_mixture(prior: dict, rng: np.random.Generator, truncation: f
     mean = np.asarray(prior["mean"], np.float64)
     basis = np.asarray(prior["basis"], np.float64).reshape(-1, mean.shape[0])
     scale = np.asarray(prior["scale"], np.float64)
-    whitened = np.asarray(prior["whitened"], np.float64).reshape(-1, scale.shape[0])
+    whitened = np.asarray(prior["whitened"], np.float64)
+    if scale.shape[0] == 0:  # identical codes (stage one's z_detail): every draw is the mean and takes no numbers
+        return mean.astype(np.float32)
     h = float(prior["bandwidth"])
     centre = (1.0 - h * h) ** 0.5 * whitened[rng.integers(whitened.shape[0])]
     if truncation is None:
