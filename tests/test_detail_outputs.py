@@ -284,3 +284,23 @@ def test_gdna_fit_with_a_detail_model_fits_z_detail(detail_model, body):
     assert d["points"] > 1000 and d["loss"] <= d["loss_start"] + 1e-7
     assert result.avatar.normals_source == NORMALS_DETAIL and result.avatar.z_detail.shape == (64,)
     assert result.avatar.provenance["normals"] == "detail network at the fitted z_detail"
+
+
+def test_the_code_mixture_of_z_detail_mixes_only_the_detail_runs_codes(model):
+    """Rows of scans a detail run did not see hold the mean (formats.detailfile): the mixture leaves them out, as
+    the stored PCA prior does."""
+    import dataclasses
+
+    from gdna_cli.model.prior import latent_prior_from_codes
+
+    mf = model.modelfile
+    assert len(mf.train_ids) >= 2
+    seen = list(mf.train_ids[1:])  # all but the first scan
+    codes = mf.train_latents["z_detail"][1:]
+    part = dataclasses.replace(mf, detail=dataclasses.replace(mf.detail, train_ids=seen),
+                               latent_prior={**mf.latent_prior, "z_detail": latent_prior_from_codes(codes)})
+    mixture = part.prior("mixture")["z_detail"]
+    assert mixture["whitened"].shape[0] == len(seen) and part.prior("mixture") is part.prior("mixture")  # built once
+    back = mixture["mean"].double() + (mixture["whitened"].double() * mixture["scale"].double()) @ mixture["basis"].double()
+    torch.testing.assert_close(back, codes.double(), atol=1e-4, rtol=0)
+    assert mf.prior("mixture")["z_detail"]["whitened"].shape[0] == len(mf.detail.train_ids)

@@ -143,15 +143,18 @@ def draw_latent(prior: dict, rng: np.random.Generator, truncation: float | None)
 
     prior: the per-dimension Gaussian {mean (Z,), std (Z,)}: z = mean + std * eps, eps (Z,); or the PCA
     Gaussian of :mod:`gdna_cli.model.prior` {mean (Z,), basis (K, Z), scale (K,)}: z = mean + (scale * eps) @ basis,
-    eps (K,), so T keeps its meaning (T standard deviations along each principal direction). -> (Z,) float32.
+    eps (K,), so T keeps its meaning (T standard deviations along each principal direction); or its code mixture
+    (the same with "whitened" and "bandwidth"): eps replaced by :func:`_code_mixture_coordinates`. -> (Z,) float32.
     """
     mean = np.asarray(prior["mean"], np.float64)
-    if "whitened" in prior:
-        return _draw_from_code_mixture(prior, rng, truncation)
     if "basis" in prior:
         basis = np.asarray(prior["basis"], np.float64).reshape(-1, mean.shape[0])
         scale = np.asarray(prior["scale"], np.float64)
-        return (mean + (scale * _truncated_normal(rng, len(scale), truncation)) @ basis).astype(np.float32)
+        if "whitened" in prior:
+            u = _code_mixture_coordinates(prior, rng, truncation)
+        else:
+            u = _truncated_normal(rng, len(scale), truncation)
+        return (mean + (scale * u) @ basis).astype(np.float32)
     std = np.asarray(prior["std"], np.float64)
     return (mean + std * _truncated_normal(rng, mean.shape[0], truncation)).astype(np.float32)
 
@@ -169,22 +172,18 @@ def _truncated_normal_between(rng: np.random.Generator, lo: np.ndarray, hi: np.n
     return np.where(flip, -draw, draw)
 
 
-def _draw_from_code_mixture(prior: dict, rng: np.random.Generator, truncation: float | None) -> np.ndarray:
-    """A code from :func:`gdna_cli.model.prior.code_mixture_from_codes`'s mixture: u = a w_j + h eps, z = mean +
-    (scale u) @ basis; with a truncation T, eps is drawn so that |u_k| <= T. -> (Z,) float32."""
-    mean = np.asarray(prior["mean"], np.float64)
-    basis = np.asarray(prior["basis"], np.float64).reshape(-1, mean.shape[0])
-    scale = np.asarray(prior["scale"], np.float64)
+def _code_mixture_coordinates(prior: dict, rng: np.random.Generator, truncation: float | None) -> np.ndarray:
+    """Whitened coordinates u (K,) of a draw from :func:`gdna_cli.model.prior.code_mixture`'s mixture: u = a w_j +
+    h eps; with a truncation T, eps is drawn so that |u_k| <= T. K = 0 (identical codes, stage one's z_detail): no
+    coordinates, and no numbers taken from rng."""
     whitened = np.asarray(prior["whitened"], np.float64)
-    if scale.shape[0] == 0:  # identical codes (stage one's z_detail): every draw is the mean and takes no numbers
-        return mean.astype(np.float32)
+    if whitened.shape[1] == 0:
+        return np.zeros(0)
     h = float(prior["bandwidth"])
     centre = (1.0 - h * h) ** 0.5 * whitened[rng.integers(whitened.shape[0])]
     if truncation is None:
-        u = centre + h * rng.standard_normal(scale.shape[0])
-    else:
-        u = centre + h * _truncated_normal_between(rng, (-truncation - centre) / h, (truncation - centre) / h)
-    return (mean + (scale * u) @ basis).astype(np.float32)
+        return centre + h * rng.standard_normal(centre.shape[0])
+    return centre + h * _truncated_normal_between(rng, (-truncation - centre) / h, (truncation - centre) / h)
 
 
 def draw_betas(train_betas: np.ndarray, rng: np.random.Generator, config: InferenceConfig) -> np.ndarray:

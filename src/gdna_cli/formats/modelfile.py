@@ -67,6 +67,7 @@ class ModelFile:
     # {z_shape, z_detail: pca-gaussian dicts}; None: computed from train_latents (a version 1 file).
     latent_prior: dict | None = None
     detail: DetailNetwork | None = None  # version 3 files written by the detail stage
+    _mixture: dict | None = dataclasses.field(default=None, init=False, repr=False)  # prior("mixture"), built once
 
     @property
     def has_detail(self) -> bool:
@@ -82,10 +83,22 @@ class ModelFile:
         if kind not in LATENT_PRIORS:
             raise GdnaError(f"--prior {kind!r}: choose {', '.join(LATENT_PRIORS)}")
         if kind == "mixture":
-            from gdna_cli.model.prior import code_mixture_from_codes
-
-            return {name: code_mixture_from_codes(self.train_latents[name]) for name in ("z_shape", "z_detail")}
+            if self._mixture is None:
+                self._mixture = self._code_mixture()
+            return self._mixture
         return self.latent_prior if kind == "pca" else self.latent_gaussian
+
+    def _code_mixture(self) -> dict:
+        """{z_shape, z_detail: model.prior.code_mixture} over the codes that latent_prior was fitted on: every
+        training code, but for a detail network's z_detail only the rows of the scans it was trained on (the
+        others hold the mean)."""
+        from gdna_cli.model.prior import code_mixture
+
+        codes = dict(self.train_latents)
+        if self.detail is not None:
+            seen = set(self.detail.train_ids)
+            codes["z_detail"] = codes["z_detail"][[i for i, scan in enumerate(self.train_ids) if scan in seen]]
+        return {name: code_mixture(self.latent_prior[name], codes[name]) for name in ("z_shape", "z_detail")}
 
 
 # The latent priors a model file offers: "pca", the default (model.prior), "mixture" (model.prior's

@@ -35,7 +35,7 @@ import torch
 PRIOR_KIND = "pca-gaussian"
 MIXTURE_KIND = "code-mixture"
 # The code mixture's default bandwidth h (in standard deviations of each principal direction): chosen before any
-# measurement as halfway between the codes themselves (0) and the PCA Gaussian (1); docs/generation.md measures it.
+# measurement as halfway between the codes themselves (0) and the PCA Gaussian (1); docs/runs/v6 measures it.
 MIXTURE_BANDWIDTH = 0.5
 # Principal directions whose standard deviation is below this fraction of the largest one are
 # dropped: they are round-off of the rank S - 1 covariance (e.g. 1.5e-7 against 2.4 on v4's codes).
@@ -84,19 +84,24 @@ def prior_covariance(prior: dict) -> torch.Tensor:
     return (b.T * prior["scale"].double() ** 2) @ b
 
 
-def code_mixture_from_codes(codes: torch.Tensor, bandwidth: float | None = None,
-                            rel_tol: float = RELATIVE_TOLERANCE) -> dict:
-    """Shrunk Gaussian-kernel mixture over codes (S, Z), in the PCA span of :func:`latent_prior_from_codes`.
+def code_mixture(prior: dict, codes: torch.Tensor, bandwidth: float | None = None) -> dict:
+    """Shrunk Gaussian-kernel mixture over codes (S, Z) in the span of ``prior``, their PCA Gaussian
+    (:func:`latent_prior_from_codes` of the same codes, as a model file stores it).
 
-    Returns that prior's {mean (Z,), basis (K, Z), scale (K,)} with "kind" "code-mixture", "whitened" (S, K): each
+    Returns the prior's {mean (Z,), basis (K, Z), scale (K,)} with "kind" "code-mixture", "whitened" (S, K): each
     code's coordinates along the basis in units of scale, and "bandwidth" () the kernel's h in (0, 1] (None:
     MIXTURE_BANDWIDTH).
     """
     bandwidth = MIXTURE_BANDWIDTH if bandwidth is None else bandwidth
     if not 0 < float(bandwidth) <= 1:
         raise ValueError(f"mixture bandwidth must be in (0, 1], got {bandwidth}")
-    pca = latent_prior_from_codes(codes, rel_tol)
     c = codes.detach().to("cpu", torch.float64)
-    whitened = ((c - pca["mean"].double()) @ pca["basis"].double().T) / pca["scale"].double()
-    return {**pca, "kind": MIXTURE_KIND, "whitened": whitened.float().contiguous(),
+    whitened = ((c - prior["mean"].double()) @ prior["basis"].double().T) / prior["scale"].double()
+    return {**prior, "kind": MIXTURE_KIND, "whitened": whitened.float().contiguous(),
             "bandwidth": torch.tensor(float(bandwidth))}
+
+
+def code_mixture_from_codes(codes: torch.Tensor, bandwidth: float | None = None,
+                            rel_tol: float = RELATIVE_TOLERANCE) -> dict:
+    """:func:`code_mixture` over codes (S, Z) in the span of their own PCA Gaussian."""
+    return code_mixture(latent_prior_from_codes(codes, rel_tol), codes, bandwidth)
