@@ -81,10 +81,31 @@ def test_sample_bad_input(dev_model_file, tmp_path, monkeypatch):
     assert_one_line_error(*run(*base, "--count", 1, "--betas", "0.5,2,0.5,0.5,0.5,0.5"), "outside [0, 1]")
     assert_one_line_error(*run(*base, "--count", 1, "--shard", "3/2"), "--shard")
     assert_one_line_error(*run(*base, "--count", 1, "--truncation", 0), "--truncation")
+    assert_one_line_error(*run(*base, "--count", 1, "--prior", "flat"), "--prior 'flat'")
     assert not out.exists()  # nothing written for any of them
     blocker = tmp_path / "file"
     blocker.write_text("x")
     assert_one_line_error(*run(*base[:4], blocker / "sub", "--count", 1), "cannot create")
+
+
+def test_sample_from_the_code_mixture(dev_model_file, tmp_path):
+    """--prior mixture draws other codes than the default PCA Gaussian, says so in every avatar and in the run's
+    settings, and a folder sampled with one prior is not silently mixed with another's avatars."""
+    import json
+
+    base = ["sample", "--model", dev_model_file, "--count", 2, "--seed", 3, "--resolution", 32, "--no-render"]
+    code, text = run(*base, "--out", tmp_path / "pca")
+    assert code == 0, text
+    code, text = run(*base, "--out", tmp_path / "mix", "--prior", "mixture", "--truncation", 2.0)
+    assert code == 0, text
+    pca = [read_avatar(tmp_path / "pca" / f"avatar_{k:03d}.ply") for k in range(2)]
+    mix = [read_avatar(tmp_path / "mix" / f"avatar_{k:03d}.ply") for k in range(2)]
+    assert [a.provenance["latent_prior"] for a in pca + mix] == ["pca"] * 2 + ["mixture"] * 2
+    assert all(not np.allclose(p.z_shape, m.z_shape) for p, m in zip(pca, mix))
+    assert not np.allclose(mix[0].z_shape, mix[1].z_shape)
+    assert json.loads((tmp_path / "mix" / "gdna-run.json").read_text())["settings"]["prior"] == "mixture"
+    code, text = run(*base, "--out", tmp_path / "mix")  # the same folder, the default prior
+    assert code == 2 and "--overwrite" in text
 
 
 def test_repose_frames_and_glb(avatar_file, tmp_path):

@@ -137,13 +137,14 @@ def inference_config(resolution: int, bf16: bool | None, device: torch.device, n
 
 def iter_samples(model: Model, indices: Iterable[int], seed: int, *, config: InferenceConfig,
                  truncation: float | None = None, betas: np.ndarray | None = None, same: str | None = None,
-                 detail: bool = True) -> Iterator[tuple[int, Avatar]]:
+                 detail: bool = True, prior: str = "pca") -> Iterator[tuple[int, Avatar]]:
     """(k, avatar) for each sample index k of the run with ``seed``, one at a time (as ``gdna sample`` writes them).
 
     Sample k draws from its own random stream, so it does not depend on which other indices are drawn.
     betas: (6,) float32 already checked, or None (drawn from the training subjects' distribution).
     same: "shape" (sample 0's shape, sample k's detail code), "detail" (the reverse) or None; detail: False gives
     a model with a detail network its coarse normals (both need a detail network: inference.check_detail_options).
+    prior: the latent prior the codes are drawn from (formats.modelfile.LATENT_PRIORS; ``gdna sample --prior``).
     """
     from gdna_cli.inference import check_detail_options, pair_indices, sample_avatar
 
@@ -152,12 +153,12 @@ def iter_samples(model: Model, indices: Iterable[int], seed: int, *, config: Inf
         shape_index, detail_index = pair_indices(k, same)
         yield k, sample_avatar(model.modelfile, model.body, k, seed, truncation=truncation, betas=betas,
                                config=config, model_identity=model.model_id, shape_index=shape_index,
-                               detail_index=detail_index, detail=detail)
+                               detail_index=detail_index, detail=detail, prior=prior)
 
 
 def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 0, truncation: float | None = None,
            betas=None, resolution: int = 256, bf16: bool | None = False, same: str | None = None,
-           detail: bool = True, normals: str = "grid") -> list[Avatar]:
+           detail: bool = True, normals: str = "grid", prior: str = "pca") -> list[Avatar]:
     """Sample new avatars: rigged canonical meshes with skinning weights (the avatar files of ``gdna sample``).
 
     Args:
@@ -178,6 +179,9 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
         normals: where the coarse vertex normals come from (``--normals``): "grid", central differences of the
             meshing grid (no extra queries), or "field", the occupancy network's gradient by autograd.
 
+        prior: the latent prior (``--prior``): "pca", the Gaussian in the span of the training codes; "mixture",
+            Gaussian kernels around the training codes in that span; "diagonal", the per-dimension Gaussian.
+
     Returns:
         ``count`` :class:`~gdna_cli.formats.avatar.Avatar` objects, each with vertices (V, 3) float32,
         faces (F, 3) int64, normals (V, 3), weights (V, J) (J = 31 bones), betas (6,), z_shape and z_detail.
@@ -194,11 +198,14 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
     from gdna_cli.inference import check_truncation
 
     check_truncation(truncation, "truncation")
+    from gdna_cli.formats.modelfile import check_prior
+
+    check_prior(prior)
     checked = check_betas(betas, name="betas")[0].numpy() if betas is not None else None
     model = _as_model(model)
     config = inference_config(resolution, bf16, model.device, normals)
     return [avatar for _, avatar in iter_samples(model, range(count), seed, config=config, truncation=truncation,
-                                                 betas=checked, same=same, detail=detail)]
+                                                 betas=checked, same=same, detail=detail, prior=prior)]
 
 
 # --------------------------------------------------------------------------------------

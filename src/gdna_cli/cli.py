@@ -228,6 +228,11 @@ def sample(
                             "writes avatar_000.glb, rigged (animated with --pose)."),
     truncation: float | None = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
                                                "standard deviations (e.g. 1.5: less variety, fewer failures)."),
+    prior: str = typer.Option("pca", "--prior", help="Where the latent codes are drawn: pca, the Gaussian in the span "
+                              "of the training codes (the default); mixture, Gaussian kernels around the training "
+                              "codes in that span with their covariance (more distinct outfits, closer to the "
+                              "training people; docs/runs/v6); diagonal, the per-dimension Gaussian of model files "
+                              "before version 2."),
     no_render: bool = typer.Option(False, "--no-render", help="Write no normal-map renders (avatar PNGs, contact sheet)."),
     shard: str | None = typer.Option(None, "--shard", help="i/n: write only samples k with k mod n = i, so n "
                                         "machines together write one run's output."),
@@ -265,8 +270,8 @@ def sample(
     parsed = parse_betas(betas)[0].numpy() if betas is not None else None
     same = "shape" if same_shape else "detail" if same_detail else None
     written = run_sample(SampleRequest(model=model, count=count, out=out, seed=seed, resolution=resolution, pose=pose,
-                                       fmt=fmt, truncation=truncation, render=not no_render, shard=shard, betas=parsed,
-                                       device=device, bf16=bf16, overwrite=overwrite, same=same,
+                                       fmt=fmt, truncation=truncation, prior=prior, render=not no_render, shard=shard,
+                                       betas=parsed, device=device, bf16=bf16, overwrite=overwrite, same=same,
                                        detail=not no_detail, normals=normals))
     avatars = [p for p in written if p.suffix == ".ply" and p.parent == out]
     names = ("" if not avatars else f" ({avatars[0].name})" if len(avatars) == 1
@@ -498,8 +503,8 @@ def eval_generation(
     resolution: int = typer.Option(256, "--resolution", help="Mesh resolution of the samples (8 x a power of two)."),
     truncation: float | None = typer.Option(None, "--truncation", help="Truncate the latent draws to |eps| <= T "
                                                "standard deviations, as gdna sample."),
-    prior: str = typer.Option("pca", "--prior", help="pca: the Gaussian in the span of the training codes (what gdna "
-                              "sample draws from); mixture: Gaussian kernels around the training codes in that span, "
+    prior: str = typer.Option("pca", "--prior", help="pca: the Gaussian in the span of the training codes (gdna "
+                              "sample's default); mixture: Gaussian kernels around the training codes in that span, "
                               "with their covariance; diagonal: the per-dimension Gaussian it drew from before model "
                               "files version 2."),
     device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),

@@ -171,6 +171,7 @@ class SampleRequest:
     pose: str | None = None
     fmt: str = "ply"
     truncation: float | None = None
+    prior: str = "pca"  # --prior: one of formats.modelfile.LATENT_PRIORS
     render: bool = True
     shard: str | None = None
     betas: object | None = None  # (6,) or None: drawn from the training betas
@@ -197,7 +198,7 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     from gdna_cli.formats.avatar import write_avatar
     from gdna_cli.formats.gltf import write_glb
     from gdna_cli.formats.meshes import write_mesh
-    from gdna_cli.formats.modelfile import default_model_path
+    from gdna_cli.formats.modelfile import check_prior, default_model_path
     from gdna_cli.inference import check_truncation, parse_shard, shard_indices
     from gdna_cli.render import save_png, select_platform
 
@@ -205,6 +206,7 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
     if req.count < 1:
         raise GdnaError(f"--count {req.count}: must be at least 1")
     check_truncation(req.truncation)
+    check_prior(req.prior)
     device = choose_device(req.device)
     config = inference_config(req.resolution, req.bf16, device, req.normals)
     shard = parse_shard(req.shard)
@@ -239,13 +241,15 @@ def run_sample(req: SampleRequest, show_progress: bool = True) -> list[Path]:
         settings["detail"] = False
     if req.normals != "grid":
         settings["normals"] = req.normals
+    if req.prior != "pca":
+        settings["prior"] = req.prior
     with output_set(req.out, "sample", settings, overwrite=req.overwrite, planned=planned,
                     shard=f"{shard[0]}/{shard[1]}" if shard[1] > 1 else None,
                     info={"model_path": str(Path(model_path).resolve())}) as outs:
         with progress_bar(show_progress) as bar:
             task = bar.add_task("sample", total=len(todo)) if bar is not None else None
             for k, avatar in iter_samples(model, todo, req.seed, config=config, truncation=req.truncation, betas=req.betas,
-                                          same=req.same, detail=req.detail):
+                                          same=req.same, detail=req.detail, prior=req.prior):
                 stem = f"avatar_{k:03d}"
                 written.append(write_avatar(outs.dir / f"{stem}.ply", avatar))
                 if fmt == "glb":

@@ -145,7 +145,7 @@ def run_generation(req: GenerationRequest, show_progress: bool = True) -> dict:
 
     from gdna_cli.body import load_body_model
     from gdna_cli.fileio import atomic_output, ensure_output_dir
-    from gdna_cli.formats.modelfile import LATENT_PRIORS, default_model_path, load_model_file
+    from gdna_cli.formats.modelfile import check_prior, default_model_path, load_model_file
     from gdna_cli.inference import (
         InferenceConfig,
         check_model_rig,
@@ -159,8 +159,7 @@ def run_generation(req: GenerationRequest, show_progress: bool = True) -> dict:
     if req.count < 2:
         raise GdnaError(f"--count {req.count}: must be at least 2 (spread and 1-NNA compare samples with each other)")
     check_truncation(req.truncation)
-    if req.prior not in LATENT_PRIORS:
-        raise GdnaError(f"--prior {req.prior!r}: choose {', '.join(LATENT_PRIORS)}")
+    check_prior(req.prior)
     if req.render and req.size < 16:
         raise GdnaError(f"--size {req.size}: must be at least 16 pixels")
     from gdna_cli.devices import choose_device

@@ -80,8 +80,7 @@ class ModelFile:
     def prior(self, kind: str = "pca") -> dict:
         """{z_shape, z_detail} of the prior named ``kind``: "pca" (latent_prior), "mixture" (kernels around the
         training codes in the same span, computed from train_latents) or "diagonal" (latent_gaussian)."""
-        if kind not in LATENT_PRIORS:
-            raise GdnaError(f"--prior {kind!r}: choose {', '.join(LATENT_PRIORS)}")
+        check_prior(kind)
         if kind == "mixture":
             if self._mixture is None:
                 self._mixture = self._code_mixture()
@@ -104,6 +103,13 @@ class ModelFile:
 # The latent priors a model file offers: "pca", the default (model.prior), "mixture" (model.prior's
 # code_mixture_from_codes) and the per-dimension "diagonal".
 LATENT_PRIORS = ("pca", "mixture", "diagonal")
+
+
+def check_prior(kind: str) -> str:
+    """``kind`` if it names one of LATENT_PRIORS; otherwise a GdnaError naming the choices."""
+    if kind not in LATENT_PRIORS:
+        raise GdnaError(f"--prior {kind!r}: choose {', '.join(LATENT_PRIORS)}")
+    return kind
 
 
 DEFAULT_MODEL_NAME = "default.pt"  # shipped in gdna_cli/assets/models/ (see its README.md)
