@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -27,6 +28,7 @@ from gdna_cli.formats.avatar import repose
 from gdna_cli.formats.modelfile import load_model_file
 from gdna_cli.rotations import matrix_to_rotvec, rotvec_to_matrix
 
+THREADS = int(os.environ.get("FITX_THREADS", "2"))
 B = LatentFitConfig()
 SETTINGS = {
     "base": (B, False),
@@ -41,7 +43,13 @@ SETTINGS = {
                                  lr_betas=0.006, lr_decay=0.9, rounds=10), False),
     "free_gt": (dataclasses.replace(B, weight_pose=0.1, weight_betas=0.01, lr_pose=0.02, lr_rot=0.01, lr_transl=0.006,
                                  lr_betas=0.006, lr_decay=0.9, rounds=10), True),
+    # the registration with one part of the GT put in (global: the root rotation and translation)
+    "gt_betas": (B, "betas"),
+    "gt_pose": (B, "pose"),
+    "gt_arms": (B, "arms"),
+    "gt_global": (B, "global"),
 }
+ARM_WORDS = ("Arm", "Shoulder", "Hand", "Finger", "Thumb")
 
 
 def main(model_path, out, variants, scans):
@@ -51,7 +59,7 @@ def main(model_path, out, variants, scans):
         scan = load_scan(Path(path), rc)
         gt = np.load(str(path).replace(".ply", ".npz"))
         t0 = time.time()
-        with torch_threads(2):
+        with torch_threads(THREADS):
             reg = register_loaded(scan, config=rc, log=lambda m: None)
         register_s = time.time() - t0
         M = reg.scan_to_normalised
@@ -77,13 +85,22 @@ def main(model_path, out, variants, scans):
             if from_gt and not rot_ok:
                 print(json.dumps({"scan": Path(path).stem, "variant": name, "skip": "not a rigid map", "M": M.tolist()}))
                 continue
-            betas, rotvec, transl = reg.betas, reg.rotvec, reg.transl
-            if from_gt:
+            betas, rotvec, transl = reg.betas, reg.rotvec.copy(), reg.transl
+            if from_gt is True:
                 betas, rotvec, transl = gt["betas"], gt_rotvec, gt_transl
+            elif from_gt == "betas":
+                betas = gt["betas"]
+            elif from_gt == "pose":
+                rotvec, transl = gt_rotvec, gt_transl
+            elif from_gt == "arms":
+                arms = [j for j, n in enumerate(body.bone_names) if any(w in n for w in ARM_WORDS)]
+                rotvec[arms] = gt_rotvec[arms]
+            elif from_gt == "global":
+                rotvec[0], transl = gt_rotvec[0], gt_transl
             rng = np.random.default_rng(cfg.seed)
             labelled, space = labelled_points(reg, cfg, rc, rng, lambda m: None)
             t1 = time.time()
-            with torch_threads(2):
+            with torch_threads(THREADS):
                 fit = fit_latent(modelfile, body, labelled.points, labelled.labels, betas, rotvec, transl, cfg,
                                  space=space)
             latent_s = time.time() - t1
