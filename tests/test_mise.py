@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import trimesh
 
 from gdna_cli.model.mise import extract_isosurface, largest_component
@@ -178,3 +179,29 @@ def test_flat_grid_unique_and_coords_match_numpy():
     np.testing.assert_array_equal(idx, np.stack(np.unravel_index(flat, grid.shape), -1))
     np.testing.assert_array_equal(grid.offsets(idx), flat)
     np.testing.assert_array_equal(grid.axis_coord(flat, 1), idx[:, 1])
+
+
+def test_a_coarse_grid_that_meets_only_a_stray_blob_is_refined_until_the_body_is_found():
+    """MISE tracks the surface from the cells its coarse grid finds. Here the 8^3 base grid's points miss the body
+    (a sphere of radius 0.11 at the rest root, between grid points) and hit a small blob, so one pass meshes the
+    blob alone; the canonical extraction sees that the surface leaves out the root and starts again from 16."""
+    from gdna_cli.inference import InferenceConfig, isosurface_spanning_root, misses_root
+
+    body, blob = np.full(3, -0.025), np.full(3, 0.6)
+
+    def field(p):
+        return np.maximum(0.11 - np.linalg.norm(p - body, axis=1), 0.06 - np.linalg.norm(p - blob, axis=1))
+
+    lo, hi = np.full(3, -0.9), np.full(3, 1.1)  # base 8: points at -0.9 + 0.25 k, none within 0.11 of the body
+    config = InferenceConfig(resolution=64, base_resolution=8)
+    once = largest_component(*extract_isosurface(field, lo, hi, base_spacing=0.25, steps=3, track=True)[:2])[0]
+    assert len(once) and np.linalg.norm(once - blob, axis=1).max() < 0.08  # the blob alone
+    assert misses_root(once, lo, hi)
+    verts, faces, _, stats, spacing = isosurface_spanning_root(field, lo, hi, config)
+    assert not misses_root(verts, lo, hi)
+    assert np.abs(np.linalg.norm(verts - body, axis=1) - 0.11).max() < spacing  # the body's sphere
+    assert spacing == pytest.approx(2.0 / 64)
+    assert stats.queries > 0 and len(faces) > 0
+    # a surface that spans the root, and bounds that do not hold it, are never retried
+    assert not misses_root(verts, np.full(3, 0.2), np.full(3, 1.0))
+    assert misses_root(np.zeros((0, 3)), lo, hi)

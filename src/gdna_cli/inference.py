@@ -370,15 +370,50 @@ def _canonical_isosurface(model, betas: torch.Tensor, z_shape: torch.Tensor, con
     volume = feature_volume(model, z_shape) if volume is None else volume
     lo, hi = bounds if bounds is not None else (model.box_min.cpu().numpy(), model.box_max.cpu().numpy())
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    base = float((hi - lo).max()) / config.base_resolution
-    steps = mise_steps(config)
-    verts, faces, values, stats = extract_isosurface(occupancy_field(model, betas, volume, config), lo, hi,
-                                                     base_spacing=base, steps=steps, level=config.level,
-                                                     distance_band=config.logit_band or None, band_levels=steps - 1,
-                                                     lipschitz_band=config.lipschitz_band or None, track=config.track)
-    if config.keep_largest:
-        verts, faces = largest_component(verts, faces)
-    return _Isosurface(verts, faces, stats, values, lo, base / 2**steps)
+    verts, faces, values, stats, spacing = isosurface_spanning_root(occupancy_field(model, betas, volume, config),
+                                                                    lo, hi, config)
+    return _Isosurface(verts, faces, stats, values, lo, spacing)
+
+
+def isosurface_spanning_root(field, lo: np.ndarray, hi: np.ndarray, config: InferenceConfig):
+    """MISE of ``field`` (points (N, 3) -> logits (N,)) over the box lo..hi (3,) at ``config.resolution``, from
+    ``config.base_resolution``, again from bases twice as fine while the surface misses the rest root
+    (:func:`misses_root`, up to MAX_RETRY_BASE). Returns vertices (V, 3), faces (F, 3), the finest value grid,
+    stats (the queries of every attempt) and the finest grid's spacing."""
+    base_resolution, queries = config.base_resolution, 0
+    while True:
+        base = float((hi - lo).max()) / base_resolution
+        steps = mise_steps(dataclasses.replace(config, base_resolution=base_resolution))
+        verts, faces, values, stats = extract_isosurface(field, lo, hi, base_spacing=base, steps=steps,
+                                                         level=config.level, distance_band=config.logit_band or None,
+                                                         band_levels=steps - 1,
+                                                         lipschitz_band=config.lipschitz_band or None,
+                                                         track=config.track)
+        if config.keep_largest:
+            verts, faces = largest_component(verts, faces)
+        queries += stats.queries
+        if not misses_root(verts, lo, hi) or 2 * base_resolution > min(config.resolution, MAX_RETRY_BASE):
+            break
+        base_resolution *= 2
+    return verts, faces, values, dataclasses.replace(stats, queries=queries), base / 2**steps
+
+
+# MISE follows the surface from the cells its coarse grid finds. A coarse grid that meets only a stray part (a blob
+# off the body) and none of the body finds a blob (sample 25 of the default model's seed 0 at --resolution 128: 572
+# vertices outside the box's body region, the body found from a base of 16). Such a surface is extracted again from
+# a base twice as fine, up to this one (the reference's MISE starts from 32).
+MAX_RETRY_BASE = 32
+
+
+def misses_root(vertices: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """True when a canonical surface (V, 3) leaves out the rest root, the canonical frame's origin, which every
+    person encloses (ModelConfig.box_min/max are body-centred at it): its bounds do not span the origin, or it is
+    empty. Bounds (lo, hi) that do not hold the origin themselves are never said to miss it."""
+    if not ((lo < 0).all() and (hi > 0).all()):
+        return False
+    if len(vertices) == 0:
+        return True
+    return bool(((vertices.min(0) > 0) | (vertices.max(0) < 0)).any())
 
 
 # How the coarse normals' gradient was taken, for the avatar's provenance.
