@@ -178,7 +178,6 @@ def sample(model: Model | str | Path | None = None, count: int = 1, seed: int = 
         detail: False: a model with a detail network gives its coarse normals (``--no-detail``); same geometry.
         normals: where the coarse vertex normals come from (``--normals``): "grid", central differences of the
             meshing grid (no extra queries), or "field", the occupancy network's gradient by autograd.
-
         prior: the latent prior (``--prior``): "pca", the Gaussian in the span of the training codes; "mixture",
             Gaussian kernels around the training codes in that span; "diagonal", the per-dimension Gaussian.
 

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
+from arm_twist import gt_in_normalised  # this folder's script (on sys.path when run as python .../fitx.py)
 
 from gdna_cli.body import load_body_model
 from gdna_cli.evaluate.surface import compare_surfaces
@@ -26,7 +26,6 @@ from gdna_cli.fit.latent import LatentFitConfig, fit_latent
 from gdna_cli.fit.scan import load_scan
 from gdna_cli.formats.avatar import repose
 from gdna_cli.formats.modelfile import load_model_file
-from gdna_cli.rotations import matrix_to_rotvec, rotvec_to_matrix
 
 THREADS = int(os.environ.get("FITX_THREADS", "2"))
 B = LatentFitConfig()
@@ -65,15 +64,7 @@ def main(model_path, out, variants, scans):
         M = reg.scan_to_normalised
         s = np.cbrt(np.linalg.det(M[:3, :3]))
         rot_ok = abs(s - 1) < 1e-6  # a rigid map (synth scans are in metres): the GT pose maps over exactly
-        # The root transform [R_0 | h_0 + t - R_0 h_0] (body.forward_kinematics) under x_n = R x + c: R_0' = R R_0,
-        # t' = R h_0 + R t - h_0 + c; the local rotations are unchanged.
-        R = M[:3, :3]
-        with torch.no_grad():
-            h0 = body.rest(torch.as_tensor(gt["betas"], dtype=torch.float32)[None]).joints[0, 0].numpy().astype(np.float64)
-        root = rotvec_to_matrix(torch.as_tensor(gt["rotvec"][0], dtype=torch.float64)).numpy()
-        gt_rotvec = gt["rotvec"].copy()
-        gt_rotvec[0] = matrix_to_rotvec(torch.as_tensor(R @ root)).numpy()
-        gt_transl = (R @ h0 + R @ gt["transl"] - h0 + M[:3, 3]).astype(np.float32)
+        gt_rotvec, gt_transl = (a.astype(np.float32) for a in gt_in_normalised(body, gt, M))
         err = np.abs(reg.rotvec[1:] - gt["rotvec"][1:]).sum(1)
         worst = np.argsort(-err)[:5] + 1
         print(json.dumps({"scan": Path(path).stem,
