@@ -84,7 +84,7 @@ def main() -> None:
                     "still drawn, so it gets the frame, unit and debris of a full run")
     ap.add_argument("--keep", type=Path, default=None, help="write each scan's outputs (overlay.png, ...) to KEEP/<id>")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a number field of RegistrationConfig (--set weight_pose=0.001) or of one of its "
+                    help="override a number (or name) field of RegistrationConfig (--set weight_pose=0.001) or of one of its "
                     "stages (--set orient.weight_tips=1); repeatable")
     args = ap.parse_args()
     import dataclasses
@@ -101,14 +101,16 @@ def main() -> None:
     for item in args.set:
         name, _, value = item.partition("=")
         stage_name, _, field = name.rpartition(".")
-        stages = {s.name: s for s in config.stages}
+        stages = {s.name: s for s in (*config.stages, config.limb_stage)}
         target = stages.get(stage_name) if stage_name else config
-        if target is None or not isinstance(getattr(target, field, None), (int, float)):
+        if target is None or not isinstance(getattr(target, field, None), (int, float, str)):
             sys.exit(f"--set {item}: not a number field of RegistrationConfig or of a stage ({', '.join(stages)})")
         current = getattr(target, field)
         parsed = value.lower() in ("1", "true", "yes") if isinstance(current, bool) else type(current)(value)
         changed = dataclasses.replace(target, **{field: parsed})
-        if stage_name:
+        if stage_name == config.limb_stage.name:
+            config = dataclasses.replace(config, limb_stage=changed)
+        elif stage_name:
             config = dataclasses.replace(config, stages=tuple(changed if s.name == stage_name else s for s in config.stages))
         else:
             config = changed

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from gdna_cli.cli import app
 from gdna_cli.fit.config import DEFAULT_STAGES, RegistrationConfig
 from gdna_cli.fit.scan import RawScan, ScanError, infer_units, inlier_mask, load_scan, nearest_axis, principal_axes, robust_extent
+from gdna_cli.rotations import rotvec_to_matrix
 
 runner = CliRunner()
 
@@ -301,6 +302,117 @@ def test_bent_start_poses_bend_the_way_their_names_say_and_stay_plausible(body):
     state = reg.State(torch.eye(3).expand(b, 3, 3), torch.zeros(b, 3), torch.zeros(b, 3), poses[1:],
                       torch.full((b, 6), 0.5), torch.zeros(b), [""] * b)
     assert torch.all(reg.pose_prior(state, config, priors) < 0.05)  # within the joint limits and hinges
+
+
+def test_a_stage_that_relinearises_ranks_by_the_exact_body(naked, body):
+    """Betas enter linearised; a stage that re-takes the linearisation as the betas move returns the loss of the
+    exact body at its final betas (what the survivors are ranked by), and the stale one does not."""
+    from scipy.spatial import cKDTree
+
+    from gdna_cli.fit import register as reg
+
+    config = fast_config()
+    scan = RawScan(None, naked[0].astype(np.float64), naked[1])
+    problem = reg.prepare(scan, body, config, units="m")
+    movable = torch.ones(body.num_bones)
+    movable[0] = 0.0
+    priors = reg.make_priors(body, config)
+    # the naked body's own pose, with betas far from its own (0.5 each) so the stage moves them
+    rotvec = torch.tensor(naked[3])
+    betas = torch.full((1, 6), 0.5)
+    h0 = body.rest(betas).joints[0, 0]
+    transl = torch.tensor(h0.numpy() + naked[4] - problem.centre, dtype=torch.float32) * problem.scale
+
+    def exact_loss(state, stage, seed):
+        rng = np.random.default_rng(seed)
+        sub = problem.points[torch.from_numpy(rng.choice(len(problem.points), stage.scan_points, replace=False))]
+        lin = reg.linearise(body, state.betas, config.betas_fd_step)
+        with torch.no_grad():
+            pts = reg.world_points(body, lin, state, None, movable)
+            total = reg.stage_losses(problem, config, stage, pts, sub, cKDTree(problem.points.numpy()), state, priors)
+            return float(total[0] + config.weight_clearance * reg.torso_clearance(body, lin, state, movable,
+                                                                                    config.clearance_radius)[0])
+
+    got = {}
+    for every in (0, 10):
+        stage = dataclasses.replace(DEFAULT_STAGES[-1], steps=40, lr_betas=0.03, relinearise_every=every)
+        state = reg.State(rotvec_to_matrix(rotvec[0])[None], torch.zeros(1, 3), transl[None], rotvec[None].clone(),
+                          betas.clone(), torch.zeros(1), ["start"])
+        rng = np.random.default_rng(0)
+        state, losses = reg.run_stage(body, problem, config, stage, state, False, rng)
+        assert (state.betas - betas).abs().max() > 0.1  # the betas did move
+        # the stage's own scan subset: the stage draws body points (none: all), then the scan subset, from rng
+        got[every] = (float(losses[0]), exact_loss(state, stage, 0))
+    stage_loss, exact = got[10]
+    assert stage_loss == pytest.approx(exact, rel=1e-4)
+    stale, exact0 = got[0]
+    assert abs(stale - exact0) > 10 * abs(stage_loss - exact)
+
+
+def naked_state(naked, body, problem, rotvec=None, betas=None):
+    """The naked fixture's own parameters as a one-hypothesis registration State in the problem's working frame."""
+    from gdna_cli.fit import register as reg
+
+    rotvec = torch.tensor(naked[3]) if rotvec is None else rotvec
+    betas = torch.tensor(naked[2])[None] if betas is None else betas
+    h0 = body.rest(betas).joints[0, 0]
+    transl = torch.tensor(h0.numpy() + naked[4] - problem.centre, dtype=torch.float32) * problem.scale
+    return reg.State(rotvec_to_matrix(rotvec[0])[None], torch.zeros(1, 3), transl[None], rotvec[None].clone(),
+                     betas.clone(), torch.zeros(1), ["start"])
+
+
+def test_limb_variants_re_place_one_limb_each_with_every_distinct_start_configuration(naked, body):
+    from gdna_cli.fit import register as reg
+
+    config = RegistrationConfig()
+    problem = reg.prepare(RawScan(None, naked[0].astype(np.float64), naked[1]), body, fast_config(), units="m")
+    state = naked_state(naked, body, problem)
+    starts = reg.start_poses(body, config)
+    variants = reg.limb_variants(body, state, starts)
+    assert variants.labels[0] == "start" and torch.equal(variants.pose[0], state.pose[0])
+    changed_limbs = []
+    for row in range(1, len(variants.labels)):
+        diff = (variants.pose[row] - state.pose[0]).abs().amax(1) > 0
+        limb = [name for name, bones in reg.LIMB_CHAINS if diff[[body.bone_index(b) for b in bones]].any()]
+        assert len(limb) == 1  # one limb re-placed, nothing else
+        assert set(diff.nonzero().flatten().tolist()) <= {body.bone_index(b) for b in dict(reg.LIMB_CHAINS)[limb[0]]}
+        assert limb[0] in variants.labels[row]
+        changed_limbs.append(limb[0])
+    for name, bones in reg.LIMB_CHAINS:
+        idx = [body.bone_index(b) for b in bones]
+        distinct = {tuple(np.round(np.asarray(p)[idx], 3).ravel()) for p in starts.values()}
+        distinct.discard(tuple(np.round(state.pose[0, idx].numpy(), 3).ravel()))  # its own configuration
+        assert changed_limbs.count(name) == len(distinct) >= 3
+    assert torch.equal(variants.betas, state.betas.expand_as(variants.betas))
+
+
+def test_the_limb_search_puts_a_misplaced_arm_back(naked, body):
+    """The naked body's own pose with the left arm raised and bent: one of the start poses' arms (arms-down) is
+    near the true one, and the search ends with the arm where the scan has it."""
+    from gdna_cli.fit import register as reg
+
+    config = fast_config()
+    problem = reg.prepare(RawScan(None, naked[0].astype(np.float64), naked[1]), body, config, units="m")
+    wrong = torch.tensor(naked[3])
+    starts = reg.start_poses(body, RegistrationConfig())
+    for bone in ("LeftArm", "LeftForeArm"):
+        wrong[body.bone_index(bone)] = torch.as_tensor(starts["left-hand-up"][body.bone_index(bone)])
+    state = naked_state(naked, body, problem, rotvec=wrong)
+    movable = torch.ones(body.num_bones)
+    movable[0] = 0.0  # the root's rotation is the global one
+    truth = torch.tensor(naked[0]) - torch.tensor(problem.centre, dtype=torch.float32)
+
+    def v2v(st):
+        return float((reg.world_points(body, reg.linearise(body, st.betas, 0.05), st, None, movable)[0] - truth)
+                     .norm(dim=1).mean())
+
+    assert v2v(naked_state(naked, body, problem)) < 1e-3
+
+    assert v2v(state) > 0.05
+    every_start = dataclasses.replace(config, start_poses=RegistrationConfig().start_poses)
+    found, changed, loss = reg.search_limbs(body, problem, every_start, state, False, np.random.default_rng(0))
+    assert changed and "left arm" in found.labels[0] and np.isfinite(loss)
+    assert v2v(found.select([0])) < 0.02
 
 
 @pytest.fixture(scope="module")

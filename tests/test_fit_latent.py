@@ -175,6 +175,22 @@ def test_code_coordinates_round_trip_and_off_span_part_is_orthogonal(model):
     assert torch.allclose(off @ prior["basis"].T, torch.zeros(3, len(prior["scale"])), atol=1e-5)
 
 
+def test_a_step_with_a_non_finite_gradient_leaves_the_parameters_finite():
+    from gdna_cli.fit.latent import drop_nonfinite_grads
+
+    x = torch.tensor([[0.0, 1.0], [2.0, 3.0]], requires_grad=True)
+    y = torch.tensor([1.0, 1.0], requires_grad=True)
+    # finite loss, NaN gradient: d sqrt(u) / du at u = 0 times d u / d x = 0 gives 0 * inf
+    (x[0, 0] ** 2).sqrt().mul(0.0).add(x[1].sum() + (y * y).sum()).backward()
+    assert not torch.isfinite(x.grad).all()
+    drop_nonfinite_grads([x, y])
+    assert torch.isfinite(x.grad).all() and x.grad[0, 0] == 0
+    assert x.grad[1].tolist() == [1.0, 1.0] and y.grad.tolist() == [2.0, 2.0]  # the finite entries are kept
+    opt = torch.optim.Adam([x, y], lr=0.1)
+    opt.step()
+    assert torch.isfinite(x).all() and torch.isfinite(y).all()
+
+
 def test_code_bound_pulls_far_codes_back_to_the_ball_and_leaves_near_ones():
     from gdna_cli.fit.latent import bound_code
 

@@ -33,6 +33,11 @@ class StageConfig:
     # RegistrationConfig.grid_spacing apart, so up to ~1 cm off near the surface) instead of exact
     # nearest-sample queries: for stages whose sigma is much wider than the spacing.
     grid_distance: bool = False
+    # ours: re-take the betas linearisation every this many steps (0: only at the stage's start) and once
+    # more before the final losses that rank the hypotheses. Anny's rest shape is piecewise in the betas:
+    # a 0.05 step off the linearisation point is 12 mm off the exact body, and the refine stage from a GT
+    # start drifted to 40.6 mm v2v without it, 11.6 mm with it (every 20 steps; 777 s0002_p00).
+    relinearise_every: int = 0
 
 
 # ours: few points and a wide sigma while the hypotheses are many, all vertices and a tight sigma
@@ -43,10 +48,21 @@ DEFAULT_STAGES = (
                 weight_tips=3.0, grid_distance=True),
     StageConfig("pose", steps=120, body_points=2500, scan_points=3000, sigma=0.05,
                 lr_rot=0.02, lr_transl=0.01, lr_pose=0.03, lr_betas=0.02, keep=1, keep_each_up=1,
-                weight_tips=3.0),
+                weight_tips=3.0, relinearise_every=20),
     StageConfig("refine", steps=80, body_points=0, scan_points=8000, sigma=0.02,
-                lr_rot=0.005, lr_transl=0.003, lr_pose=0.01, lr_betas=0.01, keep=1),
+                lr_rot=0.005, lr_transl=0.003, lr_pose=0.01, lr_betas=0.01, keep=1, relinearise_every=20),
 )
+
+
+# ours: the "refine" stage's sigma and rates on a subset of points, for the limb search's hypotheses. The
+# "pose" stage's settings could not tell limbs apart: with them the GT arms ended at a higher loss than the wrong
+# arm and swung 35 and 92 degrees away (777 s0002_p00); with the refine's, GT arms and the right re-placed arm
+# have the lowest losses.
+# The betas stay as the refine left them (each hypothesis would need its own linearisation: 2.3 of 5.2 s).
+# Rates: the refine's, the pose's twice (30 steps at 0.01 left a re-placed forearm 12 degrees off, at 0.02 3;
+# 777 s0002_p00, docs/registration.md "Limb search").
+LIMB_STAGE = StageConfig("limbs", steps=30, body_points=1500, scan_points=3000, sigma=0.02,
+                         lr_rot=0.005, lr_transl=0.003, lr_pose=0.02, lr_betas=0.0, keep=1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +171,17 @@ class RegistrationConfig:
 
     # -- optimisation -------------------------------------------------------------------
     stages: tuple[StageConfig, ...] = DEFAULT_STAGES
+    # ours: after the stage of this name, the best start is tried with each arm and each leg in the
+    # configuration of every other start pose (fit.register.search_limbs), as many hypotheses run by
+    # ``limb_stage``; the lowest loss goes on. "" leaves the search out. Dev seed 777: the registered arms
+    # were a local minimum (GT arms, refined, had the lower loss on 4 of 4 scans; docs/registration.md).
+    limb_search_after: str = "refine"
+    limb_stage: StageConfig = LIMB_STAGE
     # ours: finite-difference step of the betas Jacobian (shape linearised at each stage start).
     betas_fd_step: float = 0.05
     seed: int = 0
+
+    @property
+    def stage_count(self) -> int:
+        """How many stages a registration reports progress for (the limb search counts as one)."""
+        return len(self.stages) + any(s.name == self.limb_search_after for s in self.stages)

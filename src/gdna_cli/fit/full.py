@@ -257,7 +257,7 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         cpu[name] = round(cpu_now - cpu_clock, 2)
         clock, cpu_clock = now, cpu_now
 
-    bars.start("register", len(registration_config.stages))
+    bars.start("register", registration_config.stage_count)
     with torch_threads(1):  # small tensors: one torch thread is as fast; the KD-trees have their own (fit.register)
         reg = register_loaded(scan, units=units, up=up, front=front, config=registration_config, log=log, start=start,
                               progress=lambda *a: bars.advance("register"))

@@ -566,6 +566,17 @@ class RoundBest:
             now[rows] = kept[rows]
 
 
+def drop_nonfinite_grads(params: list[torch.Tensor]) -> None:
+    """Zero the non-finite entries of the parameters' gradients (in place), so one step cannot make them NaN.
+
+    A finite loss can still have a non-finite gradient: in the fit of held-out 4321 s0006_p00 from the prior mean
+    one step made every parameter of the candidate NaN, and the fit failed.
+    """
+    for p in params:
+        if p.grad is not None:
+            torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
+
+
 def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.Tensor, lr_scale: float,
               steps: int, probes: Probes | None = None) -> tuple[dict, torch.Tensor]:
     """One correspondence search and ``steps`` tracked Adam steps of every candidate.
@@ -593,6 +604,7 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
             first = (total.detach().clone(), data.detach().clone())
         best = RoundBest.keep(best, total.detach(), [(p, None) for p, _ in groups] + [(roots.x, roots.subject)])
         total.sum().backward()
+        drop_nonfinite_grads([p for p, _ in groups])
         opt.step()
         with torch.no_grad():
             state.betas.clamp_(0.0, 1.0)

@@ -656,12 +656,16 @@ def run_stage(body: BodyModel, problem: Problem, config: RegistrationConfig, sta
             total = total + config.weight_clearance * clearance
         return total
 
-    for _ in range(stage.steps):
+    for step in range(stage.steps):
+        if stage.relinearise_every > 0 and step > 0 and step % stage.relinearise_every == 0:
+            lin = linearise_unique(body, state.betas, config.betas_fd_step)
         opt.zero_grad()
         losses().sum().backward()
         opt.step()
         with torch.no_grad():
             state.betas.clamp_(0.0, 1.0)
+    if stage.relinearise_every > 0:
+        lin = linearise_unique(body, state.betas, config.betas_fd_step)
     with torch.no_grad():
         final = losses()
     for p, _ in groups:
@@ -678,6 +682,57 @@ def linearise_unique(body: BodyModel, betas: torch.Tensor, step: float) -> Linea
         return LinearBody(betas.clone(), one.verts0.expand(b, -1, -1), one.dverts.expand(b, -1, -1, -1),
                           one.joints0.expand(b, -1, -1), one.djoints.expand(b, -1, -1, -1))
     return linearise(body, betas, step)
+
+
+# The limbs the limb search re-places, and the bones of each that the start poses set.
+LIMB_CHAINS = (("left arm", ("LeftArm", "LeftForeArm")), ("right arm", ("RightArm", "RightForeArm")),
+               ("left leg", ("LeftUpLeg", "LeftLeg")), ("right leg", ("RightUpLeg", "RightLeg")))
+
+
+def limb_variants(body: BodyModel, state: State, starts: dict[str, torch.Tensor] | dict[str, np.ndarray],
+                  tolerance: float = 1e-3) -> State:
+    """The first hypothesis of ``state`` and copies of it with one limb in another start pose's configuration.
+
+    starts: name -> (J, 3) start poses; each limb (LIMB_CHAINS) takes every distinct configuration of its bones
+    among them other than its own (rotation vectors within ``tolerance`` count as one). Returns a State of
+    1 + V hypotheses, the unchanged one first; labels say which limb took which start's configuration.
+    """
+    variants: list[tuple[str, list[int], torch.Tensor]] = []
+    for limb, bones in LIMB_CHAINS:
+        idx = [body.bone_index(b) for b in bones]
+        seen = [state.pose[0, idx].detach()]  # the hypothesis' own configuration is no variant
+        for name, pose in starts.items():
+            config = torch.as_tensor(np.asarray(pose), dtype=torch.float32)[idx]
+            if any((config - c).abs().max() <= tolerance for c in seen):
+                continue
+            seen.append(config)
+            variants.append((f"{limb} as in {name}", idx, config))
+    out = state.select([0] * (1 + len(variants)))
+    for row, (label, idx, config) in enumerate(variants, start=1):
+        out.pose[row, idx] = config
+        out.labels[row] = f"{out.labels[0]}; {label}"
+    return out
+
+
+def search_limbs(body: BodyModel, problem: Problem, config: RegistrationConfig, state: State, free_scale: bool,
+                 rng: np.random.Generator) -> tuple[State, bool, float]:
+    """Try the best hypothesis of ``state`` with each limb re-placed (:func:`limb_variants` of the start poses),
+    optimised by config.limb_stage alongside the unchanged one. The lowest loss replaces the best hypothesis;
+    other survivors (of other up hypotheses) go on after it unchanged. Returns the state, whether a re-placed
+    limb won, and the winner's loss."""
+    variants = limb_variants(body, state, start_poses(body, config))
+    variants, losses = run_stage(body, problem, config, config.limb_stage, variants, free_scale, rng)
+    best = int(torch.argmin(losses))
+    if best == 0:
+        return state, False, float(losses[0])
+    chosen = variants.select([best])
+    rest = state.select(list(range(1, len(state.labels))))
+    merged = State(*(torch.cat([a, b]) for a, b in zip(
+        (chosen.rot0, chosen.delta, chosen.transl, chosen.pose, chosen.betas, chosen.log_k),
+        (rest.rot0, rest.delta, rest.transl, rest.pose, rest.betas, rest.log_k))),
+        labels=chosen.labels + rest.labels,
+        up=None if state.up is None else torch.cat([state.up[:1], rest.up]))
+    return merged, True, float(losses[best])
 
 
 def register(body: BodyModel, problem: Problem, config: RegistrationConfig, progress=None) -> Fit:
@@ -700,6 +755,17 @@ def register(body: BodyModel, problem: Problem, config: RegistrationConfig, prog
         seconds[stage.name] = round(time.perf_counter() - start, 2)
         if progress is not None:
             progress(stage.name, best_loss, state.labels[0])
+        if stage.name == config.limb_search_after:
+            start = time.perf_counter()
+            state, changed, best_loss = search_limbs(body, problem, config, state, free_scale, rng)
+            if changed:  # the re-placed limb settles with the stage's own settings
+                state, losses = run_stage(body, problem, config, stage, state, free_scale, rng)
+                order = survivors(losses, state.up, stage.keep, stage.keep_each_up)
+                best_loss = float(losses[order[0]])
+                state = state.select(order)
+            seconds[config.limb_stage.name] = round(time.perf_counter() - start, 2)
+            if progress is not None:
+                progress(config.limb_stage.name, best_loss, state.labels[0])
     rot = state.rot0[0] @ rotvec_to_matrix(state.delta[0])
     k = float(state.log_k[0].exp())
     joints0 = body.rest(state.betas[:1]).joints[0, 0]
