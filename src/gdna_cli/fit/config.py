@@ -60,7 +60,7 @@ DEFAULT_STAGES = (
 # have the lowest losses.
 # The betas stay as the refine left them (each hypothesis would need its own linearisation: 2.3 of 5.2 s).
 # Rates: the refine's, the pose's twice (30 steps at 0.01 left a re-placed forearm 12 degrees off, at 0.02 3;
-# 777 s0002_p00, docs/registration.md "Limb search").
+# 777 s0002_p00, docs/registration.md "Betas relinearised, limb search").
 LIMB_STAGE = StageConfig("limbs", steps=30, body_points=1500, scan_points=3000, sigma=0.02,
                          lr_rot=0.005, lr_transl=0.003, lr_pose=0.02, lr_betas=0.0, keep=1)
 
@@ -171,11 +171,12 @@ class RegistrationConfig:
 
     # -- optimisation -------------------------------------------------------------------
     stages: tuple[StageConfig, ...] = DEFAULT_STAGES
-    # ours: after the stage of this name, the best start is tried with each arm and each leg in the
-    # configuration of every other start pose (fit.register.search_limbs), as many hypotheses run by
-    # ``limb_stage``; the lowest loss goes on. "" leaves the search out. Dev seed 777: the registered arms
-    # were a local minimum (GT arms, refined, had the lower loss on 4 of 4 scans; docs/registration.md).
-    limb_search_after: str = "refine"
+    # ours: after the stage of this name ("refine"), the best start is tried with each arm and each leg in
+    # the configuration of every other start pose (fit.register.search_limbs), as many hypotheses run by
+    # ``limb_stage``; the lowest loss goes on. "" (the default) leaves the search out: it made held-out seed
+    # 4321 worse (benchmarks/register.py: 41.6 -> 46.1 mm mean v2v) and seed 7 no better (34.6 -> 35.3 mm),
+    # though dev seed 777's registered arms were a local minimum (docs/registration.md).
+    limb_search_after: str = ""
     limb_stage: StageConfig = LIMB_STAGE
     # ours: finite-difference step of the betas Jacobian (shape linearised at each stage start).
     betas_fd_step: float = 0.05
