@@ -104,7 +104,8 @@ def main() -> None:
         stages = {s.name: s for s in (*config.stages, config.limb_stage)}
         target = stages.get(stage_name) if stage_name else config
         if target is None or not isinstance(getattr(target, field, None), (int, float, str)):
-            sys.exit(f"--set {item}: not a number field of RegistrationConfig or of a stage ({', '.join(stages)})")
+            sys.exit(f"--set {item}: not a number or name field of RegistrationConfig or of a stage "
+                     f"({', '.join(stages)})")
         current = getattr(target, field)
         parsed = value.lower() in ("1", "true", "yes") if isinstance(current, bool) else type(current)(value)
         changed = dataclasses.replace(target, **{field: parsed})

@@ -304,6 +304,18 @@ def test_bent_start_poses_bend_the_way_their_names_say_and_stay_plausible(body):
     assert torch.all(reg.pose_prior(state, config, priors) < 0.05)  # within the joint limits and hinges
 
 
+def naked_state(naked, body, problem, rotvec=None, betas=None):
+    """The naked fixture's own parameters as a one-hypothesis registration State in the problem's working frame."""
+    from gdna_cli.fit import register as reg
+
+    rotvec = torch.tensor(naked[3]) if rotvec is None else rotvec
+    betas = torch.tensor(naked[2])[None] if betas is None else betas
+    h0 = body.rest(betas).joints[0, 0]
+    transl = torch.tensor(h0.numpy() + naked[4] - problem.centre, dtype=torch.float32) * problem.scale
+    return reg.State(rotvec_to_matrix(rotvec[0])[None], torch.zeros(1, 3), transl[None], rotvec[None].clone(),
+                     betas.clone(), torch.zeros(1), ["start"])
+
+
 def test_a_stage_that_relinearises_ranks_by_the_exact_body(naked, body):
     """Betas enter linearised; a stage that re-takes the linearisation as the betas move returns the loss of the
     exact body at its final betas (what the survivors are ranked by), and the stale one does not."""
@@ -318,10 +330,7 @@ def test_a_stage_that_relinearises_ranks_by_the_exact_body(naked, body):
     movable[0] = 0.0
     priors = reg.make_priors(body, config)
     # the naked body's own pose, with betas far from its own (0.5 each) so the stage moves them
-    rotvec = torch.tensor(naked[3])
     betas = torch.full((1, 6), 0.5)
-    h0 = body.rest(betas).joints[0, 0]
-    transl = torch.tensor(h0.numpy() + naked[4] - problem.centre, dtype=torch.float32) * problem.scale
 
     def exact_loss(state, stage, seed):
         rng = np.random.default_rng(seed)
@@ -336,8 +345,7 @@ def test_a_stage_that_relinearises_ranks_by_the_exact_body(naked, body):
     got = {}
     for every in (0, 10):
         stage = dataclasses.replace(DEFAULT_STAGES[-1], steps=40, lr_betas=0.03, relinearise_every=every)
-        state = reg.State(rotvec_to_matrix(rotvec[0])[None], torch.zeros(1, 3), transl[None], rotvec[None].clone(),
-                          betas.clone(), torch.zeros(1), ["start"])
+        state = naked_state(naked, body, problem, betas=betas)
         rng = np.random.default_rng(0)
         state, losses = reg.run_stage(body, problem, config, stage, state, False, rng)
         assert (state.betas - betas).abs().max() > 0.1  # the betas did move
@@ -347,18 +355,6 @@ def test_a_stage_that_relinearises_ranks_by_the_exact_body(naked, body):
     assert stage_loss == pytest.approx(exact, rel=1e-4)
     stale, exact0 = got[0]
     assert abs(stale - exact0) > 10 * abs(stage_loss - exact)
-
-
-def naked_state(naked, body, problem, rotvec=None, betas=None):
-    """The naked fixture's own parameters as a one-hypothesis registration State in the problem's working frame."""
-    from gdna_cli.fit import register as reg
-
-    rotvec = torch.tensor(naked[3]) if rotvec is None else rotvec
-    betas = torch.tensor(naked[2])[None] if betas is None else betas
-    h0 = body.rest(betas).joints[0, 0]
-    transl = torch.tensor(h0.numpy() + naked[4] - problem.centre, dtype=torch.float32) * problem.scale
-    return reg.State(rotvec_to_matrix(rotvec[0])[None], torch.zeros(1, 3), transl[None], rotvec[None].clone(),
-                     betas.clone(), torch.zeros(1), ["start"])
 
 
 def test_limb_variants_re_place_one_limb_each_with_every_distinct_start_configuration(naked, body):

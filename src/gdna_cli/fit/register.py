@@ -400,6 +400,13 @@ class State:
         return State(t(self.rot0), t(self.delta), t(self.transl), t(self.pose), t(self.betas), t(self.log_k),
                      [self.labels[i] for i in idx], None if self.up is None else self.up[idx].clone())
 
+    def then(self, other: State) -> State:
+        """This state's hypotheses followed by ``other``'s (both with an up index, or neither)."""
+        c = lambda a, b: torch.cat([a.detach(), b.detach()])  # noqa: E731
+        return State(c(self.rot0, other.rot0), c(self.delta, other.delta), c(self.transl, other.transl),
+                     c(self.pose, other.pose), c(self.betas, other.betas), c(self.log_k, other.log_k),
+                     self.labels + other.labels, None if self.up is None else c(self.up, other.up))
+
 
 def survivors(losses: torch.Tensor, up: torch.Tensor | None, keep: int, each_up: int = 0) -> list[int]:
     """Indices of the hypotheses kept after a stage, lowest loss (B,) first: the ``keep`` best, and the
@@ -725,13 +732,7 @@ def search_limbs(body: BodyModel, problem: Problem, config: RegistrationConfig, 
     best = int(torch.argmin(losses))
     if best == 0:
         return state, False, float(losses[0])
-    chosen = variants.select([best])
-    rest = state.select(list(range(1, len(state.labels))))
-    merged = State(*(torch.cat([a, b]) for a, b in zip(
-        (chosen.rot0, chosen.delta, chosen.transl, chosen.pose, chosen.betas, chosen.log_k),
-        (rest.rot0, rest.delta, rest.transl, rest.pose, rest.betas, rest.log_k))),
-        labels=chosen.labels + rest.labels,
-        up=None if state.up is None else torch.cat([state.up[:1], rest.up]))
+    merged = variants.select([best]).then(state.select(list(range(1, len(state.labels)))))
     return merged, True, float(losses[best])
 
 
