@@ -56,6 +56,17 @@ def test_our_lbs_reproduces_anny(body, seed):
     assert (ours - rest.vertices).norm(dim=-1).max() > 0.1
 
 
+def test_rest_equals_annys_full_forward(body):
+    """rest() builds Anny's rest model without its forward's skinning pass; the tensors must be Anny's own."""
+    betas = torch.rand(4, 6, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        ours = body.rest(betas)
+        full = body._anny(phenotype_kwargs=betas, return_bone_ends=True)
+    assert torch.equal(ours.vertices, full["rest_vertices"])
+    assert torch.equal(ours.joints, full["rest_bone_heads"]) and torch.equal(ours.tails, full["rest_bone_tails"])
+    assert (ours.vertices[0] - ours.vertices[1]).norm(dim=-1).max() > 0.01  # the betas differ, so do the bodies
+
+
 def test_betas_change_the_body(body):
     with torch.no_grad():
         short = body.rest(torch.tensor([[0.5, 0.5, 0.5, 0.5, 0.0, 0.5]]))

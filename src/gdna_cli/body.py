@@ -205,7 +205,11 @@ class BodyModel:
         betas = betas.to(self.device, torch.float32)
         if betas.ndim == 1:
             betas = betas[None]
-        out = self._anny(phenotype_kwargs=betas, return_bone_ends=True)
+        # Anny's forward would also skin the rest body by its default pose (4/5 of its time, 69 against 14 ms
+        # for 13 bodies on one thread); the rest model alone is the same tensors (test_body.py checks it).
+        _, phenotype, local, facial = self._anny.get_tensor_inputs(None, betas, None, None)
+        coeffs = self._anny._get_phenotype_blendshape_coefficients(phenotype, local, facial)
+        out = self._anny.get_rest_model(coeffs)
         return RestBody(out["rest_vertices"], out["rest_bone_heads"], out["rest_bone_tails"])
 
     def neutral_betas(self, batch: int = 1) -> torch.Tensor:
