@@ -736,6 +736,14 @@ def search_limbs(body: BodyModel, problem: Problem, config: RegistrationConfig, 
     return merged, True, float(losses[best])
 
 
+def run_and_keep(body: BodyModel, problem: Problem, config: RegistrationConfig, stage: StageConfig, state: State,
+                 free_scale: bool, rng: np.random.Generator) -> tuple[State, float]:
+    """:func:`run_stage`, then only the stage's survivors (best first) and the best one's loss."""
+    state, losses = run_stage(body, problem, config, stage, state, free_scale, rng)
+    order = survivors(losses, state.up, stage.keep, stage.keep_each_up)
+    return state.select(order), float(losses[order[0]])
+
+
 def register(body: BodyModel, problem: Problem, config: RegistrationConfig, progress=None) -> Fit:
     """Run all stages over the hypotheses of ``problem``, keeping the best few after each."""
     import time
@@ -749,10 +757,7 @@ def register(body: BodyModel, problem: Problem, config: RegistrationConfig, prog
     seconds = {}
     for stage in config.stages:
         start = time.perf_counter()
-        state, losses = run_stage(body, problem, config, stage, state, free_scale, rng)
-        order = survivors(losses, state.up, stage.keep, stage.keep_each_up)
-        best_loss = float(losses[order[0]])
-        state = state.select(order)
+        state, best_loss = run_and_keep(body, problem, config, stage, state, free_scale, rng)
         seconds[stage.name] = round(time.perf_counter() - start, 2)
         if progress is not None:
             progress(stage.name, best_loss, state.labels[0])
@@ -760,10 +765,7 @@ def register(body: BodyModel, problem: Problem, config: RegistrationConfig, prog
             start = time.perf_counter()
             state, changed, best_loss = search_limbs(body, problem, config, state, free_scale, rng)
             if changed:  # the re-placed limb settles with the stage's own settings
-                state, losses = run_stage(body, problem, config, stage, state, free_scale, rng)
-                order = survivors(losses, state.up, stage.keep, stage.keep_each_up)
-                best_loss = float(losses[order[0]])
-                state = state.select(order)
+                state, best_loss = run_and_keep(body, problem, config, stage, state, free_scale, rng)
             seconds[config.limb_stage.name] = round(time.perf_counter() - start, 2)
             if progress is not None:
                 progress(config.limb_stage.name, best_loss, state.labels[0])
