@@ -251,23 +251,6 @@ def test_unique_roots_keeps_one_of_each_distinct_root():
     assert keep.tolist() == [[[False, True, True, False]]]
 
 
-def test_stacked_lookup_equals_each_subjects_own_volume():
-    """One grid_sample over subjects stacked along depth == per-subject lookups, border clamping included."""
-    from gdna_cli.model.grids import sample_stacked, sample_volume, stack_subjects
-
-    gen = torch.Generator().manual_seed(0)
-    volume = torch.randn(3, 5, 6, 4, 7, generator=gen)
-    lo, hi = torch.tensor([-1.0, -0.5, -2.0]), torch.tensor([1.0, 0.5, 2.0])
-    x = (torch.rand(600, 3, generator=gen) * 2.6 - 1.3) * hi  # a third outside the box
-    subject = torch.randint(3, (600,), generator=gen)
-    got = sample_stacked(stack_subjects(volume), 6, x, subject, lo, hi)
-    for s in range(3):
-        rows = subject == s
-        want = sample_volume(volume[s : s + 1], x[rows][None], lo, hi)[0]
-        torch.testing.assert_close(got[rows], want, atol=1e-5, rtol=1e-5)
-
-
-
 def test_row_lookup_equals_grid_sample_with_gradients():
     """The gather lookup (voxel_rows + sample_rows) == grid_sample per subject, border clamping included, with
     the same gradients for the points and the volume; a volume with a side of 1 sample is refused."""

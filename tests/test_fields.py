@@ -192,6 +192,18 @@ def test_conv3x3_gradients_equal_conv3d(channels_last, batch):
         torch.testing.assert_close(conv3x3(x, weight, None), F.conv3d(x, weight, None, padding=1), atol=1e-4, rtol=1e-5)
 
 
+@pytest.mark.parametrize("block", [1, 7, 64, 100_000])  # one row per block, blocks that do not divide, one block
+def test_conv3x3_weight_gradient_by_blocks_equals_conv3d(block):
+    from gdna_cli.model.nets.conv import weight_gradient
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 4, 5, 3, 6, generator=g).contiguous(memory_format=torch.channels_last_3d)
+    weight = torch.randn(3, 4, 3, 3, 3, generator=g, requires_grad=True)
+    out_grad = torch.randn(2, 3, 5, 3, 6, generator=g)
+    F.conv3d(x, weight, None, padding=1).backward(out_grad)
+    torch.testing.assert_close(weight_gradient(x, out_grad, block=block), weight.grad, atol=1e-4, rtol=1e-5)
+
+
 def test_softplus_without_a_graph_matches_torch():
     from gdna_cli.model.nets.mlp import Softplus
 

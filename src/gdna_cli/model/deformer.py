@@ -15,13 +15,14 @@ Shapes: B subjects, N points, K candidates per point, J bones, G = D*H*W grid vo
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from gdna_cli.model.grids import grid_points, sample_rows, voxel_rows
+from gdna_cli.model.grids import grid_points, sample_rows
 
 # A skinning field: canonical points (M, 3) and the subject of each row (M,) -> weights (M, J).
 WeightsFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -105,21 +106,35 @@ def skin_normals(normals: torch.Tensor, weights: torch.Tensor, transforms: torch
 class SkinningGrid:
     """Blended transforms on a voxel grid over a box, evaluated once per subject and step.
 
-    blended: (B, 12, D, H, W) the 3x4 blended transform per voxel; weights: (B, J, D, H, W);
-    box_min, box_max: (3,) the grid's extent (x along W, y along H, z along D);
-    rows: (B * D * H * W, 12) ``blended`` as :func:`~gdna_cli.model.grids.voxel_rows` (one gather for all
-    subjects' points).
+    rows: (B * D * H * W, 12) the 3x4 blended transform per voxel, and weight_rows: (B * D * H * W, J) the skinning
+    weights, both in :func:`~gdna_cli.model.grids.voxel_rows` order (subject, z, y, x): one gather for all subjects'
+    points, and no (B, C, D, H, W) copies of either to make and transpose back every training step (a tenth of a
+    cpu-small step, 2026-12-18); shape: (D, H, W); box_min, box_max: (3,) the grid's extent (x along W, y along H,
+    z along D). ``blended`` and ``weights`` are their (B, C, D, H, W) views.
     """
 
-    blended: torch.Tensor
-    weights: torch.Tensor
+    rows: torch.Tensor
+    weight_rows: torch.Tensor
+    shape: tuple[int, int, int]
     box_min: torch.Tensor
     box_max: torch.Tensor
-    rows: torch.Tensor | None = None
 
-    def __post_init__(self):
-        if self.rows is None:
-            self.rows = voxel_rows(self.blended)
+    @property
+    def subjects(self) -> int:
+        return len(self.rows) // math.prod(self.shape)
+
+    @property
+    def blended(self) -> torch.Tensor:
+        """(B, 12, D, H, W), a view of ``rows``."""
+        return self._volume(self.rows)
+
+    @property
+    def weights(self) -> torch.Tensor:
+        """(B, J, D, H, W), a view of ``weight_rows``."""
+        return self._volume(self.weight_rows)
+
+    def _volume(self, rows: torch.Tensor) -> torch.Tensor:
+        return rows.view(self.subjects, *self.shape, rows.shape[-1]).permute(0, 4, 1, 2, 3)
 
 
 def per_subject(subject: torch.Tensor):
@@ -142,11 +157,10 @@ def blend_rows(weights: torch.Tensor, transforms: torch.Tensor, subject: torch.T
 def grid_blended_fn(grid: SkinningGrid) -> BlendedFn:
     """Blended transforms looked up in the voxel grid (Fast-SNARF)."""
 
-    shape = tuple(grid.blended.shape[2:])
-    single = grid.blended.shape[0] == 1
+    single = grid.subjects == 1
 
     def fn(x: torch.Tensor, subject: torch.Tensor) -> torch.Tensor:
-        rows = sample_rows(grid.rows, shape, x, None if single else subject, grid.box_min, grid.box_max)
+        rows = sample_rows(grid.rows, grid.shape, x, None if single else subject, grid.box_min, grid.box_max)
         # as a view of a (12, M) tensor: Broyden reads the components as contiguous rows (0.48 s for the benchmark's
         # search against 0.54 s on the (M, 12) rows, and 0.64 s with grid_sample's 3D lookup)
         return rows.T.contiguous().T.view(-1, 3, 4)
@@ -213,6 +227,8 @@ def build_skinning_grid(
     transforms: (B, J, 4, 4); box: (3,) corners; shape: (D, H, W) voxels along z, y, x. band: evaluate the
     field only at band.rows, every other voxel taking its source voxel's weights (None: at every voxel).
     """
+    if min(shape) < 2:
+        raise ValueError(f"a skinning grid needs at least 2 voxels per side, got {tuple(shape)}")
     b = transforms.shape[0]
     pts = grid_points(box_min, box_max, shape)  # (G, 3)
     g = len(pts)
@@ -221,10 +237,7 @@ def build_skinning_grid(
         w = chunked_rows(weights_fn, pts.repeat(b, 1), subject)  # (B*G, J)
     else:
         w = chunked_rows(weights_fn, pts[band.rows % g], band.rows // g)[band.source]
-    blended = blend_rows(w, transforms, subject).reshape(b, g, 12)
-    w = w.reshape(b, g, -1)
-    to_grid = lambda t: t.transpose(1, 2).reshape(b, t.shape[-1], *shape).contiguous()  # noqa: E731
-    return SkinningGrid(to_grid(blended), to_grid(w), box_min, box_max)
+    return SkinningGrid(blend_rows(w, transforms, subject).reshape(b * g, 12), w, tuple(shape), box_min, box_max)
 
 
 # --------------------------------------------------------------------------------------

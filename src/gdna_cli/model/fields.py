@@ -16,7 +16,7 @@ import torch.nn as nn
 
 from gdna_cli.config import ModelConfig
 from gdna_cli.model import deformer
-from gdna_cli.model.grids import sample_stacked, sample_volume, smoothstep_in_cells, stack_subjects
+from gdna_cli.model.grids import sample_rows, sample_volume, smoothstep_in_cells, voxel_rows
 from gdna_cli.model.nets.generator import StyleGenerator3D
 from gdna_cli.model.nets.mlp import ImplicitMLP, SizeWarp, SkinningField, encoded_size, positional_encoding
 
@@ -95,7 +95,9 @@ class GDNAModel(nn.Module):
         x: (M, 3) canonical; subject: (M,) long; betas: (B, 6); volume: (B, C, D, H, W) -> (M,), (M, width).
         """
         xn = self.warp.forward_conditioned(x, self.warp.condition(betas), subject)
-        feat = sample_stacked(stack_subjects(volume), volume.shape[2], xn, subject, self.box_min, self.box_max)
+        # by gather (voxel_rows is a view of the generator's channels-last volume): 18k rows of a cpu-small step
+        # with gradients 41 -> 18 ms against one grid_sample over the subjects stacked along depth (2026-12-18)
+        feat = sample_rows(voxel_rows(volume), tuple(volume.shape[2:]), xn, subject, self.box_min, self.box_max)
         query = self._query_warped(xn, feat)
         return query.logits, query.features
 

@@ -43,29 +43,6 @@ def smoothstep_in_cells(x: torch.Tensor, box_min: torch.Tensor, box_max: torch.T
     return box_min + (corner + f * f * (3.0 - 2.0 * f)) / cells * (box_max - box_min)
 
 
-def stack_subjects(volume: torch.Tensor) -> torch.Tensor:
-    """(B, C, D, H, W) -> (1, C, B*D, H, W): the subjects' volumes one above the other along depth."""
-    b, c, d, h, w = volume.shape
-    return volume.transpose(0, 1).reshape(1, c, b * d, h, w).contiguous()
-
-
-def sample_stacked(stacked: torch.Tensor, depth: int, x: torch.Tensor, subject: torch.Tensor,
-                   box_min: torch.Tensor, box_max: torch.Tensor) -> torch.Tensor:
-    """Trilinear values at rows of several subjects in one lookup, clamped at each subject's border.
-
-    stacked: (1, C, B*D, H, W) from :func:`stack_subjects` with D = ``depth``; x: (M, 3);
-    subject: (M,) long -> (M, C). Equal to :func:`sample_volume` on each subject's own volume:
-    after clamping, a row's depth index lies in [s*D, s*D + D - 1], so no weight falls on a
-    neighbouring subject's slab.
-    """
-    u = (2.0 * (x - box_min) / (box_max - box_min) - 1.0).clamp(-1.0, 1.0)
-    total = stacked.shape[2]
-    if total > depth:  # several subjects: move each row's depth coordinate into its subject's slab
-        index = (u[:, 2] + 1.0) * (0.5 * (depth - 1)) + subject.to(u.dtype) * depth
-        u = torch.cat([u[:, :2], (index * (2.0 / (total - 1)) - 1.0)[:, None]], dim=1)
-    return _lookup_rows(stacked, u.to(stacked.dtype))
-
-
 def voxel_rows(volume: torch.Tensor) -> torch.Tensor:
     """A volume as one row per voxel, for lookups by gather (:func:`sample_rows`).
 
@@ -79,7 +56,7 @@ def voxel_rows(volume: torch.Tensor) -> torch.Tensor:
 
 def sample_rows(rows: torch.Tensor, shape: tuple[int, int, int], x: torch.Tensor, subject: torch.Tensor | None,
                 box_min: torch.Tensor, box_max: torch.Tensor) -> torch.Tensor:
-    """Trilinear values at points from :func:`voxel_rows`, clamped at the border like :func:`sample_stacked`.
+    """Trilinear values at points from :func:`voxel_rows`, clamped at the border like :func:`sample_volume`.
 
     rows: of a (B, C, D, H, W) volume with (D, H, W) = ``shape``; x: (M, 3); subject: (M,) long, or None for one
     subject -> (M, C). Each point's 8 corner rows summed with their trilinear weights by one ``embedding_bag``

@@ -65,17 +65,30 @@ def shifted_products(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     return full.view(b, d + 2, h + 2, w + 2, co)[:, :d, :h, :w].permute(0, 4, 1, 2, 3)
 
 
-def weight_gradient(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
-    """dL/dW of a 3x3x3 convolution with padding 1. x: (B, Ci, D, H, W); grad: (B, Co, D, H, W) -> (Co, Ci, 3, 3, 3)."""
+# Rows of G per block of the weight gradient: the 27 taps' products run block by block, so that a block of G and the
+# window of X its taps read (16384 x (16 + 32) floats, 3 MB, for the generator's last layer) stay in the CPU's caches
+# across the 27 products instead of being read from memory 27 times. Measured on the 2-core Zen 3 guest, 2 threads,
+# batch 8: 32 -> 16 channels at 32x16x32 voxels 95.6 -> 56.2 ms, 64 -> 32 at 16x8x16 24.0 -> 25.7 ms
+# (2026-12-18, /work/dev/diag/wgrad.py; 4096 rows: 63.1 and 24.9 ms).
+WEIGHT_GRADIENT_BLOCK = 16384
+
+
+def weight_gradient(x: torch.Tensor, grad: torch.Tensor, block: int = WEIGHT_GRADIENT_BLOCK) -> torch.Tensor:
+    """dL/dW of a 3x3x3 convolution with padding 1. x: (B, Ci, D, H, W); grad: (B, Co, D, H, W) -> (Co, Ci, 3, 3, 3).
+
+    The module docstring's 27 products, summed over blocks of ``block`` rows of G."""
     b, ci, d, h, w = x.shape
     co = grad.shape[1]
     xf, shifts, length = _padded_rows(x)
     gp = grad.new_zeros(b, d + 2, h + 2, w + 2, co)
     gp[:, :d, :h, :w] = grad.permute(0, 2, 3, 4, 1)
-    gt = gp.reshape(-1, co)[:length].T  # the rows of G that can pair with a tap
-    out = x.new_empty(27, co, ci)
-    for tap, shift in enumerate(shifts):
-        torch.mm(gt, xf[shift : shift + length], out=out[tap])
+    gf = gp.reshape(-1, co)  # the first ``length`` rows can pair with every tap
+    out = x.new_zeros(27, co, ci)
+    for start in range(0, length, block):
+        n = min(block, length - start)
+        gt = gf[start : start + n].T
+        for tap, shift in enumerate(shifts):
+            out[tap].addmm_(gt, xf[start + shift : start + shift + n])
     return out.view(3, 3, 3, co, ci).permute(3, 4, 0, 1, 2).contiguous()
 
 
