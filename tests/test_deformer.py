@@ -429,3 +429,30 @@ def test_banded_skinning_grid_matches_the_whole_grid_in_the_band():
         torch.testing.assert_close(flat_banded[:, rows], flat_w[:, rows])  # in the band: the field's own weights
         torch.testing.assert_close(flat_banded, flat_w[:, source])  # elsewhere: the nearest band voxel's
         assert (source[rows] == rows).all()
+
+
+def test_threaded_rows_equal_one_call_for_any_thread_count():
+    """The grid's field evaluated in chunks over Python threads == the field on all rows at once, and the same
+    for 1 and 2 threads (the chunks do not depend on the thread count)."""
+    from gdna_cli.model.deformer import threaded_rows
+
+    gen = torch.Generator().manual_seed(4)
+    lin = torch.nn.Linear(3, 5)
+    x, subject = torch.randn(5000, 3, generator=gen), torch.randint(3, (5000,), generator=gen)
+
+    def fn(rows, who):
+        return torch.softmax(lin(rows) + who[:, None].float(), -1)
+
+    previous = torch.get_num_threads()
+    try:
+        with torch.no_grad():
+            whole = fn(x, subject)
+            results = []
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                results.append(threaded_rows(fn, x, subject, chunk=512))
+    finally:
+        torch.set_num_threads(previous)
+    assert torch.get_num_threads() == previous
+    torch.testing.assert_close(results[0], whole)
+    assert torch.equal(results[0], results[1])

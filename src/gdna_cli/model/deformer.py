@@ -189,6 +189,28 @@ def chunked_rows(fn: WeightsFn, x: torch.Tensor, subject: torch.Tensor, chunk: i
     return torch.cat([fn(x[i : i + chunk], subject[i : i + chunk]) for i in range(0, len(x), chunk)])
 
 
+# Rows per skinning-field call when a grid is filled over Python threads (:func:`threaded_rows`).
+THREADED_FIELD_CHUNK = 16384
+
+
+def threaded_rows(fn: WeightsFn, x: torch.Tensor, subject: torch.Tensor, chunk: int = THREADED_FIELD_CHUNK) -> torch.Tensor:
+    """:func:`chunked_rows` with the chunks spread over Python threads on one intra-op thread each (on the CPU): no
+    OpenMP barrier after each of the field's many elementwise operators. 8 cpu-small grids (221k rows): 296 -> 274 ms
+    on the 2-core Zen 3 guest (medians of 7, 2026-12-18). The chunks do not depend on the thread count, and every
+    row's result equals chunked_rows' (checked: equal to the bit there)."""
+    from gdna_cli.threads import run_chunks, worker_count
+
+    if x.device.type != "cpu" or len(x) <= chunk:
+        return chunked_rows(fn, x, subject)
+    parts: list[torch.Tensor | None] = [None] * -(-len(x) // chunk)
+
+    def part(start: int, stop: int) -> None:
+        parts[start // chunk] = fn(x[start:stop], subject[start:stop])
+
+    run_chunks(part, len(x), chunk, worker_count())
+    return torch.cat(parts)
+
+
 @dataclasses.dataclass
 class GridBand:
     """The voxels of a batch's skinning grids at which the field is evaluated: rows (K,) into the (B G) voxels, and
@@ -232,12 +254,16 @@ def build_skinning_grid(
     b = transforms.shape[0]
     pts = grid_points(box_min, box_max, shape)  # (G, 3)
     g = len(pts)
-    subject = torch.arange(b, device=pts.device).repeat_interleave(g)
     if band is None:
-        w = chunked_rows(weights_fn, pts.repeat(b, 1), subject)  # (B*G, J)
+        subject = torch.arange(b, device=pts.device).repeat_interleave(g)
+        w = threaded_rows(weights_fn, pts.repeat(b, 1), subject)  # (B*G, J)
     else:
-        w = chunked_rows(weights_fn, pts[band.rows % g], band.rows // g)[band.source]
-    return SkinningGrid(blend_rows(w, transforms, subject).reshape(b * g, 12), w, tuple(shape), box_min, box_max)
+        w = threaded_rows(weights_fn, pts[band.rows % g], band.rows // g)[band.source]
+    # each subject's voxels are one block of rows: one batched product (13.8 -> 3.3 ms for 8 cpu-small grids
+    # against blend_rows' grouping by subject)
+    flat = transforms[:, :, :3, :].reshape(b, transforms.shape[1], 12)
+    blended = torch.bmm(w.view(b, g, -1), flat).view(b * g, 12)
+    return SkinningGrid(blended, w, tuple(shape), box_min, box_max)
 
 
 # --------------------------------------------------------------------------------------
