@@ -69,7 +69,7 @@ def shifted_products(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
 # window of X its taps read (16384 x (16 + 32) floats, 3 MB, for the generator's last layer) stay in the CPU's caches
 # across the 27 products instead of being read from memory 27 times. Measured on the 2-core Zen 3 guest, 2 threads,
 # batch 8: 32 -> 16 channels at 32x16x32 voxels 95.6 -> 56.2 ms, 64 -> 32 at 16x8x16 24.0 -> 25.7 ms
-# (2026-12-18, /work/dev/diag/wgrad.py; 4096 rows: 63.1 and 24.9 ms).
+# (2026-12-18, docs/runs/speed-2026-12-18b/wgrad.py; 4096 rows: 63.1 and 24.9 ms).
 WEIGHT_GRADIENT_BLOCK = 16384
 
 
