@@ -32,8 +32,11 @@ def main() -> None:
     images, labels = [], []
     for scan_id in args.ids.split(","):
         i = mf.train_ids.index(scan_id)
-        z = mf.train_latents["z_shape"][i][None].float() if isinstance(mf.train_latents["z_shape"], torch.Tensor) \
+        z = (
+            mf.train_latents["z_shape"][i][None].float()
+            if isinstance(mf.train_latents["z_shape"], torch.Tensor)
             else torch.from_numpy(np.asarray(mf.train_latents["z_shape"][i]))[None].float()
+        )
         betas = mf.train_betas[i][None].float()
         with torch.no_grad():
             mesh = canonical_mesh(mf.model, betas, z, config)
