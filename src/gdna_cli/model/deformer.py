@@ -108,9 +108,9 @@ class SkinningGrid:
 
     rows: (B * D * H * W, 12) the 3x4 blended transform per voxel, and weight_rows: (B * D * H * W, J) the skinning
     weights, both in :func:`~gdna_cli.model.grids.voxel_rows` order (subject, z, y, x): one gather for all subjects'
-    points, and no (B, C, D, H, W) copies of either to make and transpose back every training step (a tenth of a
-    cpu-small step, 2026-12-18); shape: (D, H, W); box_min, box_max: (3,) the grid's extent (x along W, y along H,
-    z along D). ``blended`` and ``weights`` are their (B, C, D, H, W) views.
+    points, and no (B, C, D, H, W) copies of either to make and transpose back every training step (about 45 ms of
+    a 1.1 s cpu-small step by torch.profiler, 2026-12-18); shape: (D, H, W); box_min, box_max: (3,) the grid's
+    extent (x along W, y along H, z along D). ``blended`` and ``weights`` are their (B, C, D, H, W) views.
     """
 
     rows: torch.Tensor
