@@ -95,8 +95,9 @@ class GDNAModel(nn.Module):
         x: (M, 3) canonical; subject: (M,) long; betas: (B, 6); volume: (B, C, D, H, W) -> (M,), (M, width).
         """
         xn = self.warp.forward_conditioned(x, self.warp.condition(betas), subject)
-        # by gather (voxel_rows is a view of the generator's channels-last volume): 18k rows of a cpu-small step
-        # with gradients 41 -> 18 ms against one grid_sample over the subjects stacked along depth (2026-12-18)
+        # by gather (voxel_rows copies the generator's volume, which it returns in the default layout, into rows):
+        # 18k rows of a cpu-small step with gradients 41 -> 18 ms against one grid_sample over the subjects stacked
+        # along depth (2026-12-18)
         feat = sample_rows(voxel_rows(volume), tuple(volume.shape[2:]), xn, subject, self.box_min, self.box_max)
         query = self._query_warped(xn, feat)
         return query.logits, query.features
