@@ -174,6 +174,31 @@ def test_shells_contain_the_rest_body_and_hang_straight(frame):
     assert (np.diff(tube.radii[below_hips], axis=0) > -1e-3).all()
 
 
+@pytest.mark.parametrize("label", ["dress", "skirt", "long-coat"])
+def test_solid_loose_shells_fill_the_tube_and_keep_its_outside(frame, label):
+    """solid_loose: the body under the shell is inside the shell's volume (a scan closed under the hem); the same
+    draw otherwise (one rng sequence), so the outer wall and everything outside it are unchanged."""
+    tables = {"dress": dict(tops="dress", dress_lengths="knee"), "skirt": dict(tops="t-shirt", bottoms="skirt"),
+              "long-coat": dict(tops="long-coat", bottoms="trousers")}[label]
+    config = only(**tables)
+    hollow, solid = (next(v for v in Outfit.draw(np.random.default_rng(3), frame, c).volumes if isinstance(v, Tube))
+                     for c in (config, dataclasses.replace(config, solid_loose=True)))
+    assert solid.solid and not hollow.solid and solid.label == hollow.label == label
+    assert solid.top_z == hollow.top_z and solid.hem_z == hollow.hem_z and np.array_equal(solid.radii, hollow.radii)
+    trunk = np.flatnonzero(frame.trunk_mask())
+    rest = frame.rest_points(frame.vertices[trunk], trunk)
+    under = rest[(rest[:, 2] < solid.top_z - 0.05) & (rest[:, 2] > solid.hem_z + 0.02)]
+    assert len(under) > 100
+    assert (hollow.rest_signed_distance(under) > 0).mean() > 0.999  # air between the legs and the cloth
+    assert (solid.rest_signed_distance(under) < 0).all()  # filled
+    rng = np.random.default_rng(0)
+    probe = under + rng.normal(0, 0.2, under.shape)
+    probe = probe[(probe[:, 2] < solid.top_z - 0.01) & (probe[:, 2] > solid.hem_z + 0.01)]  # between waist and hem
+    hollow_d, solid_d = hollow.rest_signed_distance(probe), solid.rest_signed_distance(probe)
+    beyond = solid_d > 0  # outside the outer wall: the two fields agree there
+    assert beyond.sum() > 100 and np.allclose(hollow_d[beyond], solid_d[beyond])
+
+
 def test_leg_blend_weights_and_its_map_do_not_fold(frame):
     """The shell's weights sum to 1, go from the pelvis to the legs, and carry canonical space to the
     rest pose without folding (positive Jacobian determinant everywhere the skirt can be)."""

@@ -1,5 +1,6 @@
 """Synthetic scans: determinism, resume, watertightness, GT consistency. Coarse voxels keep it fast."""
 
+import dataclasses
 import hashlib
 import json
 
@@ -156,3 +157,16 @@ def test_other_seed_differs_and_subjects_vary(tmp_path, dataset):
 def test_refuses_a_folder_made_with_other_settings(dataset):
     with pytest.raises(GdnaError, match="other settings"):
         synthesize(dataset, subjects=3, poses_per_subject=2, seed=99, workers=1, config=FAST, progress=False)
+    # nor with loose shells filled when they were cloth walls: the two kinds of scans would mix
+    solid = dataclasses.replace(FAST, outfit=dataclasses.replace(FAST.outfit, solid_loose=True))
+    with pytest.raises(GdnaError, match="without --solid-loose"):
+        synthesize(dataset, subjects=3, poses_per_subject=2, seed=7, workers=1, config=solid, progress=False)
+
+
+def test_synth_cli_has_a_solid_loose_switch():
+    from typer.testing import CliRunner
+
+    from gdna_cli.cli import app
+
+    result = CliRunner().invoke(app, ["synth", "--help"], terminal_width=200)
+    assert result.exit_code == 0 and "--solid-loose" in result.output

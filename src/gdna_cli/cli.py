@@ -127,6 +127,9 @@ def synth(
                                        "split (0: none; a training set can be held out with another --seed instead)."),
     test_fraction: float = typer.Option(0.1, "--test-fraction", min=0.0, max=0.9, help="Share of the subjects in the "
                                         "test split (0: none). gdna train uses only the train split."),
+    solid_loose: bool = typer.Option(False, "--solid-loose", help="Fill skirts, dresses and long coats between the "
+                                     "cloth and the legs, as scans of real people come out where no camera sees under "
+                                     "a hem (default: 1-2 cm cloth walls with air inside)."),
 ) -> None:
     """Make clothed, posed, watertight synthetic training scans with body parameters and GT.
 
@@ -139,7 +142,9 @@ def synth(
 
     if val_fraction + test_fraction >= 1.0:
         fail(f"--val-fraction {val_fraction} and --test-fraction {test_fraction} leave no subject for training")
-    config = dataclasses.replace(SynthConfig(), split_fractions=(val_fraction, test_fraction))
+    base = SynthConfig()
+    config = dataclasses.replace(base, split_fractions=(val_fraction, test_fraction),
+                                 outfit=dataclasses.replace(base.outfit, solid_loose=solid_loose))
     result = synthesize(out, subjects, poses_per_subject, seed=seed, workers=workers, config=config)
     typer.echo(
         f"wrote {out} ({subjects * poses_per_subject} scans of {subjects} subjects; {result['done']} subjects made, "

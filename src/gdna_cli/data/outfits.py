@@ -63,6 +63,9 @@ class OutfitConfig:
     # Below the knee a loose shell moves this share of a leg's weight from the thigh to the shin:
     # a midi hem then swings partly with the shins instead of sticking out along the thighs.
     loose_knee_share: float = 0.3
+    # Skirts, dresses and long coats filled between the wall and the legs (shells.Tube.solid), as scans of real
+    # people come out where no camera sees under the hem; False: 1-2 cm cloth walls with air inside.
+    solid_loose: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
@@ -144,14 +147,17 @@ class Outfit:
         if top == "dress":
             offsets.append(Bottom.draw(rng, frame, "shorts", under=True))
             length = pick(rng, config.dress_lengths)
-            tubes.append(Tube.draw(rng, frame, "dress", length=length, knee_share=config.loose_knee_share))
+            tubes.append(Tube.draw(rng, frame, "dress", length=length, knee_share=config.loose_knee_share,
+                                   solid=config.solid_loose))
         elif bottom == "skirt":
             offsets.append(Bottom.draw(rng, frame, "shorts", under=True))  # under the skirt, as in reality
-            tubes.append(Tube.draw(rng, frame, "skirt", knee_share=config.loose_knee_share))
+            tubes.append(Tube.draw(rng, frame, "skirt", knee_share=config.loose_knee_share,
+                                   solid=config.solid_loose))
         else:
             offsets.append(Bottom.draw(rng, frame, bottom))
         if top == "long-coat":
-            tubes.append(Tube.draw(rng, frame, "long-coat", knee_share=config.loose_knee_share))
+            tubes.append(Tube.draw(rng, frame, "long-coat", knee_share=config.loose_knee_share,
+                                   solid=config.solid_loose))
         volumes: list = list(tubes)
         offsets.append(Shoes.draw(rng, frame))
         volumes.extend(ShoeVolume.draw(rng, frame, side) for side in SIDES)

@@ -197,13 +197,17 @@ class Tube:
     d_centres: np.ndarray | None = None  # (K, 2) derivatives along depth
     d_radii: np.ndarray | None = None
     z_low: float = -np.inf  # no canonical point below this maps into the tube
+    # Filled from the wall inward (the legs inside it), as a scan reconstructs a skirt when no camera sees under
+    # it; False: a cloth wall of ``thickness`` with the legs in air inside.
+    solid: bool = False
     loose: ClassVar[bool] = True
     skin_ignores_carried: ClassVar[bool] = True
     analytic_skin: ClassVar[bool] = True  # its weights are smooth already: not Laplacian-smoothed (see synth)
 
     @staticmethod
-    def draw(rng: np.random.Generator, frame: BodyFrame, label: str, length: str = "knee", knee_share: float = 0.3) -> Tube:
-        """label: skirt, dress (length: mini, knee or midi) or long-coat."""
+    def draw(rng: np.random.Generator, frame: BodyFrame, label: str, length: str = "knee", knee_share: float = 0.3,
+             solid: bool = False) -> Tube:
+        """label: skirt, dress (length: mini, knee or midi) or long-coat; solid: see the field ``solid``."""
         hips_z = frame.joints["Hips"][2]
         index = {n: i for i, n in enumerate(frame.bone_names)}
         rest = [_apply(frame.to_rest[index[f"{p}UpLeg"]], np.stack([frame.joints[f"{p}Leg"], frame.joints[f"{p}Foot"]]))[:, 2]
@@ -235,7 +239,7 @@ class Tube:
             raise ValueError(f"not a loose shell: {label}")
         return Tube(label=label, top_z=float(top), hem_z=float(hem), thickness=thickness,
                     clearance=rng.uniform(3, 10) * MM, flare=flare, pleats=pleats, pleat_amp=pleat_amp,
-                    pleat_phase=rng.uniform(0, 2 * np.pi), blend=LegBlend.from_frame(frame, top, knee_share))
+                    pleat_phase=rng.uniform(0, 2 * np.pi), blend=LegBlend.from_frame(frame, top, knee_share), solid=solid)
 
     # ----------------------------------------------------------------------------------
     # Fitting, in the rest pose
@@ -331,7 +335,7 @@ class Tube:
         g_z = (u * (dc / radii + rel * dr / radii**2)).sum(1) / r
         grad = np.sqrt((g_xy**2).sum(1) + g_z**2)
         wall = (r - 1.0) / np.maximum(grad, 1e-9)
-        shell = np.abs(wall) - self.thickness / 2
+        shell = (wall if self.solid else np.abs(wall)) - self.thickness / 2
         return np.maximum(shell, np.maximum(-depth, depth - length))
 
     def skin(self, x: np.ndarray, carried: np.ndarray, bone_names) -> np.ndarray:

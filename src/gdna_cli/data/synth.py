@@ -490,6 +490,9 @@ def synthesize(out: Path, subjects: int, poses_per_subject: int, seed: int = 0, 
                 or prev.get("poses_per_subject") != poses_per_subject):
             raise GdnaError(f"{out}: holds a dataset made with other settings (seed, poses per subject or generator); "
                             "choose another --out")
+        if prev.get("config", {}).get("outfit", {}).get("solid_loose", False) != config.outfit.solid_loose:
+            raise GdnaError(f"{out}: holds a dataset made with{'out' if config.outfit.solid_loose else ''} --solid-loose; "
+                            "choose another --out")
     for sub in ("scans", "gt", PROGRESS_DIR):
         ensure_output_dir(out / sub)
     from gdna_cli.body import load_body_model
