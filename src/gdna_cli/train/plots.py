@@ -11,11 +11,9 @@ import numpy as np
 PLOT_SIZE = (900, 500)
 MARGIN = 60
 LEGEND_WIDTH = 170  # a column right of the axes, so that names never cover curves
-COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75), (127, 127, 127),
-           (23, 190, 207)]
-# Every logged loss; "latent" is the unweighted mean squared norm of the codes. (Also logged, not losses:
-# "valid_roots", and with train.canonical_sampling "canonical_inside", the share of its points labelled inside.)
-CURVES = ("total", "occupancy", "body_skinning", "warp", "joint_skinning", "bone_occupancy", "latent", "canonical_occupancy")
+COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75), (127, 127, 127)]
+# Every logged loss; "latent" is the unweighted mean squared norm of the codes.
+CURVES = ("total", "occupancy", "body_skinning", "warp", "joint_skinning", "bone_occupancy", "latent")
 LABELS = {"latent": "latent |z|^2"}
 
 
