@@ -142,25 +142,6 @@ class PriorSampling:
 
 
 @dataclasses.dataclass(frozen=True)
-class CanonicalSampling:
-    """Ours (issue 17, experimental): canonical points labelled by the scan at their forward-skinned images.
-
-    The posed loss asks only that the best canonical root of a posed point match its label, so canonical space that
-    no root search reaches, or that loses the max, is left free (the hollow, torn skirts of docs/runs/skirt-ab). Here
-    a canonical point x is posed with the learned weights, LBS(x), and takes the scan's inside/outside there: outside
-    means x must be empty, whatever the roots. Inside is ambiguous where LBS folds (several x pose to one point), so
-    inside labels are used only within ``inside_reach`` of the canonical body.
-    """
-
-    count: int = 0  # canonical points per scan and step (0: off, the reference)
-    body_sigma: float = 0.1  # their Gaussian offset from the scan's canonical body vertices (m): reaches skirts, coats
-    uniform_fraction: float = 0.25  # the share drawn uniformly in the canonical box instead
-    inside_reach: float = 0.2  # inside labels only this close to the canonical body (m); 0: outside labels only
-    neighbours: int = 8  # scan surface points whose normals vote inside/outside (98-99 % agree with winding numbers)
-    surface_points: int = 50_000  # of each scan's cached surface points, those the vote searches
-
-
-@dataclasses.dataclass(frozen=True)
 class ModelConfig:
     z_shape_dim: int = 64  # reference: 64
     z_detail_dim: int = 64  # reference: 64
@@ -218,8 +199,6 @@ class TrainConfig:
     body_skinning_steps: int = 1_000_000  # ours: ... for this many steps (whole run; reference auxiliaries stop after aux_steps)
     skinning_warmup_steps: int = 300  # ours: fit the skinning field to the body model's weights before step 1 (0 = the reference)
     skinning_prior: PriorSampling = dataclasses.field(default_factory=PriorSampling)  # ours: where those weights are sampled
-    w_canonical_occupancy: float = 1.0  # ours: the canonical points' BCE (CanonicalSampling; off while its count is 0)
-    canonical_sampling: CanonicalSampling = dataclasses.field(default_factory=CanonicalSampling)
     skinning_warmup_lr: float = 1e-2
     occupancy_warmup_steps: int = 300  # ours: fit the occupancy to the naked canonical body before step 1 (0 = the reference)
     occupancy_warmup_lr: float = 3e-3

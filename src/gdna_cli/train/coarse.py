@@ -5,8 +5,6 @@ One step over a batch of scans:
   + (first aux_steps steps, the reference's first epoch) bone occupancy (points on bones are inside)
     and joint skinning (half on each adjacent bone at joints)
   + (ours, first body_skinning_steps steps) the skinning prior around the body
-  + (ours, train.canonical_sampling.count > 0) canonical occupancy BCE at canonical points labelled by the scan at
-    their forward-skinned images (gdna_cli.train.pullback)
   + warp loss (shaped canonical body vertices -> the neutral body's) + latent L2,
 weighted as in the reference (config.TrainConfig). Adam, gradient clipping, cosine schedule.
 
@@ -29,10 +27,9 @@ from gdna_cli.model.targets import BodyTargets
 
 
 def step_losses(core, batch: dict, targets: BodyTargets, config: Config, step: int, generator: torch.Generator,
-                grid_band=None, vote=None) -> dict:
+                grid_band=None) -> dict:
     """All stage-one losses for one batch at a step (0-based). grid_band: the batch's skinning-grid band
-    (:class:`StageOneLoss`; None: the whole grid). vote: the scans' :class:`~gdna_cli.train.pullback.SurfaceVote`
-    for the canonical points of ``train.canonical_sampling`` (needed when its count is above 0).
+    (:class:`StageOneLoss`; None: the whole grid).
 
     batch: "index" (B,), "betas" (B, 6), "bone_transforms" (B, J, 4, 4), "points" (B, N, 3),
     "occupancy" (B, N). Returns a dict of scalar tensors incl. 'total' and 'valid_roots' (the
@@ -49,14 +46,6 @@ def step_losses(core, batch: dict, targets: BodyTargets, config: Config, step: i
     if step < t.body_skinning_steps and t.w_body_skinning > 0 and targets.prior_points.shape[1] > 0:
         losses["body_skinning"] = body_skinning_loss(core, targets, index, betas, z, t.warp_vertices, generator)
         total = total + t.w_body_skinning * losses["body_skinning"]
-    if t.canonical_sampling.count > 0:
-        from gdna_cli.train.pullback import pullback_loss
-
-        transforms = batch["bone_transforms"] @ torch.linalg.inv(targets.canonical[index])
-        losses["canonical_occupancy"], losses["canonical_inside"] = pullback_loss(
-            core, index, betas, z, volume, transforms, targets.body_vertices[index], vote, t.canonical_sampling, generator)
-        losses["canonical_inside"] = losses["canonical_inside"].detach()
-        total = total + t.w_canonical_occupancy * losses["canonical_occupancy"]
     losses["warp"] = warp_loss(core, targets, index, betas, t.warp_vertices, generator)
     losses["latent"] = (z**2).sum(-1).mean()
     total = total + t.w_warp * losses["warp"] + t.w_latent * losses["latent"]
@@ -123,13 +112,12 @@ class StageOneLoss(torch.nn.Module):
     forward(batch, step) -> the dict of :func:`step_losses`.
     """
 
-    def __init__(self, core, targets: BodyTargets, config: Config, generator: torch.Generator, vote=None):
+    def __init__(self, core, targets: BodyTargets, config: Config, generator: torch.Generator):
         super().__init__()
         self.core = core
         self.targets = targets
         self.config = config
         self.generator = generator
-        self.vote = vote
         self.bands = scan_grid_bands(core, targets, config.train.skinning_grid_band)
 
     def forward(self, batch: dict, step: int) -> dict:
@@ -139,7 +127,7 @@ class StageOneLoss(torch.nn.Module):
 
             band = stack_bands([self.bands[int(i)] for i in batch["index"]], self.bands[0][1].shape[0],
                                batch["points"].device)
-        return step_losses(self.core, batch, self.targets, self.config, step, self.generator, band, self.vote)
+        return step_losses(self.core, batch, self.targets, self.config, step, self.generator, band)
 
 
 def scan_grid_bands(core, targets: BodyTargets, band: float) -> list | None:

@@ -84,12 +84,7 @@ def train(data_dir: Path, out_dir: Path, config: Config, *, max_steps: int | Non
     if state is not None:
         with fitting(ckpt_path):
             noise.set_state(state["rng"]["warp"])
-    vote = None
-    if t.canonical_sampling.count > 0:
-        from gdna_cli.train.pullback import SurfaceVote, surfaces_of
-
-        vote = SurfaceVote(surfaces_of(dataset), t.canonical_sampling)
-    runner = wrap_module(StageOneLoss(model, targets, config, noise, vote), dist)
+    runner = wrap_module(StageOneLoss(model, targets, config, noise), dist)
     # after DDP's broadcast of rank 0's weights, so every rank averages the same weights
     with fitting(ckpt_path):
         average = _weight_average(model, t.weight_average_decay, state)
