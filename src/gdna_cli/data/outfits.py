@@ -144,20 +144,20 @@ class Outfit:
             bottom = "shorts"
         offsets = [Top.draw(rng, frame, top)]
         tubes = []
+
+        def shell(label: str, **kwargs) -> Tube:
+            return Tube.draw(rng, frame, label, knee_share=config.loose_knee_share, solid=config.solid_loose, **kwargs)
+
         if top == "dress":
             offsets.append(Bottom.draw(rng, frame, "shorts", under=True))
-            length = pick(rng, config.dress_lengths)
-            tubes.append(Tube.draw(rng, frame, "dress", length=length, knee_share=config.loose_knee_share,
-                                   solid=config.solid_loose))
+            tubes.append(shell("dress", length=pick(rng, config.dress_lengths)))
         elif bottom == "skirt":
             offsets.append(Bottom.draw(rng, frame, "shorts", under=True))  # under the skirt, as in reality
-            tubes.append(Tube.draw(rng, frame, "skirt", knee_share=config.loose_knee_share,
-                                   solid=config.solid_loose))
+            tubes.append(shell("skirt"))
         else:
             offsets.append(Bottom.draw(rng, frame, bottom))
         if top == "long-coat":
-            tubes.append(Tube.draw(rng, frame, "long-coat", knee_share=config.loose_knee_share,
-                                   solid=config.solid_loose))
+            tubes.append(shell("long-coat"))
         volumes: list = list(tubes)
         offsets.append(Shoes.draw(rng, frame))
         volumes.extend(ShoeVolume.draw(rng, frame, side) for side in SIDES)
