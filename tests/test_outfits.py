@@ -182,7 +182,8 @@ def test_solid_loose_shells_fill_the_tube_and_keep_its_outside(frame, label):
               "long-coat": dict(tops="long-coat", bottoms="trousers")}[label]
     config = only(**tables)
     hollow, solid = (next(v for v in Outfit.draw(np.random.default_rng(3), frame, c).volumes if isinstance(v, Tube))
-                     for c in (config, dataclasses.replace(config, solid_loose=True)))
+                     for c in (dataclasses.replace(config, solid_loose=False), config))
+    assert config.solid_loose  # the default since 2026-12-25
     assert solid.solid and not hollow.solid and solid.label == hollow.label == label
     assert solid.top_z == hollow.top_z and solid.hem_z == hollow.hem_z and np.array_equal(solid.radii, hollow.radii)
     trunk = np.flatnonzero(frame.trunk_mask())

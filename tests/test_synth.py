@@ -157,10 +157,23 @@ def test_other_seed_differs_and_subjects_vary(tmp_path, dataset):
 def test_refuses_a_folder_made_with_other_settings(dataset):
     with pytest.raises(GdnaError, match="other settings"):
         synthesize(dataset, subjects=3, poses_per_subject=2, seed=99, workers=1, config=FAST, progress=False)
-    # nor with loose shells filled when they were cloth walls: the two kinds of scans would mix
-    solid = dataclasses.replace(FAST, outfit=dataclasses.replace(FAST.outfit, solid_loose=True))
-    with pytest.raises(GdnaError, match="without --solid-loose"):
-        synthesize(dataset, subjects=3, poses_per_subject=2, seed=7, workers=1, config=solid, progress=False)
+    # nor with loose shells as cloth walls when they were filled: the two kinds of scans would mix
+    assert FAST.outfit.solid_loose
+    hollow = dataclasses.replace(FAST, outfit=dataclasses.replace(FAST.outfit, solid_loose=False))
+    with pytest.raises(GdnaError, match="made with --solid-loose"):
+        synthesize(dataset, subjects=3, poses_per_subject=2, seed=7, workers=1, config=hollow, progress=False)
+
+
+def test_a_dataset_from_before_solid_loose_counts_as_hollow(dataset, tmp_path):
+    """dataset.json files written before OutfitConfig.solid_loose existed hold hollow shells: the new default
+    refuses to resume them, --hollow-loose would."""
+    doc = json.loads((dataset / "dataset.json").read_text())
+    del doc["config"]["outfit"]["solid_loose"]
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "dataset.json").write_text(json.dumps(doc))
+    with pytest.raises(GdnaError, match="made with --hollow-loose"):
+        synthesize(old, subjects=3, poses_per_subject=2, seed=7, workers=1, config=FAST, progress=False)
 
 
 def test_synth_cli_has_a_solid_loose_switch():
@@ -169,4 +182,4 @@ def test_synth_cli_has_a_solid_loose_switch():
     from gdna_cli.cli import app
 
     result = CliRunner().invoke(app, ["synth", "--help"], terminal_width=200)
-    assert result.exit_code == 0 and "--solid-loose" in result.output
+    assert result.exit_code == 0 and "--solid-loose" in result.output and "--hollow-loose" in result.output

@@ -127,9 +127,10 @@ def synth(
                                        "split (0: none; a training set can be held out with another --seed instead)."),
     test_fraction: float = typer.Option(0.1, "--test-fraction", min=0.0, max=0.9, help="Share of the subjects in the "
                                         "test split (0: none). gdna train uses only the train split."),
-    solid_loose: bool = typer.Option(False, "--solid-loose", help="Fill skirts, dresses and long coats between the "
-                                     "cloth and the legs, as scans of real people come out where no camera sees under "
-                                     "a hem (default: 1-2 cm cloth walls with air inside)."),
+    solid_loose: bool = typer.Option(True, "--solid-loose/--hollow-loose", help="Skirts, dresses and long coats "
+                                     "filled between the cloth and the legs, as scans of real people come out where "
+                                     "no camera sees under a hem (default); or 1-2 cm cloth walls with air inside, as "
+                                     "datasets made before 2026-12-25 were."),
 ) -> None:
     """Make clothed, posed, watertight synthetic training scans with body parameters and GT.
 

@@ -4,7 +4,7 @@
 #   DATA: the training data (docs/runs/v8/run.sh); RUN: the run folder with model.pt; EVAL: folder for the results.
 #   Held-out sets, never trained or tuned on (made here when missing):
 #     EVAL/../H1234solid  gdna synth --subjects 32 --poses-per-subject 1 --seed 1234 --solid-loose
-#     EVAL/../H1234       the same without --solid-loose (the command as it reads today)
+#     EVAL/../H1234       the same with --hollow-loose (the default before 2026-12-25, as v5-long's held-out set)
 set -euo pipefail
 DATA=$1
 RUN=$2
@@ -17,7 +17,7 @@ if [ ! -f "$ROOT/H1234solid/dataset.json" ]; then
   gdna synth --subjects 32 --poses-per-subject 1 --seed 1234 --workers 2 --solid-loose --out "$ROOT/H1234solid"
 fi
 if [ ! -f "$ROOT/H1234/dataset.json" ]; then
-  gdna synth --subjects 32 --poses-per-subject 1 --seed 1234 --workers 2 --out "$ROOT/H1234"
+  gdna synth --subjects 32 --poses-per-subject 1 --seed 1234 --workers 2 --hollow-loose --out "$ROOT/H1234"
 fi
 for prior in pca mixture; do
   stamp "solid-$prior start"

@@ -64,8 +64,9 @@ class OutfitConfig:
     # a midi hem then swings partly with the shins instead of sticking out along the thighs.
     loose_knee_share: float = 0.3
     # Skirts, dresses and long coats filled between the wall and the legs (shells.Tube.solid), as scans of real
-    # people come out where no camera sees under the hem; False: 1-2 cm cloth walls with air inside.
-    solid_loose: bool = False
+    # people come out where no camera sees under the hem; False: 1-2 cm cloth walls with air inside (the default
+    # before 2026-12-25; models trained on those tear the skirts, docs/runs/solid-skirts).
+    solid_loose: bool = True
 
     def __post_init__(self) -> None:
         self.validate()
@@ -108,6 +109,7 @@ LEGACY_PROPORTIONS = OutfitConfig(
     bottoms=(("shorts", 0.3), ("trousers", 0.58), ("skirt", 0.12)),
     hair=(("hair-long", 0.4), ("hair-short", 0.6)),
     hat_prob=0.0,
+    solid_loose=False,  # generator 1's skirts were cloth walls
 )
 
 

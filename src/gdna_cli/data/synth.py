@@ -490,9 +490,11 @@ def synthesize(out: Path, subjects: int, poses_per_subject: int, seed: int = 0, 
                 or prev.get("poses_per_subject") != poses_per_subject):
             raise GdnaError(f"{out}: holds a dataset made with other settings (seed, poses per subject or generator); "
                             "choose another --out")
-        if prev.get("config", {}).get("outfit", {}).get("solid_loose", False) != config.outfit.solid_loose:
-            raise GdnaError(f"{out}: holds a dataset made with{'out' if config.outfit.solid_loose else ''} --solid-loose; "
-                            "choose another --out")
+        # datasets made before solid_loose existed hold hollow shells
+        made_solid = prev.get("config", {}).get("outfit", {}).get("solid_loose", False)
+        if made_solid != config.outfit.solid_loose:
+            raise GdnaError(f"{out}: holds a dataset made with {'--solid-loose' if made_solid else '--hollow-loose'} "
+                            "(filled or hollow skirts); choose another --out or pass that flag")
     for sub in ("scans", "gt", PROGRESS_DIR):
         ensure_output_dir(out / sub)
     from gdna_cli.body import load_body_model
