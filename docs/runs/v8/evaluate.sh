@@ -16,20 +16,20 @@ stamp() { echo "$1 $(date +%s) $(date -u +%FT%TZ)" >> "$EVAL/times.txt"; }
 if [ ! -f "$ROOT/H1234solid/dataset.json" ]; then
   gdna synth --subjects 32 --poses-per-subject 1 --seed 1234 --workers 2 --solid-loose --out "$ROOT/H1234solid"
 fi
-if [ ! -f "$ROOT/H1234/dataset.json" ]; then
-  gdna synth --subjects 32 --poses-per-subject 1 --seed 1234 --workers 2 --hollow-loose --out "$ROOT/H1234"
-fi
 for prior in pca mixture; do
   stamp "solid-$prior start"
   gdna eval generation "$ROOT/H1234solid" --model "$RUN/model.pt" --count 32 --train-data "$DATA" \
     --prior "$prior" --out "$EVAL/solid-$prior"
   stamp "solid-$prior end"
 done
-stamp "hollow-pca start"
-gdna eval generation "$ROOT/H1234" --model "$RUN/model.pt" --count 32 --train-data "$DATA" --out "$EVAL/hollow-pca"
-stamp "hollow-pca end"
 stamp "sample16 start"
 gdna sample --count 16 --model "$RUN/model.pt" --out "$EVAL/samples16"
 stamp "sample16 end"
 python "$HERE/../skirt-freq0/training_codes.py" "$RUN/model.pt" "$EVAL/training-codes-skirts.png"
+if [ ! -f "$ROOT/H1234/dataset.json" ]; then
+  gdna synth --subjects 32 --poses-per-subject 1 --seed 1234 --workers 2 --hollow-loose --out "$ROOT/H1234"
+fi
+stamp "hollow-pca start"
+gdna eval generation "$ROOT/H1234" --model "$RUN/model.pt" --count 32 --train-data "$DATA" --out "$EVAL/hollow-pca"
+stamp "hollow-pca end"
 stamp "done"
