@@ -154,8 +154,10 @@ def test_offsets_stay_within_the_mesher_bound(frame):
 
 
 def test_shells_contain_the_rest_body_and_hang_straight(frame):
-    """In the rest pose a dress hangs around the body: centred on it, wider than it at every level."""
-    outfit = Outfit.draw(np.random.default_rng(3), frame, only(tops="dress", dress_lengths="knee"))
+    """In the rest pose a dress hangs around the body: centred on it, wider than it at every level (a hollow one:
+    the body under it is in the air inside the cloth)."""
+    hollow = dataclasses.replace(only(tops="dress", dress_lengths="knee"), solid_loose=False)
+    outfit = Outfit.draw(np.random.default_rng(3), frame, hollow)
     tube = next(v for v in outfit.volumes if isinstance(v, Tube))
     trunk = np.flatnonzero(frame.trunk_mask())
     rest = frame.rest_points(frame.vertices[trunk], trunk)
@@ -242,9 +244,9 @@ CASES = {
 }
 
 
-def build(body, case, subject=0, voxel=FAST_VOXEL):
-    config = SynthConfig(voxel=voxel, outfit=only(**CASES[case]))
-    return build_canonical(subject, 11, body, config)
+def build(body, case, subject=0, voxel=FAST_VOXEL, solid_loose=True):
+    outfit = dataclasses.replace(only(**CASES[case]), solid_loose=solid_loose)
+    return build_canonical(subject, 11, body, SynthConfig(voxel=voxel, outfit=outfit))
 
 
 def check_mesh(subj, voxel):
@@ -259,7 +261,15 @@ def check_mesh(subj, voxel):
 
 @pytest.fixture(scope="module")
 def built(body):
+    """The four cases as gdna synth makes them by default (loose shells solid)."""
     return {case: build(body, case) for case in CASES}
+
+
+@pytest.fixture(scope="module")
+def built_hollow(body):
+    """The loose-shell cases with hollow shells (--hollow-loose): the cloth wall as designed. A solid shell's cap
+    between the legs is a membrane that stretches as the legs part (3.0-4.5x along an edge in the walk)."""
+    return {case: build(body, case, solid_loose=False) for case in ("dress+ponytail+cap", "tank+skirt")}
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -292,7 +302,7 @@ def blend_pose(tube, rel, p):
 
 
 @pytest.mark.parametrize("case", ["dress+ponytail+cap", "tank+skirt"])
-def test_loose_shells_pose_smoothly(body, built, case):
+def test_loose_shells_pose_smoothly(body, built_hollow, case):
     """A walk swings the shell without tearing or folding.
 
     * Below where it leaves the body, a shell's weights are its smooth analytic blend (Laplacian
@@ -303,7 +313,7 @@ def test_loose_shells_pose_smoothly(body, built, case):
     """
     from gdna_cli.formats.poses import load_pose
 
-    subj = built[case]
+    subj = built_hollow[case]
     tube = next(v for v in subj.outfit.volumes if isinstance(v, Tube))
     index = [body.bone_names.index(b) for b in LEG_BONES]
     shell = (subj.labels == LABEL[tube.label]) & (subj.vertices[:, 2] < tube.blend.full_z)
@@ -329,9 +339,9 @@ def test_loose_shells_pose_smoothly(body, built, case):
         assert (b / np.maximum(a, FAST_VOXEL)).max() < 3.0, t
 
 
-def test_rest_pose_shows_the_designed_skirt(body, built):
+def test_rest_pose_shows_the_designed_skirt(body, built_hollow):
     """Posed to rest, the dress's hem is level (it was designed there), not the canonical curve."""
-    subj = built["dress+ponytail+cap"]
+    subj = built_hollow["dress+ponytail+cap"]
     tube = next(v for v in subj.outfit.volumes if isinstance(v, Tube))
     rest_pose = np.zeros((len(body.bone_names), 3), np.float32)
     posed, _, transl = pose_subject(subj, body, rest_pose, np.zeros(3, np.float32))
