@@ -268,7 +268,8 @@ def built(body):
 @pytest.fixture(scope="module")
 def built_hollow(body):
     """The loose-shell cases with hollow shells (--hollow-loose): the cloth wall as designed. A solid shell's cap
-    between the legs is a membrane that stretches as the legs part (3.0-4.5x along an edge in the walk)."""
+    between the legs is a membrane that stretches as the legs part: in the walk, up to 5.9x along an edge, on 25-69
+    of the tank+skirt case's 42982 shell edges, all within 7 cm of the midline at the hem."""
     return {case: build(body, case, solid_loose=False) for case in ("dress+ponytail+cap", "tank+skirt")}
 
 
