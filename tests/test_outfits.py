@@ -302,6 +302,28 @@ def blend_pose(tube, rel, p):
     return np.einsum("nk,nkd->nd", tube.blend.weights(p), per_bone)
 
 
+def walk_frames(body):
+    """Seven frames of the bundled walk: [(frame index, rotvec (J, 3) float32)]."""
+    from gdna_cli.formats.poses import load_pose
+
+    walk = load_pose("walk", bone_names=body.bone_names)
+    return [(t, walk.rotvec[t].astype(np.float32)) for t in range(0, walk.num_frames, max(walk.num_frames // 6, 1))]
+
+
+def shell_edges(subj, shell):
+    """The mesh edges (E, 2) with both ends in the vertex mask shell (V,)."""
+    mesh = trimesh.Trimesh(subj.vertices, subj.faces, process=False)
+    return mesh.edges_unique[shell[mesh.edges_unique].all(1)]
+
+
+def edge_stretch(body, subj, edges, rotvec):
+    """Posed over canonical length of each edge (E,) under pose_subject, canonical lengths floored at one voxel."""
+    posed, _, _ = pose_subject(subj, body, rotvec, np.zeros(3, np.float32))
+    a = np.linalg.norm(subj.vertices[edges[:, 0]] - subj.vertices[edges[:, 1]], axis=1)
+    b = np.linalg.norm(posed[edges[:, 0]] - posed[edges[:, 1]], axis=1)
+    return b / np.maximum(a, FAST_VOXEL)
+
+
 @pytest.mark.parametrize("case", ["dress+ponytail+cap", "tank+skirt"])
 def test_loose_shells_pose_smoothly(body, built_hollow, case):
     """A walk swings the shell without tearing or folding.
@@ -312,8 +334,6 @@ def test_loose_shells_pose_smoothly(body, built_hollow, case):
     * That blend's posing map keeps a positive Jacobian determinant (no fold) on the shell.
     * No shell edge stretches past 3 voxels' worth (no tear).
     """
-    from gdna_cli.formats.poses import load_pose
-
     subj = built_hollow[case]
     tube = next(v for v in subj.outfit.volumes if isinstance(v, Tube))
     index = [body.bone_names.index(b) for b in LEG_BONES]
@@ -324,20 +344,14 @@ def test_loose_shells_pose_smoothly(body, built_hollow, case):
     away = shell & ~within_rings(~shell, average, SynthConfig().shell_junction_rings + 1)
     assert away.sum() > 0.5 * shell.sum()
     np.testing.assert_allclose(subj.weights[away][:, index], tube.blend.weights(subj.vertices[away]), atol=1e-6)
-    mesh = trimesh.Trimesh(subj.vertices, subj.faces, process=False)
-    edges = mesh.edges_unique[shell[mesh.edges_unique].all(1)]
-    walk = load_pose("walk", bone_names=body.bone_names)
-    for t in range(0, walk.num_frames, max(walk.num_frames // 6, 1)):
-        rotvec = walk.rotvec[t].astype(np.float32)
+    edges = shell_edges(subj, shell)
+    for t, rotvec in walk_frames(body):
         rel = pose_transforms(body, subj, rotvec)[index]
 
         h = 1e-4
         jac = np.stack([(blend_pose(tube, rel, x + h * e) - blend_pose(tube, rel, x - h * e)) / (2 * h) for e in np.eye(3)], 2)
         assert np.linalg.det(jac).min() > 0.02, t
-        posed, _, _ = pose_subject(subj, body, rotvec, np.zeros(3, np.float32))
-        a = np.linalg.norm(subj.vertices[edges[:, 0]] - subj.vertices[edges[:, 1]], axis=1)
-        b = np.linalg.norm(posed[edges[:, 0]] - posed[edges[:, 1]], axis=1)
-        assert (b / np.maximum(a, FAST_VOXEL)).max() < 3.0, t
+        assert edge_stretch(body, subj, edges, rotvec).max() < 3.0, t
 
 
 def test_rest_pose_shows_the_designed_skirt(body, built_hollow):
