@@ -1,4 +1,4 @@
-# ruff: noqa  (a one-off measurement script; its output above is what it printed on 2026-12-25)
+# ruff: noqa  (a one-off measurement script; the figures in its docstring are what it printed on 2026-12-25)
 """How far a solid skirt's shell edges stretch in the walk (tests/test_outfits.py cases). Run from the repo root:
 python docs/runs/solid-skirts/cap_stretch.py  (2026-12-25: tank+skirt up to 5.9x on 25-69 of 42982 edges near the midline)."""
 
