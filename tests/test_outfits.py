@@ -310,6 +310,12 @@ def walk_frames(body):
     return [(t, walk.rotvec[t].astype(np.float32)) for t in range(0, walk.num_frames, max(walk.num_frames // 6, 1))]
 
 
+def loose_shell(subj):
+    """The subject's loose garment (its Tube) and the vertex mask (V,) of its shell below where it leaves the body."""
+    tube = next(v for v in subj.outfit.volumes if isinstance(v, Tube))
+    return tube, (subj.labels == LABEL[tube.label]) & (subj.vertices[:, 2] < tube.blend.full_z)
+
+
 def shell_edges(subj, shell):
     """The mesh edges (E, 2) with both ends in the vertex mask shell (V,)."""
     mesh = trimesh.Trimesh(subj.vertices, subj.faces, process=False)
@@ -335,9 +341,8 @@ def test_loose_shells_pose_smoothly(body, built_hollow, case):
     * No shell edge stretches past 3 voxels' worth (no tear).
     """
     subj = built_hollow[case]
-    tube = next(v for v in subj.outfit.volumes if isinstance(v, Tube))
+    tube, shell = loose_shell(subj)
     index = [body.bone_names.index(b) for b in LEG_BONES]
-    shell = (subj.labels == LABEL[tube.label]) & (subj.vertices[:, 2] < tube.blend.full_z)
     x = subj.vertices[shell]
     assert len(x) > 1000
     average = neighbour_average(subj.faces, len(subj.vertices))

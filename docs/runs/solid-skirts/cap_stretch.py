@@ -8,13 +8,11 @@ import numpy as np
 sys.path.insert(0, "tests")
 import test_outfits as T
 from gdna_cli.body import load_body_model
-from gdna_cli.data.shells import Tube
 
 body = load_body_model()
 for case in ("tank+skirt", "dress+ponytail+cap"):
     subj = T.build(body, case)
-    tube = next(v for v in subj.outfit.volumes if isinstance(v, Tube))
-    shell = (subj.labels == T.LABEL[tube.label]) & (subj.vertices[:, 2] < tube.blend.full_z)
+    tube, shell = T.loose_shell(subj)
     edges = T.shell_edges(subj, shell)
     for t, rotvec in T.walk_frames(body):
         r = T.edge_stretch(body, subj, edges, rotvec)
