@@ -62,3 +62,11 @@ def test_train_with_a_bad_choice_is_one_line_exit_2(tmp_path):
     data.mkdir()
     code, out = run("train", data, "--config", path, "--out", tmp_path / "run")
     assert_one_line_error(code, out, "ModelConfig.occupancy_activation must be one of 'softplus', 'relu', got 'nope'")
+
+
+def test_saved_detail_configs_without_real_maps_were_trained_with_block_means():
+    data = Config().to_dict()
+    assert data["detail"]["real_maps"] == "point" and Config.from_dict(data).detail.real_maps == "point"
+    del data["detail"]["real_maps"]
+    assert Config.from_dict(data).detail.real_maps == "box"
+    assert load_config("cpu-small").detail.real_maps == "point"

@@ -5,15 +5,17 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from gdna_cli.config import DetailConfig
 from gdna_cli.devmodels import TINY
 from gdna_cli.model import deformer
 from gdna_cli.model.fields import GDNAModel
-from gdna_cli.render import CHANNEL_MAX, encode_normals
+from gdna_cli.render import CHANNEL_MAX, decode_normals, encode_normals
 from gdna_cli.train.correspondences import (
     PosedSubject,
+    block_average,
     correspond,
     correspondence_key,
     posed_query,
@@ -85,12 +87,62 @@ def test_real_maps_keep_fully_covered_pixels_and_average_blocks():
     image = np.rint(encode_normals(n) * CHANNEL_MAX).astype(np.uint8)
     image[0, :, 6:] = 0  # background on the right
     image[0, 0, 0] = (image[0, 0, 0] * 0.5).astype(np.uint8)  # a multisampled edge pixel: half covered, darker
-    normals, mask = real_normal_maps(image, 4)
+    normals, mask = real_normal_maps(image, 4, None, "length")
     assert mask[0].tolist() == [[True, True, True, False]] * 4
     assert torch.allclose(normals[0, 1, 0], torch.tensor([0.0, 0.0, 1.0]), atol=0.01)
     assert torch.allclose(normals[0, 1, 2], torch.tensor([0.6, 0.0, 0.8]), atol=0.01)
     assert torch.allclose(normals[0, 0, 0], torch.tensor([0.0, 0.0, 1.0]), atol=0.01)  # the dark pixel left out
     assert float(normals[0, :, 3].abs().sum()) == 0.0
+
+
+def test_block_average_keeps_half_covered_blocks_with_their_mean_direction():
+    n = torch.zeros(1, 4, 4, 3)
+    n[0, :, :, 2] = 1.0
+    n[0, 0, 1] = torch.tensor([0.6, 0.0, 0.8])
+    m = torch.zeros(1, 4, 4, dtype=torch.bool)
+    m[0, :2, :2] = True  # a full block
+    m[0, 2, 2:] = True  # half a block: kept
+    m[0, 0, 2] = True  # a quarter: background
+    out, mask = block_average(n, m, 2)
+    assert mask[0].tolist() == [[True, False], [False, True]]
+    expected = torch.nn.functional.normalize(torch.tensor([0.6, 0.0, 3.8]), dim=0)
+    assert torch.allclose(out[0, 0, 0], expected, atol=1e-6)
+    assert torch.allclose(out[0, 1, 1], torch.tensor([0.0, 0.0, 1.0]))
+    assert float(out[0, 0, 1].abs().sum()) == 0.0 and float(out[0, 1, 0].abs().sum()) == 0.0
+    # one pixel per block: the map itself
+    same, same_mask = block_average(n, m, 1)
+    assert torch.equal(same_mask, m) and torch.allclose(same[m], torch.nn.functional.normalize(n[m], dim=-1))
+
+
+def test_interior_coverage_keeps_short_interior_normals_and_drops_pixels_touching_the_background():
+    n = np.zeros((1, 8, 8, 3))
+    n[0, :, :6] = (0.0, 0.0, 1.0)
+    image = np.rint(encode_normals(n) * CHANNEL_MAX).astype(np.uint8)
+    image[0, :, 6:] = 0  # background on the right
+    image[0, 3, 2] = (image[0, 3, 2] * 0.8).astype(np.uint8)  # an interior crease: interpolated, shorter normal
+    _, length = real_normal_maps(image, 8, 1, "length")
+    normals, interior = real_normal_maps(image, 8, 1)
+    assert not bool(length[0, 3, 2]) and bool(interior[0, 3, 2])
+    assert torch.allclose(normals[0, 3, 2].norm(), torch.tensor(1.0))
+    assert bool(length[0, :, 5].all()) and not bool(interior[0, :, 5].any())  # next to the background
+    assert bool(interior[0, :, :5].all())
+
+
+def test_real_maps_sampled_one_pixel_per_ray_or_as_blocks():
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(1, 8, 8, 3))
+    n[..., 2] = np.abs(n[..., 2]) + 1.0
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    image = np.rint(encode_normals(n) * CHANNEL_MAX).astype(np.uint8)
+    point, point_mask = real_normal_maps(image, 4, 1)
+    decoded = torch.nn.functional.normalize(torch.from_numpy(decode_normals(image)), dim=-1)
+    assert bool(point_mask.all()) and torch.allclose(point[0], decoded[0, 1::2, 1::2], atol=1e-6)
+    box, _ = real_normal_maps(image, 4)
+    two, _ = real_normal_maps(image, 4, 2)
+    assert torch.allclose(box, two) and not torch.allclose(box, point, atol=1e-3)
+    assert float((point[0] - box[0]).norm(dim=-1).mean()) > 0.05  # one pixel of each block, not their mean
+    with pytest.raises(ValueError, match="samples per pixel side"):
+        real_normal_maps(image, 4, 3)
 
 
 def test_ray_masks_grow_the_silhouette_by_a_pixel():

@@ -118,6 +118,34 @@ def test_the_run_writes_the_model_with_detail_and_it_samples_detailed_normals(sm
     assert detailed.normals_source == "detail" and float(np.abs(1 - cos).mean()) > 1e-4
 
 
+def test_training_real_maps_sample_the_cache_as_real_maps_says(smoke, data, coarse_model, body):
+    """real_maps "point": one cached pixel per ray (the preset's); "box": the block means of the runs before it. Both
+    read the smoke run's correspondence cache (the rays do not depend on it)."""
+    from gdna_cli.data.cache import npz_views
+    from gdna_cli.data.dataset import ScanDataset
+    from gdna_cli.fileio import file_sha256
+    from gdna_cli.formats.modelfile import load_model_file
+    from gdna_cli.train.correspondences import real_normal_maps
+    from gdna_cli.train.detail import build_data
+
+    out, _ = smoke
+    core = load_model_file(coarse_model).model
+    dataset = ScanDataset(data, split="train", config=CFG.sampling, body=body, progress=False)
+    rows = list(range(dataset.num_scans))
+    made = {}
+    for mode in ("point", "box"):
+        cfg = dataclasses.replace(CFG, detail=dataclasses.replace(CFG.detail, real_maps=mode))
+        made[mode] = build_data(core, dataset, rows, body, cfg, out, file_sha256(coarse_model), torch.device("cpu"),
+                                False, write=False)
+    maps = np.asarray(npz_views(dataset.cache_paths[dataset.ids[0]])["normal_maps"])
+    for mode, per_side, coverage in (("point", 1, "interior"), ("box", None, "length")):
+        real, mask = real_normal_maps(maps, CFG.detail.resolution, per_side, coverage)
+        assert torch.equal(made[mode].real[0], real) and torch.equal(made[mode].real_mask[0], mask)
+    assert not torch.equal(made["point"].real, made["box"].real)
+    assert all(torch.equal(a.pixel_index, b.pixel_index)
+               for a, b in zip(made["point"].correspondences, made["box"].correspondences))
+
+
 def test_correspondences_skin_back_onto_the_rays(smoke, data, coarse_model, body):
     """Each cached canonical pixel point, skinned forward by the frozen model, lies on its pixel's ray, and the
     coarse silhouettes overlap the scans' (the dev model is the naked body, the scans are clothed)."""
@@ -279,6 +307,17 @@ def test_eval_detail_compares_coarse_and_detail_maps_with_the_real_ones(smoke, d
         assert curve.shape == real.shape == (2,)
         assert np.sqrt(((curve - real) ** 2).mean()) == pytest.approx(row["spectrum_distance"], abs=1e-3)
     assert (tmp_path / "eval" / "detail.json").exists() and (tmp_path / "eval" / "contact_sheet.png").exists()
+    # 16 px maps from the 32 px cache, 2 x 2 samples per pixel (rays and cached pixels alike; the maps themselves are
+    # block_average's, tested in test_correspondences): too small for fully-foreground real patches, but rendered
+    doc2 = run_detail_eval(DetailEvalRequest(heldout=data, out=tmp_path / "eval16", details=[out / "detail.pt"],
+                                             model=coarse_model, views=2, resolution=16, patch=4, supersample=2,
+                                             render=False), progress=False)
+    assert doc2["supersample"] == 2 and doc2["resolution"] == 16
+    assert [r["model"] for r in doc2["rows"]] == [r["model"] for r in doc["rows"]]
+    assert all(r["patches"] > 0 for r in doc2["rows"])
+    with pytest.raises(GdnaError, match="--supersample 4 must divide"):
+        run_detail_eval(DetailEvalRequest(heldout=data, out=tmp_path / "e4", details=[], model=coarse_model, views=2,
+                                          resolution=16, supersample=4, render=False), progress=False)
     code, text = run("eval", "detail", data, "--model", coarse_model, "--detail", tmp_path / "nope.pt", "--out",
                      tmp_path / "e2")
     assert_one_line_error(code, text, "no such detail file")

@@ -544,6 +544,9 @@ def eval_detail(
     views: int = typer.Option(4, "--views", min=1, help="Evenly spaced cached views per held-out scan to render."),
     resolution: int = typer.Option(128, "--resolution", min=8, help="Map side in pixels (must divide the cached maps')."),
     patch: int = typer.Option(8, "--patch", min=4, help="Side of the fully-foreground patches both metrics look at."),
+    supersample: int = typer.Option(1, "--supersample", min=1, help="Samples per pixel side for both maps: raycast at "
+                                    "resolution x this and average the blocks, and average as many of the cached real "
+                                    "pixels (1: one ray and one cached pixel per map pixel)."),
     device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: cuda when present)."),
     no_render: bool = typer.Option(False, "--no-render", help="Write no contact sheet."),
 ) -> None:
@@ -555,7 +558,7 @@ def eval_detail(
 
     doc = run_detail_eval(DetailEvalRequest(heldout=heldout, out=out, details=list(detail), model=model, seed=seed,
                                             views=views, resolution=resolution, patch=patch, device=device,
-                                            render=not no_render))
+                                            supersample=supersample, render=not no_render))
     Console().print(result_table(doc))
     typer.echo(f"wrote {out / RESULT_NAME}" + ("" if no_render else f" and {out / 'contact_sheet.png'}"))
 

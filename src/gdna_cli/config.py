@@ -270,6 +270,12 @@ class DetailConfig:
     # Ours: the real and the predicted map of a pixel are both masked by the two silhouettes' intersection, so
     # that the discriminator judges normals, not the frozen coarse silhouette (reference: each its own mask).
     shared_mask: bool = True
+    # How the real maps sample the scans' cached maps (view_size px, twice the cpu-small resolution): "point", one
+    # cached pixel under each ray, as the predicted maps cast one ray per pixel (reference: its scans are rasterised
+    # at the map resolution, one sample per pixel), covered when no background pixel touches it; "box", the mean of
+    # each pixel's block with the length test of coverage (ours before 2026-12-25: smoother than any raycast map, so
+    # the GAN term could learn to blur; docs/detail.md). Files and checkpoints without the field were trained "box".
+    real_maps: Literal["point", "box"] = "point"
     # -- losses
     adversarial: bool = True  # False: the ablation without the GAN term (``--no-adversarial``)
     w_gan: float = 1.0  # reference
@@ -320,7 +326,14 @@ class Config:
 
     @staticmethod
     def from_dict(data: dict) -> Config:
+        if isinstance(data.get("detail"), dict):
+            data = {**data, "detail": {**DETAIL_LEGACY, **data["detail"]}}
         return _build(Config, data, "config")
+
+
+# [detail] fields added after detail runs were written, with the value those runs used: a saved config without
+# the field was trained so (a config built from a preset or TOML gets the field's default).
+DETAIL_LEGACY = {"real_maps": "box"}
 
 
 PAPER = Config(train=dataclasses.replace(TrainConfig(), w_body_skinning=0.0, skinning_warmup_steps=0,

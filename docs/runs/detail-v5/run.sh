@@ -11,9 +11,10 @@ ROOT=$2
 STEPS=$3
 HERE=$(cd "$(dirname "$0")" && pwd)
 MODEL="$HERE/../../../src/gdna_cli/assets/models/default.pt"
-CONFIG="$HERE/../detail-v5.toml"
+CONFIG=${DETAIL_CONFIG:-$HERE/../detail-v5.toml}  # another run: DETAIL_CONFIG and DETAIL_CHUNKS (its stamps)
+CHUNKS=${DETAIL_CHUNKS:-$HERE/chunks.txt}
 mkdir -p "$ROOT"
-stamp() { echo "$1 $(date +%s) $(date -u +%FT%TZ)" >> "$HERE/chunks.txt"; }
+stamp() { echo "$1 $(date +%s) $(date -u +%FT%TZ)" >> "$CHUNKS"; }
 if [ ! -d "$ROOT/BASE/correspondences" ] || [ ! -f "$ROOT/BASE/metrics.json" ]; then
   stamp "base start"
   gdna train "$DATA" --stage detail --model "$MODEL" --config "$CONFIG" --out "$ROOT/BASE" --max-steps 3

@@ -6,7 +6,8 @@ takes the scan's body shape and pose, and is rendered with the implicit renderer
 (:func:`gdna_cli.train.correspondences.compute_correspondences`, near the posed body only) and every hit
 gets the normals of each row: "coarse" (the occupancy gradient, skinned) and one row per detail file (its
 normal network with a ``z_detail`` drawn from its prior). Every row sees the same pixels. The real maps are
-the scans' cached maps at the same resolution.
+the scans' cached maps at the same resolution, sampled as the predicted maps are (``supersample`` samples per
+pixel side, averaged: one ray and the one cached pixel under it by default).
 
 Metrics (:mod:`gdna_cli.evaluate.detail`), per row against the real maps: the spectrum distance and the
 two-sample accuracy, both on fully-foreground patches (silhouettes differ between a sample and a held-out
@@ -53,6 +54,10 @@ class DetailEvalRequest:
     views: int = 4
     resolution: int = 128
     patch: int = 8  # ours: 8 px (~12 cm at 128 px): 16 px patches fit only in torsos (26 from 16 held-out maps)
+    # Samples per pixel side, the same for both: the predicted maps are raycast at resolution x supersample and
+    # block-averaged (train.correspondences.block_average), the real maps take as many of the cached pixels and
+    # are averaged so; 1: one ray per pixel and the cached pixel under it.
+    supersample: int = 1
     device: str | None = None
     render: bool = True
 
@@ -80,12 +85,15 @@ def run_detail_eval(req: DetailEvalRequest, progress: bool = True) -> dict:
     from gdna_cli.inference import draw_latent, sample_rng
     from gdna_cli.model.nets.normals import posed_normals
     from gdna_cli.progress import progress_bar
-    from gdna_cli.train.correspondences import PosedSubject, compute_correspondences, real_normal_maps
+    from gdna_cli.train.correspondences import PosedSubject, block_average, compute_correspondences, real_normal_maps
     from gdna_cli.train.detail import encode_map, predicted_map
 
     dev = choose_device(req.device)
     if req.views < 1:
         raise GdnaError(f"--views {req.views}: must be >= 1")
+    if req.supersample < 1:
+        raise GdnaError(f"--supersample {req.supersample}: must be >= 1")
+    ss = int(req.supersample)
     model_path = req.model or default_model_path()
     if model_path is None:
         raise GdnaError("no --model given and this install ships no default model")
@@ -100,8 +108,9 @@ def run_detail_eval(req: DetailEvalRequest, progress: bool = True) -> dict:
     base = details[0].config if details else modelfile.config
     detail_cfg = dataclasses.replace(base.detail, near_margin=BODY_MARGIN, near_cell=BODY_CELL, surface_points=1)
     sampling: SamplingConfig = base.sampling
-    if sampling.view_size % req.resolution:
-        raise GdnaError(f"--resolution {req.resolution} must divide the cached maps' {sampling.view_size} px")
+    if sampling.view_size % (req.resolution * ss):
+        raise GdnaError(f"--resolution {req.resolution} x --supersample {ss} must divide the cached maps' "
+                        f"{sampling.view_size} px")
     body = load_body_model()
     heldout = ScanDataset(req.heldout, split=None, config=sampling, seed=0, body=body, progress=progress)
     ensure_output_dir(req.out)
@@ -126,8 +135,8 @@ def run_detail_eval(req: DetailEvalRequest, progress: bool = True) -> dict:
                 near = body.posed_vertices(heldout.betas[k:k + 1], heldout.rotvec[k:k + 1], heldout.transl[k:k + 1])[0]
             subject = PosedSubject(transforms[k:k + 1], betas, z_shape, volume)
             corr = compute_correspondences(core, subject, near.float().to(dev), arrays, detail_cfg, req.seed,
-                                           resolution=req.resolution)
-            real_maps, real_masks = real_normal_maps(np.asarray(arrays["normal_maps"])[pick], req.resolution)
+                                           resolution=req.resolution * ss)
+            real_maps, real_masks = real_normal_maps(np.asarray(arrays["normal_maps"])[pick], req.resolution, ss)
             offsets = corr.view_offsets
             for v, yaw in enumerate(arrays["view_yaws_deg"]):
                 from gdna_cli.render import camera_rotation
@@ -143,7 +152,10 @@ def run_detail_eval(req: DetailEvalRequest, progress: bool = True) -> dict:
                         n = d.normal_net(query.neutral[0], query.features[0], z.expand(len(x), -1), coarse)  # (M, 3)
                         normals.append(posed_normals(n, matrix))
                 for label, n in zip(labels, normals):
-                    m, mask = predicted_map(n, index, rot, req.resolution)
+                    m, mask = predicted_map(n, index, rot, req.resolution * ss)
+                    if ss > 1:
+                        m, mask = block_average(m.permute(1, 2, 0)[None], mask[None], ss)
+                        m, mask = m[0].permute(2, 0, 1), mask[0]
                     rows[label].maps.append(m.cpu())
                     rows[label].masks.append(mask.cpu())
                 real.maps.append(real_maps[v].permute(2, 0, 1))
@@ -169,7 +181,8 @@ def run_detail_eval(req: DetailEvalRequest, progress: bool = True) -> dict:
             "spectrum_curve": _rounded(curve),
         })
     doc = {"heldout": str(req.heldout), "model": str(model_path), "details": [str(p) for p in req.details],
-           "scans": heldout.num_scans, "views": req.views, "resolution": req.resolution, "patch": req.patch, "seed": req.seed,
+           "scans": heldout.num_scans, "views": req.views, "resolution": req.resolution, "supersample": ss,
+           "patch": req.patch, "seed": req.seed,
            "real_patches": len(real_patches), "real_spectrum_curve": _rounded(real_curve),
            "rows": results}
     with atomic_output(Path(req.out) / RESULT_NAME) as tmp:

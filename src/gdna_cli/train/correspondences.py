@@ -36,6 +36,7 @@ import dataclasses
 import hashlib
 import json
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -49,8 +50,11 @@ from gdna_cli.model.raycast import OrthoCamera, ProximityGrid, march, orthograph
 # the skinning field (deformer.refine_roots)
 CORRESPONDENCE_VERSION = 3
 CORRESPONDENCE_DIRNAME = "correspondences"
-# Ours: a pixel of a cached (multisampled) real map is fully covered when its decoded normal has unit length
-# within this tolerance; edge pixels blend toward the black background and come out shorter.
+# Ours, coverage "length" (the real maps of the runs before 2026-12-25): a pixel of a cached (multisampled) real map
+# is fully covered when its decoded normal has unit length within this tolerance, as edge pixels blend toward the
+# black background and come out shorter. The cache's interpolated normals are not re-normalised either, so 2 % of
+# the interior pixels fail it too (creases and folds: on 4 held-out scans of seed 4321), which drops the roughest
+# patches from the real maps. Coverage "interior": foreground pixels with no background pixel among their 8 neighbours.
 FULL_COVERAGE_TOL = 0.1
 # Points per correspondence call (root search + occupancy).
 POINT_CHUNK = 32768
@@ -281,25 +285,43 @@ def ray_masks(real_masks: torch.Tensor, shared_mask: bool) -> torch.Tensor | Non
     return F.max_pool2d(real_masks.float()[:, None], 3, stride=1, padding=1)[:, 0] > 0
 
 
-def real_normal_maps(maps: np.ndarray, resolution: int) -> tuple[torch.Tensor, torch.Tensor]:
+def real_normal_maps(maps: np.ndarray, resolution: int, samples_per_side: int | None = None,
+                     coverage: Literal["interior", "length"] = "interior") -> tuple[torch.Tensor, torch.Tensor]:
     """Cached normal maps (V, S, S, 3) uint8 -> camera-space unit normals (V, R, R, 3) and masks (V, R, R) at R = resolution.
 
-    Pixels count only where fully covered (FULL_COVERAGE_TOL), so that real maps have hard silhouettes as the
-    raycast ones do; S must be a multiple of R: a block of (S/R)^2 pixels is foreground when at least half of
-    it is, with the normalised mean of its foreground normals.
+    Only fully covered cached pixels count (``coverage``, see FULL_COVERAGE_TOL), so that real maps have hard
+    silhouettes as the raycast ones do; S must be a multiple of R. samples_per_side m: each map pixel takes m x m
+    evenly spaced cached pixels, averaged by :func:`block_average`, as a raycast map of m x m rays per pixel is
+    (None: all (S/R)^2 of its block; 1: the cached pixel under the ray through its centre, as one ray per pixel).
     """
     from gdna_cli.render import decode_normals
 
-    v, s = maps.shape[0], maps.shape[1]
+    s = maps.shape[1]
     if s % resolution:
         raise ValueError(f"cached normal maps of {s} px do not divide into {resolution} px")
-    k = s // resolution
-    n = torch.from_numpy(decode_normals(np.asarray(maps)))  # (V, S, S, 3)
-    length = n.norm(dim=-1)
-    full = (length - 1).abs() <= FULL_COVERAGE_TOL
-    n = torch.where(full[..., None], n, torch.zeros_like(n))
-    blocks = n.reshape(v, resolution, k, resolution, k, 3).sum((2, 4))
-    share = full.reshape(v, resolution, k, resolution, k).float().mean((2, 4))
-    mask = share >= 0.5
-    normals = F.normalize(blocks, dim=-1)
-    return torch.where(mask[..., None], normals, torch.zeros_like(normals)), mask
+    m = s // resolution if samples_per_side is None else int(samples_per_side)
+    if m < 1 or (s // resolution) % m:
+        raise ValueError(f"{m} samples per pixel side do not divide the {s // resolution} cached pixels per map pixel")
+    maps = np.asarray(maps)
+    n = torch.from_numpy(decode_normals(maps))  # (V, S, S, 3)
+    if coverage == "length":
+        full = (n.norm(dim=-1) - 1).abs() <= FULL_COVERAGE_TOL
+    else:
+        background = torch.from_numpy(~maps.any(-1)).float()[:, None]  # (V, 1, S, S)
+        full = F.max_pool2d(background, 3, stride=1, padding=1)[:, 0] == 0
+    stride = s // (resolution * m)
+    pick = slice(stride // 2, None, stride)
+    return block_average(n[:, pick, pick], full[:, pick, pick], m)
+
+
+def block_average(normals: torch.Tensor, masks: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normal maps (V, S, S, 3) with masks (V, S, S) -> (V, S/k, S/k, 3) and (V, S/k, S/k): a block of k^2 pixels
+    is foreground when at least half of it is, with the normalised mean of its foreground normals (background 0).
+    :func:`real_normal_maps` makes the real maps so; ``gdna eval detail --supersample`` the predicted ones."""
+    v, s = normals.shape[0], normals.shape[1]
+    r = s // k
+    n = torch.where(masks[..., None], normals, torch.zeros_like(normals))
+    blocks = n.reshape(v, r, k, r, k, 3).sum((2, 4))
+    mask = masks.reshape(v, r, k, r, k).float().mean((2, 4)) >= 0.5
+    out = F.normalize(blocks, dim=-1)
+    return torch.where(mask[..., None], out, torch.zeros_like(out)), mask

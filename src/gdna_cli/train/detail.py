@@ -388,11 +388,11 @@ def open_detail_run(out_dir: Path, config: Config, resume: bool, coarse_sha256: 
 
 
 def _with_detail_defaults(saved: dict) -> dict:
-    """A checkpoint's config with the [detail] fields added since it was written at their defaults (those defaults
-    are what the run used)."""
-    from gdna_cli.config import DetailConfig
+    """A checkpoint's config with the [detail] fields added since it was written at the values the run used: their
+    defaults, or the legacy value of config.DETAIL_LEGACY where the default has changed since."""
+    from gdna_cli.config import DETAIL_LEGACY, DetailConfig
 
-    return {**saved, "detail": {**dataclasses.asdict(DetailConfig()), **saved.get("detail", {})}}
+    return {**saved, "detail": {**dataclasses.asdict(DetailConfig()), **DETAIL_LEGACY, **saved.get("detail", {})}}
 
 
 # --------------------------------------------------------------------------------------
@@ -462,7 +462,8 @@ def build_data(core, dataset, rows: list[int], body, config: Config, run_dir: Pa
                     body_vertices = body.posed_vertices(dataset.betas[s:s + 1], dataset.rotvec[s:s + 1],
                                                         dataset.transl[s:s + 1])[0]
                 near = torch.cat([torch.from_numpy(np.asarray(scan_vertices, np.float32)), body_vertices.float()]).to(device)
-                real_masks = real_normal_maps(np.asarray(arrays["normal_maps"]), d.resolution)[1]
+                # the rays: the block-averaged silhouette grown by a pixel (ray_masks), whatever real_maps is
+                real_masks = real_normal_maps(np.asarray(arrays["normal_maps"]), d.resolution, None, "length")[1]
                 corr = compute_correspondences(core, subject, near, arrays, d, config.train.seed,
                                                ray_masks(real_masks, d.shared_mask),
                                                progress=(lambda: bar.advance(task)) if bar is not None else None)
@@ -474,7 +475,8 @@ def build_data(core, dataset, rows: list[int], body, config: Config, run_dir: Pa
             elif bar is not None:
                 bar.advance(task, views)
             corrs.append(_to_device(corr, device))
-            real, mask = real_normal_maps(np.asarray(arrays["normal_maps"]), d.resolution)
+            real, mask = (real_normal_maps(np.asarray(arrays["normal_maps"]), d.resolution, 1) if d.real_maps == "point"
+                          else real_normal_maps(np.asarray(arrays["normal_maps"]), d.resolution, None, "length"))
             reals.append(real)
             masks.append(mask)
             cams.append(torch.from_numpy(np.stack([camera_rotation(float(y)) for y in arrays["view_yaws_deg"]])).float())
