@@ -2,7 +2,8 @@
 # Issue 19 figures for docs/runs/detail-v5p: both held-out sets with the four detail files (this run's and
 # detail-v5's 3000-step ones) in one evaluation each (the same samples and pixels for every row), side by side on
 # one thread each; then the 8-sample sheet and the same-shape picture of this run's adversarial model.
-# Usage: docs/runs/detail-v5p/evaluate.sh ROOT OUT   (ROOT: this run's ADV and NOADV; OUT: the evaluations)
+# Usage: docs/runs/detail-v5p/evaluate.sh ROOT OUT [H4321 H5151]
+#   ROOT: this run's ADV and NOADV; OUT: the evaluations; the held-out sets (README) default to this session's folders
 set -euo pipefail
 ROOT=$1
 OUT=$2
@@ -12,7 +13,7 @@ mkdir -p "$OUT"
 details=(--detail "$ROOT/NOADV/detail.pt" --detail "$ROOT/ADV/detail.pt"
          --detail "$OLD/noadv.detail.pt" --detail "$OLD/adv.detail.pt")
 pids=()
-for held in /work/dev/H4321solid /work/dev/H5151solid; do
+for held in "${3:-/work/dev/H4321solid}" "${4:-/work/dev/H5151solid}"; do
   name=$(basename "$held")
   OMP_NUM_THREADS=1 gdna eval detail "$held" "${details[@]}" --views 4 --seed 0 --out "$OUT/$name" \
     > "$OUT/$name.out" 2>&1 &
