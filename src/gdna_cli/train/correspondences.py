@@ -314,6 +314,11 @@ def real_normal_maps(maps: np.ndarray, resolution: int, samples_per_side: int | 
     return block_average(n[:, pick, pick], full[:, pick, pick], m)
 
 
+# DetailConfig.real_maps -> real_normal_maps' (samples_per_side, coverage): "point", the cached pixel under each ray;
+# "box", the block means of the runs before 2026-12-25 (and the silhouette the correspondence cache's rays come from).
+REAL_MAP_SAMPLING = {"point": (1, "interior"), "box": (None, "length")}
+
+
 def block_average(normals: torch.Tensor, masks: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Normal maps (V, S, S, 3) with masks (V, S, S) -> (V, S/k, S/k, 3) and (V, S/k, S/k): a block of k^2 pixels
     is foreground when at least half of it is, with the normalised mean of its foreground normals (background 0).

@@ -428,6 +428,7 @@ def build_data(core, dataset, rows: list[int], body, config: Config, run_dir: Pa
     from gdna_cli.render import camera_rotation
     from gdna_cli.train.correspondences import (
         CORRESPONDENCE_DIRNAME,
+        REAL_MAP_SAMPLING,
         PosedSubject,
         compute_correspondences,
         correspondence_key,
@@ -452,6 +453,7 @@ def build_data(core, dataset, rows: list[int], body, config: Config, run_dir: Pa
         task = bar.add_task("caching correspondences", total=dataset.num_scans * views) if bar is not None else None
         for s, entry in enumerate(dataset.entries):
             arrays = npz_views(dataset.cache_paths[entry.id])
+            cached_maps = np.asarray(arrays["normal_maps"])
             key = correspondence_key(model_sha256, read_cache_key(dataset.cache_paths[entry.id]) or "", d, config.train.seed)
             path = None if folder is None else folder / f"{entry.id}.npz"
             corr = read_correspondences(path, key) if path is not None else None
@@ -463,7 +465,7 @@ def build_data(core, dataset, rows: list[int], body, config: Config, run_dir: Pa
                                                         dataset.transl[s:s + 1])[0]
                 near = torch.cat([torch.from_numpy(np.asarray(scan_vertices, np.float32)), body_vertices.float()]).to(device)
                 # the rays: the block-averaged silhouette grown by a pixel (ray_masks), whatever real_maps is
-                real_masks = real_normal_maps(np.asarray(arrays["normal_maps"]), d.resolution, None, "length")[1]
+                real_masks = real_normal_maps(cached_maps, d.resolution, *REAL_MAP_SAMPLING["box"])[1]
                 corr = compute_correspondences(core, subject, near, arrays, d, config.train.seed,
                                                ray_masks(real_masks, d.shared_mask),
                                                progress=(lambda: bar.advance(task)) if bar is not None else None)
@@ -475,8 +477,7 @@ def build_data(core, dataset, rows: list[int], body, config: Config, run_dir: Pa
             elif bar is not None:
                 bar.advance(task, views)
             corrs.append(_to_device(corr, device))
-            real, mask = (real_normal_maps(np.asarray(arrays["normal_maps"]), d.resolution, 1) if d.real_maps == "point"
-                          else real_normal_maps(np.asarray(arrays["normal_maps"]), d.resolution, None, "length"))
+            real, mask = real_normal_maps(cached_maps, d.resolution, *REAL_MAP_SAMPLING[d.real_maps])
             reals.append(real)
             masks.append(mask)
             cams.append(torch.from_numpy(np.stack([camera_rotation(float(y)) for y in arrays["view_yaws_deg"]])).float())
