@@ -205,3 +205,30 @@ def test_a_coarse_grid_that_meets_only_a_stray_blob_is_refined_until_the_body_is
     # a surface that spans the root, and bounds that do not hold it, are never retried
     assert not misses_root(verts, np.full(3, 0.2), np.full(3, 1.0))
     assert misses_root(np.zeros((0, 3)), lo, hi)
+
+
+def test_the_grid_goes_on_above_the_box_top_by_whole_base_cells():
+    """A head above the canonical box's top was cut flat (an open mesh); ``top_padding`` adds base cells above it,
+    so it closes, and the grid points inside the box stay where they were (the same vertices below the top)."""
+    import trimesh
+
+    from gdna_cli.inference import InferenceConfig, isosurface_spanning_root
+
+
+    def field(p):  # a capsule from the root up to 0.06 above the box's top
+        axis = np.clip(p[:, 2], 0.0, 0.9)
+        return 0.16 - np.linalg.norm(p - np.stack([np.zeros_like(axis), np.zeros_like(axis), axis], 1), axis=1)
+
+    lo, hi = np.array([-0.5, -0.5, -0.5]), np.array([0.5, 0.5, 1.0])  # the capsule's top at 1.06
+    config = InferenceConfig(resolution=64, base_resolution=8)
+    cut, cut_faces, _, _, spacing = isosurface_spanning_root(field, lo, hi, config)
+    whole, whole_faces, _, _, spacing_whole = isosurface_spanning_root(field, lo, hi, config, top_padding=0.1)
+    open_edges = lambda v, f: len(trimesh.grouping.group_rows(trimesh.Trimesh(v, f, process=False).edges_sorted,  # noqa: E731
+                                                              require_count=1))
+    assert open_edges(cut, cut_faces) > 0 and cut[:, 2].max() < hi[2] + spacing
+    assert open_edges(whole, whole_faces) == 0 and whole[:, 2].max() == pytest.approx(1.06, abs=spacing)
+    assert spacing_whole == spacing == pytest.approx(1.5 / 64)  # the box's cells
+    from scipy.spatial import cKDTree
+
+    a, b = cut[cut[:, 2] < 0.8], whole[whole[:, 2] < 0.8]
+    assert len(a) == len(b) and cKDTree(a).query(b)[0].max() < 1e-6

@@ -66,6 +66,12 @@ class InferenceConfig:
     # detail normals (the coarse normals it was trained on).
     normals: NormalSource = "grid"
     keep_largest: bool = True  # keep the largest connected component (the issue)
+    # Ours: MISE's grid reaches at least this far (m) above the model's box, in whole base cells (the box's grid points
+    # stay where they were). The box's top is 1.15 m above the rest root, and the heads of tall people reach past it:
+    # 10 % of the default model's training people by up to 4.3 cm, and 4 of its first 32 samples (seed 0) and 4 of the
+    # 20 fits of held-out 4321 came out with a flat cut across the head (sample 31 at the eyes; its head reaches
+    # 14 cm above the box when the grid goes on).
+    top_padding: float = 0.25
     # A sampled body shape is clipped into [0, 1] (Anny's phenotype range).
     betas_range: tuple[float, float] = (0.0, 1.0)
 
@@ -371,20 +377,23 @@ def _canonical_isosurface(model, betas: torch.Tensor, z_shape: torch.Tensor, con
     lo, hi = bounds if bounds is not None else (model.box_min.cpu().numpy(), model.box_max.cpu().numpy())
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     verts, faces, values, stats, spacing = isosurface_spanning_root(occupancy_field(model, betas, volume, config),
-                                                                    lo, hi, config)
+                                                                    lo, hi, config,
+                                                                    config.top_padding if bounds is None else 0.0)
     return _Isosurface(verts, faces, stats, values, lo, spacing)
 
 
-def isosurface_spanning_root(field, lo: np.ndarray, hi: np.ndarray, config: InferenceConfig):
+def isosurface_spanning_root(field, lo: np.ndarray, hi: np.ndarray, config: InferenceConfig, top_padding: float = 0.0):
     """MISE of ``field`` (points (N, 3) -> logits (N,)) over the box lo..hi (3,) at ``config.resolution``, from
     ``config.base_resolution``, again from bases twice as fine while the surface misses the rest root
-    (:func:`misses_root`, up to MAX_RETRY_BASE). Returns vertices (V, 3), faces (F, 3), the finest value grid,
-    stats (the queries of every attempt) and the finest grid's spacing."""
+    (:func:`misses_root`, up to MAX_RETRY_BASE). The cells are the box's (its longest side over the base
+    resolution); ``top_padding`` (m) adds whole base cells above its top (z), at least that far. Returns vertices
+    (V, 3), faces (F, 3), the finest value grid, stats (the queries of every attempt) and the finest grid's spacing."""
     base_resolution, queries = config.base_resolution, 0
     while True:
         base = float((hi - lo).max()) / base_resolution
         steps = mise_steps(dataclasses.replace(config, base_resolution=base_resolution))
-        verts, faces, values, stats = extract_isosurface(field, lo, hi, base_spacing=base, steps=steps,
+        top = hi + np.array([0.0, 0.0, np.ceil(top_padding / base - 1e-9) * base])
+        verts, faces, values, stats = extract_isosurface(field, lo, top, base_spacing=base, steps=steps,
                                                          level=config.level, distance_band=config.logit_band or None,
                                                          band_levels=steps - 1,
                                                          lipschitz_band=config.lipschitz_band or None,

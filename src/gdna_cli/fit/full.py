@@ -209,6 +209,13 @@ def scan_samples(reg: Registration, count: int, registration_config: Registratio
     return SurfaceSamples(samples.points[keep], samples.normals[keep]), vertices
 
 
+def left_registration(fit_metrics: dict, body_metrics: dict, config: LatentFitConfig) -> bool:
+    """Whether a fit is farther from the scan both ways than the registered body alone (by more than
+    ``config.poor_versus_body_m``): the latent fit moved off a registration that explained the scan better."""
+    return all(fit_metrics[k] > body_metrics[k] + config.poor_versus_body_m
+               for k in ("scan_to_fit_mean_m", "fit_to_scan_mean_m"))
+
+
 def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConfig, prior_dims: int,
                      body_metrics: dict | None = None) -> list[str]:
     """Why a fit is poor (empty: it is not), one short clause each. body_metrics: the registered body's distances
@@ -226,7 +233,7 @@ def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConf
         reasons.append(f"the shape code lies {latent.code_sd:.1f} prior sd from the mean (> {config.poor_code_sd:g}): "
                        f"unlike the people the model was trained on")
     keys = ("scan_to_fit_mean_m", "fit_to_scan_mean_m")
-    if body_metrics is not None and all(fit_metrics[k] > body_metrics[k] + config.poor_versus_body_m for k in keys):
+    if body_metrics is not None and left_registration(fit_metrics, body_metrics, config):
         reasons.append("farther from the scan both ways than the registered body alone (scan-to-fit "
                        f"{fit_metrics[keys[0]] * 1000:.1f} against {body_metrics[keys[0]] * 1000:.1f} mm, fit-to-scan "
                        f"{fit_metrics[keys[1]] * 1000:.1f} against {body_metrics[keys[1]] * 1000:.1f} mm): body.ply "
@@ -303,7 +310,7 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
                         poor_fit_reasons(fit_m, latent, cfg, prior_dims, body_m))
 
     first = best = attempt(config)
-    retried = None
+    retried = frozen = None
     if first.reasons and config.retry_poor_from_mean and first.latent.label != MEAN_LABEL:
         log(f"{scan.path.name}: poor fit from {first.latent.label}; fitting again from the prior mean")
         again = attempt(dataclasses.replace(config, nearest_codes=0), " (again)")
@@ -312,6 +319,13 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         retried = {"kept": "again" if keep else "first", "start": again.latent.label, "fit": again.fit_metrics,
                    "poor_fit_reasons": again.reasons, "first_start": first.latent.label, "first_fit": first.fit_metrics,
                    "first_poor_fit_reasons": first.reasons}
+    if best.reasons and config.retry_frozen_global and left_registration(best.fit_metrics, body_m, config):
+        log(f"{scan.path.name}: the fit left the registration; fitting again with the global transform kept")
+        held = attempt(dataclasses.replace(config, lr_rot=0.0, lr_transl=0.0), " (global kept)")
+        keep = held.fit_metrics["chamfer_m"] < best.fit_metrics["chamfer_m"]
+        frozen = {"kept": keep, "start": held.latent.label, "fit": held.fit_metrics, "poor_fit_reasons": held.reasons,
+                  "before_fit": best.fit_metrics, "before_poor_fit_reasons": best.reasons}
+        best = held if keep else best
     latent, detail_fit, avatar, fit_m, reasons = best.latent, best.detail_fit, best.avatar, best.fit_metrics, best.reasons
     fitted_norm, normals_norm = best.fitted_norm, best.normals_norm
     fitted_scan, normals_scan = to_scan(reg, fitted_norm, normals_norm)
@@ -335,7 +349,8 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         # one thread; on a loaded machine the wall seconds above grow, these do not.
         "cpu_seconds": cpu,
         "latent": {"start": latent.label, "loss": round(latent.loss, 6), "code_sd": round(latent.code_sd, 3),
-                   "points": int(len(labelled.points)), "rounds": latent.history, "retry": retried},
+                   "points": int(len(labelled.points)), "rounds": latent.history, "retry": retried,
+                   "retry_global_kept": frozen},
         "registration": reg.metrics,
         "notices": list(scan.notices),
     }

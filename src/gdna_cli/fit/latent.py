@@ -134,6 +134,11 @@ class LatentFitConfig:
     # alone, and the one of lower Chamfer distance to the scan is kept (issue 18: on held-out seed 4321, 3 of the
     # 5 poor fits of v5-long started from one long-coat code and ran to the code bound)
     retry_poor_from_mean: bool = True
+    # ours: a fit still poor and farther from the scan both ways than the registered body alone (it left a good
+    # registration: held-out 4321 s0003_p00 and s0006_p00 with model v5 turned and shifted off bodies 7-13 mm from
+    # their scans) is fitted once more with the global rotation and translation kept at the registration's
+    # (lr_rot = lr_transl = 0); the attempt of lowest Chamfer distance to the scan is kept
+    retry_frozen_global: bool = True
     seed: int = 0
 
 
@@ -589,6 +594,7 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
               (state.transl, c.lr_transl)]
     if c.off_span_sd > 0:
         groups.append((state.off, c.lr_off_span))
+    groups = [(p, lr) for p, lr in groups if lr > 0]  # a rate of 0 keeps the start (no gradient needed)
     with torch.no_grad():
         roots = search(ctx.model, x, ctx.transforms(state), state.betas, ctx.code(state))
     shape = (x.shape[0], x.shape[1], ctx.model.init_bones.numel())
