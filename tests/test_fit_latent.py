@@ -340,6 +340,27 @@ def test_full_fit_writes_every_output_with_sane_metrics(full):
     assert avatar.weights.shape == (len(avatar.vertices), 31) and np.allclose(avatar.z_shape, result.latent.z_shape)
 
 
+def test_fitted_ply_is_the_posed_occupancy_and_both_surfaces_are_measured(full, model, body):
+    """fitted.ply is MISE of the posed occupancy through the deformer (LatentFitConfig.fitted_surface "posed"); the
+    canonical avatar reposed by its vertex weights is measured on the same samples, and lies on the same surface."""
+    from gdna_cli.evaluate.chamfer import chamfer
+    from gdna_cli.fit.full import posed_fitted_surface
+    from gdna_cli.formats.avatar import repose
+
+    result, _, out = full
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["fitted_surface"] == "posed" and set(m["fit_other_surface"]) == set(m["fit"])
+    reposed, _ = repose(result.avatar, result.latent.rotvec[None], result.latent.transl[None])
+    assert len(result.faces) != len(result.avatar.faces) or not np.array_equal(result.faces, result.avatar.faces)
+    # the dev model is coarse: the two surfaces agree to a few centimetres, far closer than the ~1 m of a misplacement
+    assert chamfer(result.fitted_norm.astype(np.float64), result.faces, reposed[0].astype(np.float64),
+                   result.avatar.faces) < 0.03
+    again, normals, faces = posed_fitted_surface(model.modelfile, body, result.latent, reposed[0].astype(np.float64),
+                                                 FAST_LATENT)
+    np.testing.assert_allclose(again, result.fitted_norm, atol=1e-5)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-4)
+
+
 def test_latent_loss_decreases(full):
     result, *_ = full
     history = result.latent.history
@@ -404,7 +425,7 @@ def test_a_poor_fit_from_a_training_code_is_fitted_again_from_the_mean(model, ca
     cube = trimesh.creation.box((0.8, 0.8, 1.7)).subdivide().subdivide().subdivide()
     scan = scan_from_arrays(cube.vertices, cube.faces, fast_registration(), name="cube.ply")
     result = fit_loaded(scan, model.modelfile, model.model_id, registration_config=fast_registration(),
-                        config=dataclasses.replace(FAST_LATENT, retry_frozen_global=False), log=notice)
+                        config=FAST_LATENT, log=notice)
     assert "fitting again from the prior mean" in capsys.readouterr().err
     assert len(configs) == 2 and configs[0].nearest_codes == FAST_LATENT.nearest_codes and configs[1].nearest_codes == 0
     retry = result.metrics["latent"]["retry"]
@@ -414,43 +435,8 @@ def test_a_poor_fit_from_a_training_code_is_fitted_again_from_the_mean(model, ca
     assert "latent (again)" in result.metrics["seconds"] and result.poor  # a cube stays a poor fit
     monkeypatch.setattr(latent, "fit_latent", real)
     off = fit_loaded(scan, model.modelfile, model.model_id, registration_config=fast_registration(),
-                     config=dataclasses.replace(FAST_LATENT, retry_poor_from_mean=False, retry_frozen_global=False),
-                     log=notice)
-    assert off.metrics["latent"]["retry"] is None and off.metrics["latent"]["retry_global_kept"] is None
-
-
-def test_a_fit_that_left_the_registration_is_fitted_again_with_the_global_transform_kept(model, capsys, monkeypatch):
-    import trimesh
-
-    import gdna_cli.fit.full as full
-    import gdna_cli.fit.latent as latent
-    from gdna_cli.fit.scan import notice, scan_from_arrays
-
-    real, calls = latent.fit_latent, []
-
-    def recorded(*args, **kwargs):
-        fit = real(*args, **kwargs)
-        calls.append((args[7], args[5], args[6], fit))  # config, the registration's rotvec and transl, the fit
-        return fit
-
-    monkeypatch.setattr(latent, "fit_latent", recorded)
-    monkeypatch.setattr(full, "left_registration", lambda *a: True)  # as if every fit had moved off the body
-    cube = trimesh.creation.box((0.8, 0.8, 1.7)).subdivide().subdivide().subdivide()
-    scan = scan_from_arrays(cube.vertices, cube.faces, fast_registration(), name="cube.ply")
-    result = full.fit_loaded(scan, model.modelfile, model.model_id, registration_config=fast_registration(),
-                             config=dataclasses.replace(FAST_LATENT, retry_poor_from_mean=False), log=notice)
-    assert "fitting again with the global transform kept" in capsys.readouterr().err
-    assert len(calls) == 2
-    (free, *_), (held, rotvec, transl, fit) = calls
-    assert (free.lr_rot, free.lr_transl) == (FAST_LATENT.lr_rot, FAST_LATENT.lr_transl)
-    assert held.lr_rot == 0.0 and held.lr_transl == 0.0 and held.lr_pose == FAST_LATENT.lr_pose
-    # the root's rotation and the translation stay the registration's; the local rotations move
-    assert np.allclose(fit.rotvec[0], rotvec[0], atol=1e-5) and np.allclose(fit.transl, transl, atol=1e-6)
-    assert not np.allclose(fit.rotvec[1:], rotvec[1:], atol=1e-6)
-    record = result.metrics["latent"]["retry_global_kept"]
-    kept, other = (record["fit"], record["before_fit"]) if record["kept"] else (record["before_fit"], record["fit"])
-    assert kept == result.metrics["fit"] and kept["chamfer_m"] <= other["chamfer_m"]
-    assert "latent (global kept)" in result.metrics["seconds"] and result.poor
+                     config=dataclasses.replace(FAST_LATENT, retry_poor_from_mean=False), log=notice)
+    assert off.metrics["latent"]["retry"] is None
 
 
 # --------------------------------------------------------------------------------------

@@ -111,6 +111,27 @@ def test_mise_gives_the_dense_mesh(modelfile):
     assert len(f_mise) == len(f_dense) and chamfer(v_mise, f_mise, v_dense, f_dense) < 1e-6
 
 
+def test_the_posed_surface_in_the_canonical_pose_is_the_canonical_mesh(modelfile, body):
+    """MISE of the posed occupancy through the deformer, with every bone's transform the identity (the canonical
+    pose), meshes the canonical surface; a translation moves it rigidly."""
+    from gdna_cli.evaluate.chamfer import chamfer
+    from gdna_cli.inference import posed_surface
+
+    m = modelfile.model
+    betas, z = modelfile.train_betas[:1], modelfile.train_latents["z_shape"][:1]
+    canon, canon_f, _ = extract_canonical_mesh(m, betas, z, LOW)
+    lo, hi = canon.min(0) - 0.1, canon.max(0) + 0.1
+    identity = torch.eye(4).repeat(1, body.num_bones, 1, 1)
+    posed, posed_f, stats = posed_surface(m, betas, z, identity, lo, hi, LOW)
+    spacing = float((hi - lo).max()) / LOW.resolution
+    assert stats.queries > 0 and len(posed_f) > 0
+    assert chamfer(posed, posed_f, canon, canon_f) < spacing
+    shift = torch.eye(4).repeat(1, body.num_bones, 1, 1)
+    shift[..., :3, 3] = torch.tensor([0.3, -0.2, 0.1])
+    moved, moved_f, _ = posed_surface(m, betas, z, shift, lo + [0.3, -0.2, 0.1], hi + [0.3, -0.2, 0.1], LOW)
+    assert chamfer(moved - [0.3, -0.2, 0.1], moved_f, posed, posed_f) < 1e-3
+
+
 def test_queries_do_not_depend_on_the_thread_count(modelfile):
     from gdna_cli.inference import feature_volume, occupancy_field
 

@@ -335,6 +335,38 @@ class CanonicalMesh:
     stats: IsosurfaceStats
 
 
+# Posed points per deformer call of :func:`posed_surface` (each call builds the subject's skinning grid once).
+POSED_CHUNK = 16384
+
+
+def posed_surface(model, betas: torch.Tensor, z_shape: torch.Tensor, transforms: torch.Tensor, lo: np.ndarray,
+                  hi: np.ndarray, config: InferenceConfig) -> tuple[np.ndarray, np.ndarray, IsosurfaceStats]:
+    """MISE of the posed occupancy through the deformer (the max over the canonical roots) over the posed box lo..hi
+    (3,), ``config.resolution`` cells along its longest side (:func:`isosurface_spanning_root`; the largest component
+    when configured). betas: (1, 6); z_shape: (1, Z); transforms: (1, J, 4, 4) canonical -> posed.
+
+    Unlike a canonical mesh reposed by its vertex weights, it has no long faces where neighbouring vertices' weights
+    differ (a sheet spanned between an arm and the hip). Returns vertices (V, 3) float64, faces (F, 3), stats.
+    """
+    volume = feature_volume(model, z_shape)
+
+    def field(points: np.ndarray) -> np.ndarray:
+        out = np.empty(len(points), np.float32)
+        with torch.no_grad():
+            for s in range(0, len(points), POSED_CHUNK):
+                x = torch.as_tensor(points[s:s + POSED_CHUNK], dtype=torch.float32, device=betas.device)[None]
+                out[s:s + POSED_CHUNK] = model.posed_occupancy(x, transforms, betas, z_shape, volume,
+                                                               with_gradients=False).logits[0].float().cpu().numpy()
+        return out
+
+    # about the posed rest root (the root bone's image of the canonical origin), so that a coarse start which meets
+    # only a stray part is retried from finer bases as a canonical one is (isosurface_spanning_root)
+    root = transforms[0, 0, :3, 3].detach().cpu().numpy().astype(np.float64)
+    verts, faces, _, stats, _ = isosurface_spanning_root(lambda p: field(p + root), np.asarray(lo, np.float64) - root,
+                                                         np.asarray(hi, np.float64) - root, config)
+    return verts + root, faces, stats
+
+
 def feature_volume(model, z_shape: torch.Tensor) -> torch.Tensor:
     """z_shape: (1, Z) -> the generator's feature volume (1, C, D, H, W), without gradients."""
     with torch.no_grad():
@@ -450,6 +482,18 @@ def _any_face_normal(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
         best[idx[better]] = area[order][better]
     out[best <= 0] = (0.0, 0.0, 1.0)
     return out.astype(np.float32)
+
+
+def mesh_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float32 unit vertex normals of a mesh: area-weighted, and at a pinched vertex whose face normals cancel
+    its largest face's."""
+    from gdna_cli.geometry import vertex_normals
+
+    normals = vertex_normals(verts, faces).astype(np.float32)
+    bad = ~_is_unit(normals)
+    if bad.any():
+        normals[bad] = _any_face_normal(verts, faces)[bad]
+    return normals
 
 
 def canonical_mesh(model, betas: torch.Tensor, z_shape: torch.Tensor, config: InferenceConfig,

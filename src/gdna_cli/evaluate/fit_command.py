@@ -91,10 +91,6 @@ def run_fit_eval(req: FitEvalRequest, show_progress: bool = True) -> dict:
         "poor_fits": sorted(k for k, d in per_scan.items() if d["poor_fit"]),
         # poor fits from a training code fitted again from the prior mean (LatentFitConfig.retry_poor_from_mean)
         "fitted_again": {k: _retry(d)["kept"] for k, d in sorted(per_scan.items()) if _retry(d)},
-        # fits that left the registration, fitted again with the global transform kept
-        # (LatentFitConfig.retry_frozen_global): whether that attempt was kept
-        "fitted_global_kept": {k: _retry(d, "retry_global_kept")["kept"] for k, d in sorted(per_scan.items())
-                               if _retry(d, "retry_global_kept")},
         "summary": summarise(per_scan),
         "per_scan": {k: {"fit": d["fit"], "body_only": d["body_only"], "seconds": d["seconds"],
                          "cpu_seconds": d.get("cpu_seconds", {}), "poor_fit": d["poor_fit"],
@@ -109,10 +105,9 @@ def run_fit_eval(req: FitEvalRequest, show_progress: bool = True) -> dict:
     return doc
 
 
-def _retry(metrics: dict, key: str = "retry") -> dict | None:
-    """A fit's further attempt (metrics.json latent.retry: from the prior mean; latent.retry_global_kept: with the
-    global transform kept), None when there was none."""
-    return (metrics.get("latent") or {}).get(key)
+def _retry(metrics: dict) -> dict | None:
+    """A fit's second attempt from the prior mean (metrics.json latent.retry), None when there was none."""
+    return (metrics.get("latent") or {}).get("retry")
 
 
 def result_table(doc: dict):
@@ -141,8 +136,4 @@ def result_table(doc: dict):
     if again:
         kept = sum(v == "again" for v in again.values())
         table.caption += f"; fitted again from the prior mean: {len(again)} (the second fit kept for {kept})"
-    held = doc.get("fitted_global_kept") or {}
-    if held:
-        table.caption += (f"; fitted again with the global transform kept: {len(held)} (that fit kept for "
-                          f"{sum(held.values())})")
     return table

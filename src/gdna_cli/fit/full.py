@@ -49,8 +49,10 @@ class _Attempt:
     avatar: object
     fitted_norm: np.ndarray
     normals_norm: np.ndarray
+    faces: np.ndarray
     fit_metrics: dict
     reasons: list
+    other_metrics: dict | None  # the other surface's (LatentFitConfig.fitted_surface), measured alike
 
 
 @dataclasses.dataclass
@@ -193,6 +195,30 @@ def make_fitted_avatar(modelfile, body, fit: LatentFit, config: LatentFitConfig,
     )
 
 
+def posed_fitted_surface(modelfile, body, fit: LatentFit, reposed: np.ndarray, config: LatentFitConfig
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fitted posed surface by MISE of the posed occupancy through the deformer (``inference.posed_surface``) at
+    the fit's code, betas and pose, over the box of the reposed avatar's vertices (V, 3) grown by
+    ``config.posed_box_padding``, at ``config.resolution``. Returns vertices (V', 3), unit vertex normals (V', 3)
+    (the mesh's: ``inference.mesh_normals``) and faces (F', 3)."""
+    from gdna_cli.fit.latent import canonical_to_posed
+    from gdna_cli.inference import InferenceConfig, mesh_normals, posed_surface
+
+    device = modelfile.model.box_min.device
+    betas = torch.as_tensor(fit.betas, dtype=torch.float32)[None]
+    with torch.no_grad():
+        joints = body.rest(betas).joints
+        transforms = canonical_to_posed(body, joints, torch.as_tensor(fit.rotvec, dtype=torch.float32)[None],
+                                        torch.as_tensor(fit.transl, dtype=torch.float32)[None])
+    z = torch.as_tensor(fit.z_shape, dtype=torch.float32, device=device)[None]
+    pad = config.posed_box_padding
+    verts, faces, _ = posed_surface(modelfile.model, betas.to(device), z, transforms.to(device), reposed.min(0) - pad,
+                                    reposed.max(0) + pad, InferenceConfig(resolution=config.resolution))
+    if len(faces) == 0:
+        raise GdnaError("the fitted model has no posed surface")
+    return verts, mesh_normals(verts, faces).astype(np.float64), faces
+
+
 def scan_samples(reg: Registration, count: int, registration_config: RegistrationConfig, rng: np.random.Generator):
     """Inlier area-uniform samples of the scan (meshes) or a subset of its points (clouds), normalised frame."""
     from gdna_cli.evaluate.surface import SurfaceSamples, mesh_samples
@@ -207,13 +233,6 @@ def scan_samples(reg: Registration, count: int, registration_config: Registratio
         samples = SurfaceSamples(vertices[pick], normals[pick])
     keep = inlier_mask(samples.points, registration_config.outlier_neighbours, registration_config.outlier_factor)
     return SurfaceSamples(samples.points[keep], samples.normals[keep]), vertices
-
-
-def left_registration(fit_metrics: dict, body_metrics: dict, config: LatentFitConfig) -> bool:
-    """Whether a fit is farther from the scan both ways than the registered body alone (by more than
-    ``config.poor_versus_body_m``): the latent fit moved off a registration that explained the scan better."""
-    return all(fit_metrics[k] > body_metrics[k] + config.poor_versus_body_m
-               for k in ("scan_to_fit_mean_m", "fit_to_scan_mean_m"))
 
 
 def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConfig, prior_dims: int,
@@ -233,7 +252,7 @@ def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConf
         reasons.append(f"the shape code lies {latent.code_sd:.1f} prior sd from the mean (> {config.poor_code_sd:g}): "
                        f"unlike the people the model was trained on")
     keys = ("scan_to_fit_mean_m", "fit_to_scan_mean_m")
-    if body_metrics is not None and left_registration(fit_metrics, body_metrics, config):
+    if body_metrics is not None and all(fit_metrics[k] > body_metrics[k] + config.poor_versus_body_m for k in keys):
         reasons.append("farther from the scan both ways than the registered body alone (scan-to-fit "
                        f"{fit_metrics[keys[0]] * 1000:.1f} against {body_metrics[keys[0]] * 1000:.1f} mm, fit-to-scan "
                        f"{fit_metrics[keys[1]] * 1000:.1f} against {body_metrics[keys[1]] * 1000:.1f} mm): body.ply "
@@ -299,18 +318,21 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         avatar = make_fitted_avatar(modelfile, body, latent, cfg, model_id, scan.path.name,
                                     None if detail_fit is None else detail_fit.z_detail)
         posed_v, posed_n = repose(avatar, latent.rotvec[None], latent.transl[None])
+        reposed = (posed_v[0].astype(np.float64), posed_n[0].astype(np.float64), avatar.faces)
+        posed = posed_fitted_surface(modelfile, body, latent, reposed[0], cfg)
         bars.advance("mesh" + tag)
         lap("mesh" + tag)
         bars.start("metrics" + tag, 1)
-        fitted = posed_v[0].astype(np.float64)
-        fit_m = compare_surfaces(samples, scan_mesh, fitted, avatar.faces, cfg.metric_samples, rng, mpu)
+        chosen, other = (posed, reposed) if cfg.fitted_surface == "posed" else (reposed, posed)
+        fit_m = compare_surfaces(samples, scan_mesh, chosen[0], chosen[2], cfg.metric_samples, rng, mpu)
+        other_m = compare_surfaces(samples, scan_mesh, other[0], other[2], cfg.metric_samples, rng, mpu)
         bars.advance("metrics" + tag)
         lap("metrics" + tag)
-        return _Attempt(latent, detail_fit, avatar, fitted, posed_n[0].astype(np.float64), fit_m,
-                        poor_fit_reasons(fit_m, latent, cfg, prior_dims, body_m))
+        return _Attempt(latent, detail_fit, avatar, chosen[0], chosen[1], chosen[2], fit_m,
+                        poor_fit_reasons(fit_m, latent, cfg, prior_dims, body_m), other_m)
 
     first = best = attempt(config)
-    retried = frozen = None
+    retried = None
     if first.reasons and config.retry_poor_from_mean and first.latent.label != MEAN_LABEL:
         log(f"{scan.path.name}: poor fit from {first.latent.label}; fitting again from the prior mean")
         again = attempt(dataclasses.replace(config, nearest_codes=0), " (again)")
@@ -319,15 +341,8 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         retried = {"kept": "again" if keep else "first", "start": again.latent.label, "fit": again.fit_metrics,
                    "poor_fit_reasons": again.reasons, "first_start": first.latent.label, "first_fit": first.fit_metrics,
                    "first_poor_fit_reasons": first.reasons}
-    if best.reasons and config.retry_frozen_global and left_registration(best.fit_metrics, body_m, config):
-        log(f"{scan.path.name}: the fit left the registration; fitting again with the global transform kept")
-        held = attempt(dataclasses.replace(config, lr_rot=0.0, lr_transl=0.0), " (global kept)")
-        keep = held.fit_metrics["chamfer_m"] < best.fit_metrics["chamfer_m"]
-        frozen = {"kept": keep, "start": held.latent.label, "fit": held.fit_metrics, "poor_fit_reasons": held.reasons,
-                  "before_fit": best.fit_metrics, "before_poor_fit_reasons": best.reasons}
-        best = held if keep else best
     latent, detail_fit, avatar, fit_m, reasons = best.latent, best.detail_fit, best.avatar, best.fit_metrics, best.reasons
-    fitted_norm, normals_norm = best.fitted_norm, best.normals_norm
+    fitted_norm, normals_norm, faces = best.fitted_norm, best.normals_norm, best.faces
     fitted_scan, normals_scan = to_scan(reg, fitted_norm, normals_norm)
     seconds["total"] = round(time.perf_counter() - start, 2)
     cpu["total"] = round(time.process_time() - cpu_start, 2)
@@ -341,6 +356,10 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         "front": reg.metrics["front"],
         "targets": labelled.kind,
         "fit": fit_m,
+        "fitted_surface": config.fitted_surface,
+        # the same fit's other surface, measured on the same scan samples ("posed": MISE through the deformer;
+        # "reposed": the canonical avatar reposed by its vertex weights)
+        "fit_other_surface": best.other_metrics,
         "body_only": body_m,
         "poor_fit": bool(reasons),
         "poor_fit_reasons": reasons,
@@ -349,8 +368,7 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         # one thread; on a loaded machine the wall seconds above grow, these do not.
         "cpu_seconds": cpu,
         "latent": {"start": latent.label, "loss": round(latent.loss, 6), "code_sd": round(latent.code_sd, 3),
-                   "points": int(len(labelled.points)), "rounds": latent.history, "retry": retried,
-                   "retry_global_kept": frozen},
+                   "points": int(len(labelled.points)), "rounds": latent.history, "retry": retried},
         "registration": reg.metrics,
         "notices": list(scan.notices),
     }
@@ -359,7 +377,7 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
     if reasons:
         log(f"{scan.path.name}: poor fit: {'; '.join(reasons)}")
     return FittedScan(reg, latent, avatar, fitted_norm.astype(np.float32), fitted_scan.astype(np.float32),
-                      normals_scan.astype(np.float32), avatar.faces, metrics)
+                      normals_scan.astype(np.float32), faces, metrics)
 
 
 def fit_scan(path: Path, modelfile, model_id: str, *, units: str = "auto", up: str = "auto", front: str = "auto",

@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from typing import Literal
 
 import numpy as np
 import torch
@@ -116,6 +117,11 @@ class LatentFitConfig:
     weight_core: float = 1.0  # ours: as weight_probe
     # -- output ----------------------------------------------------------------------------
     resolution: int = 128  # ours: MISE resolution of the fitted avatar (32 x a power of two)
+    # ours: fitted.ply is "posed", MISE of the posed occupancy through the deformer (what the fit optimises), or
+    # "reposed", the canonical avatar reposed by its vertex weights, whose faces between vertices of very different
+    # weights stretch into sheets (held-out 4321 s0003_p00: a flat sheet from the arm to the hip). Both are measured.
+    fitted_surface: Literal["posed", "reposed"] = "posed"
+    posed_box_padding: float = 0.1  # ours: the posed MISE box is the reposed avatar's grown by this (m)
     # -- metrics and the poor-fit flag ------------------------------------------------------
     metric_samples: int = 30_000  # ours: area-uniform samples of the scan and of the fit (~8 mm apart)
     # ours: a fit is poor when either mean distance exceeds this (m): on synth seed 777 the body alone
@@ -134,11 +140,6 @@ class LatentFitConfig:
     # alone, and the one of lower Chamfer distance to the scan is kept (issue 18: on held-out seed 4321, 3 of the
     # 5 poor fits of v5-long started from one long-coat code and ran to the code bound)
     retry_poor_from_mean: bool = True
-    # ours: a fit still poor and farther from the scan both ways than the registered body alone (it left a good
-    # registration: held-out 4321 s0003_p00 and s0006_p00 with model v5 turned and shifted off bodies 7-13 mm from
-    # their scans) is fitted once more with the global rotation and translation kept at the registration's
-    # (lr_rot = lr_transl = 0); the attempt of lowest Chamfer distance to the scan is kept
-    retry_frozen_global: bool = True
     seed: int = 0
 
 
@@ -594,7 +595,6 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
               (state.transl, c.lr_transl)]
     if c.off_span_sd > 0:
         groups.append((state.off, c.lr_off_span))
-    groups = [(p, lr) for p, lr in groups if lr > 0]  # a rate of 0 keeps the start (no gradient needed)
     with torch.no_grad():
         roots = search(ctx.model, x, ctx.transforms(state), state.betas, ctx.code(state))
     shape = (x.shape[0], x.shape[1], ctx.model.init_bones.numel())
