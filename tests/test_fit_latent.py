@@ -482,7 +482,9 @@ def test_summary_gives_mean_and_median_per_metric():
         return {"fit": side, "body_only": {k: 2 * v for k, v in side.items()}, "seconds": {"total": 10 * d}}
 
     s = summarise({"a": doc(1.0), "b": doc(2.0), "c": doc(6.0)})
-    assert s["fit"]["chamfer_m"] == {"mean": 3.0, "median": 2.0}
+    assert s["fit"]["chamfer_m"] == {"mean": 3.0, "median": 2.0} and "fit_other_surface" not in s
+    both = {k: {**doc(d), "fit_other_surface": doc(3 * d)["fit"]} for k, d in (("a", 1.0), ("b", 2.0))}
+    assert summarise(both)["fit_other_surface"]["chamfer_m"] == {"mean": 4.5, "median": 4.5}
     assert s["body_only"]["fscore"] == {"mean": 6.0, "median": 4.0}
     assert s["seconds"]["total"] == {"mean": 30.0, "median": 20.0, "max": 60.0}
 
@@ -495,7 +497,7 @@ def test_cli_fit_and_eval_fit_on_a_dataset_folder(tmp_path, naked, dev_model_fil
     code, out = run("eval", "fit", tmp_path / "data", "--model", dev_model_file, "--out", tmp_path / "e")
     assert code == 0, out
     doc = json.loads((tmp_path / "e" / "fit_eval.json").read_text())
-    assert doc["scans"] == 1 and set(doc["summary"]) == {"fit", "body_only", "seconds"}
+    assert doc["scans"] == 1 and set(doc["summary"]) == {"fit", "body_only", "fit_other_surface", "seconds", "cpu_seconds"}
     metrics = json.loads((tmp_path / "e" / "a" / "metrics.json").read_text())
     retried = metrics["latent"]["retry"] is not None
     assert doc["fitted_again"] == ({"a": metrics["latent"]["retry"]["kept"]} if retried else {})

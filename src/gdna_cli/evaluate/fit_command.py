@@ -38,11 +38,14 @@ class FitEvalRequest:
 
 
 def summarise(per_scan: dict[str, dict]) -> dict:
-    """{"fit": {key: {"mean", "median"}}, "body_only": {...}, "seconds": {stage: {"mean", "median", "max"}},
-    "cpu_seconds": {...}} over the metrics.json documents of the scans (id -> document)."""
+    """{"fit": {key: {"mean", "median"}}, "body_only": {...}, ("fit_other_surface": {...},) "seconds": {stage: {"mean",
+    "median", "max"}}, "cpu_seconds": {...}} over the metrics.json documents of the scans (id -> document)."""
     docs = list(per_scan.values())
     out: dict = {}
-    for side in ("fit", "body_only"):
+    # the fit's other posed surface (metrics.json "fit_other_surface", LatentFitConfig.fitted_surface) when every
+    # scan has it (fits written before it do not)
+    other = ("fit_other_surface",) if all(d.get("fit_other_surface") for d in docs) else ()
+    for side in ("fit", "body_only", *other):
         out[side] = {}
         for key, _, _ in METRICS:
             values = np.array([d[side][key] for d in docs], np.float64)
@@ -132,6 +135,10 @@ def result_table(doc: dict):
     if reg is not None:
         table.add_row("seconds of the registration", "", "", f"{reg['mean']:.1f}", f"{reg['median']:.1f}")
     table.caption = (f"poor fits: {', '.join(doc['poor_fits'])}" if doc["poor_fits"] else "no poor fits")
+    o = s.get("fit_other_surface")
+    if o is not None:
+        table.caption += (f"; the fit's other surface (not fitted.ply): scan-to-fit {o['scan_to_fit_mean_m']['mean'] * 1000:.1f}"
+                          f" mm, fit-to-scan {o['fit_to_scan_mean_m']['mean'] * 1000:.1f} mm (means)")
     again = doc.get("fitted_again") or {}
     if again:
         kept = sum(v == "again" for v in again.values())
