@@ -214,7 +214,6 @@ def test_the_grid_goes_on_above_the_box_top_by_whole_base_cells():
 
     from gdna_cli.inference import InferenceConfig, isosurface_spanning_root
 
-
     def field(p):  # a capsule from the root up to 0.06 above the box's top
         axis = np.clip(p[:, 2], 0.0, 0.9)
         return 0.16 - np.linalg.norm(p - np.stack([np.zeros_like(axis), np.zeros_like(axis), axis], 1), axis=1)
