@@ -37,6 +37,18 @@ class Registration:
     transl: np.ndarray
     scan_to_normalised: np.ndarray
     metrics: dict
+    # betas, rotvec, transl of the body refitted with its betas inside a model's training range (register_loaded's
+    # ``betas_within``), where the registration's lie outside it; None: the registration's own serve.
+    within: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def start_params(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The betas (6,), rotvec (J, 3) and transl (3,) a model's fit starts from (normalised frame)."""
+        return self.within if self.within is not None else (self.betas, self.rotvec, self.transl)
+
+
+def format_betas(betas: np.ndarray) -> str:
+    """Betas (6,) as a short bracketed list, two decimals each."""
+    return "[" + ", ".join(f"{float(b):.2f}" for b in betas) + "]"
 
 
 def check_choice(value: str, choices, flag: str) -> str:
@@ -81,12 +93,15 @@ def check_choices(units: str, up: str, front: str) -> None:
 
 def register_loaded(scan: RawScan, *, units: str = "auto", up: str = "auto", front: str = "auto",
                     config: RegistrationConfig = RegistrationConfig(), log: Callable[[str], None] = notice,
-                    start: float | None = None, progress: Callable[[str, float, str], None] | None = None
-                    ) -> Registration:
+                    start: float | None = None, progress: Callable[[str, float, str], None] | None = None,
+                    betas_within: tuple[np.ndarray, np.ndarray] | None = None) -> Registration:
     """Register the body model to a loaded scan (:func:`load_scan`, :func:`scan_from_arrays`).
 
     ``start``: the :func:`time.perf_counter` the reported seconds count from (default: now);
     ``progress(stage name, best loss, best start)`` after each stage of the optimisation.
+    ``betas_within`` (low, high), each (6,): where the registered betas lie outside that range, the body is also
+    refitted with them inside it (:func:`gdna_cli.fit.register.refine_within`) into ``Registration.within``; the
+    registration itself (the body, its metrics) is unchanged.
     """
     from gdna_cli.body import load_body_model
     from gdna_cli.fit import register as reg
@@ -137,8 +152,17 @@ def register_loaded(scan: RawScan, *, units: str = "auto", up: str = "auto", fro
         "stage_seconds": fit.stage_seconds,
         "notices": list(scan.notices),
     }
+    within = None
+    if betas_within is not None:
+        low, high = (torch.as_tensor(np.asarray(b), dtype=torch.float32) for b in betas_within)
+        if bool(((fit.betas < low) | (fit.betas > high)).any()):
+            moved = reg.refine_within(body, problem, config, fit, low, high)
+            w_rotvec, w_transl, _ = reg.normalised_params(body, moved, problem, perm)
+            within = (moved.betas.numpy(), w_rotvec, w_transl)
+            log(f"{path.name}: betas {format_betas(fit.betas.numpy())} lie outside the model's training range; "
+                f"its fit starts from the body refitted within it ({format_betas(moved.betas.numpy())})")
     return Registration(scan, body_scan.astype(np.float32), body_norm.astype(np.float32), faces,
-                        fit.betas.numpy(), rotvec, transl, m.astype(np.float32), metrics)
+                        fit.betas.numpy(), rotvec, transl, m.astype(np.float32), metrics, within)
 
 
 def perpendicular_axis(direction: np.ndarray, up_axis: str) -> str:

@@ -260,6 +260,17 @@ def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConf
     return reasons
 
 
+def training_betas_range(modelfile, margin: float | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The lowest and highest betas (6,) of the model's training scans, widened by ``margin`` and kept within
+    Anny's 0 to 1 (None for ``margin`` None: no range)."""
+    if margin is None:
+        return None
+    betas = modelfile.train_betas.detach().cpu().double().numpy()
+    low = np.clip(betas.min(0) - margin, 0.0, 1.0)
+    high = np.clip(betas.max(0) + margin, 0.0, 1.0)
+    return low.astype(np.float32), high.astype(np.float32)
+
+
 def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", up: str = "auto", front: str = "auto",
                registration_config: RegistrationConfig = RegistrationConfig(),
                config: LatentFitConfig = LatentFitConfig(), log: Callable[[str], None] = notice,
@@ -283,10 +294,11 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         cpu[name] = round(cpu_now - cpu_clock, 2)
         clock, cpu_clock = now, cpu_now
 
+    betas_range = training_betas_range(modelfile, config.training_betas_margin)
     bars.start("register", registration_config.stage_count)
     with torch_threads(1):  # small tensors: one torch thread is as fast; the KD-trees have their own (fit.register)
         reg = register_loaded(scan, units=units, up=up, front=front, config=registration_config, log=log, start=start,
-                              progress=lambda *a: bars.advance("register"))
+                              progress=lambda *a: bars.advance("register"), betas_within=betas_range)
     lap("register")
     rng = np.random.default_rng(config.seed)
     body = load_body_model("cpu")
@@ -302,8 +314,9 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
 
     def attempt(cfg: LatentFitConfig, tag: str = "") -> _Attempt:
         bars.start("fit latent" + tag, cfg.rounds)
-        latent = fit_latent(modelfile, body, labelled.points, labelled.labels, reg.betas, reg.rotvec, reg.transl, cfg,
-                            progress=lambda r, n, loss: bars.advance("fit latent" + tag), space=space)
+        latent = fit_latent(modelfile, body, labelled.points, labelled.labels, *reg.start_params(), cfg,
+                            progress=lambda r, n, loss: bars.advance("fit latent" + tag), space=space,
+                            betas_range=betas_range)
         lap("latent" + tag)
         detail_fit = None
         if modelfile.detail is not None:
@@ -368,7 +381,12 @@ def fit_loaded(scan: RawScan, modelfile, model_id: str, *, units: str = "auto", 
         # one thread; on a loaded machine the wall seconds above grow, these do not.
         "cpu_seconds": cpu,
         "latent": {"start": latent.label, "loss": round(latent.loss, 6), "code_sd": round(latent.code_sd, 3),
-                   "points": int(len(labelled.points)), "rounds": latent.history, "retry": retried},
+                   "points": int(len(labelled.points)), "rounds": latent.history, "retry": retried,
+                   # the betas the fit started from, and whether the registration's were moved into the model's
+                   # training range first (LatentFitConfig.training_betas_margin)
+                   "start_betas": [round(float(b), 6) for b in reg.start_params()[0]],
+                   "betas_moved_within": reg.within is not None,
+                   "betas": [round(float(b), 6) for b in latent.betas]},
         "registration": reg.metrics,
         "notices": list(scan.notices),
     }

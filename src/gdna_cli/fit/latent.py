@@ -95,6 +95,12 @@ class LatentFitConfig:
     lr_off_span: float = 0.01  # ours: Adam step of the off-span part (code units)
     weight_pose: float = 1.0  # ours: squared change (rad^2) of the local rotations from the registration's
     weight_betas: float = 0.1  # ours: squared change of the betas from the registration's
+    # ours: the betas the model's fit starts from and keeps lie within the model's training betas (their range over
+    # the training scans, widened by this much; None: Anny's whole range, 0 to 1). The model's skinning and size warp
+    # are conditioned on the betas and were never trained outside that range: on held-out seed 4321 the 2 fits that
+    # ran worst (s0003_p00, s0006_p00) had registered ages of 0.44 and 0.43 against the training set's 0.62 to 0.95,
+    # and ended with their codes at max_code_sd (docs/fitting.md, "Betas within the training range").
+    training_betas_margin: float | None = 0.0
     betas_fd_step: float = 0.05  # as RegistrationConfig.betas_fd_step
     # ours: a tracked root whose residual |d(x) - x'| exceeds this (m) is dropped until the next search
     track_tolerance: float = 0.02
@@ -413,6 +419,8 @@ class Context:
     joints0: torch.Tensor | None = None
     djoints: torch.Tensor | None = None
     core: torch.Tensor | None = None  # (1, C, 3) canonical points inside the body (:func:`body_core`)
+    betas_low: float | torch.Tensor = 0.0  # (6,) or a number: the betas are kept within [betas_low, betas_high]
+    betas_high: float | torch.Tensor = 1.0
 
     def linearise(self, betas: torch.Tensor) -> None:
         """Re-take the rest joints' linearisation at betas (B, 6) (Anny's exact joints there)."""
@@ -613,7 +621,7 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
         drop_nonfinite_grads([p for p, _ in groups])
         opt.step()
         with torch.no_grad():
-            state.betas.clamp_(0.0, 1.0)
+            state.betas.copy_(torch.clamp(state.betas, ctx.betas_low, ctx.betas_high))
             bound_code(state.eps, c.max_code_sd)
         roots.x = torch.where(torch.isfinite(new_x).all(-1, keepdim=True), new_x.detach(), roots.x)
     for p, _ in groups:
@@ -631,10 +639,12 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
 def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarray, betas: np.ndarray,
                rotvec: np.ndarray, transl: np.ndarray, config: LatentFitConfig = LatentFitConfig(),
                progress: Callable[[int, int, float], None] | None = None,
-               space: Callable[[np.ndarray], np.ndarray] | None = None) -> LatentFit:
+               space: Callable[[np.ndarray], np.ndarray] | None = None,
+               betas_range: tuple[np.ndarray, np.ndarray] | None = None) -> LatentFit:
     """Fit code, betas, pose and transform to labelled points (P, 3) / labels (P,) in the normalised frame.
 
     betas (6,), rotvec (J, 3) with the root, transl (3,): the registration's, in the same frame.
+    ``betas_range`` (low, high), each (6,): the betas stay within it (None: Anny's whole range, 0 to 1).
     ``progress(round, rounds, loss)`` after every round. ``space``: labels of posed points away from the
     scan (:class:`gdna_cli.fit.targets.SpaceLabels`) for the probe term (None, or ``config.probe_points``
     0: no probes). Runs on the model's device.
@@ -649,6 +659,9 @@ def fit_latent(modelfile, body: BodyModel, points: np.ndarray, labels: np.ndarra
     rotvec0 = torch.as_tensor(rotvec, dtype=torch.float32, device=device)[None]
     transl0 = torch.as_tensor(transl, dtype=torch.float32, device=device)[None]
     ctx = Context(model, body, tensor_prior(modelfile, device), betas0, rotvec0, config)
+    if betas_range is not None:
+        ctx.betas_low, ctx.betas_high = (torch.as_tensor(np.asarray(b), dtype=torch.float32, device=device)
+                                         for b in betas_range)
     ctx.linearise(betas0)
     if config.weight_core > 0 and config.core_per_bone > 0:
         ctx.core = body_core(body, betas0.cpu(), config.core_per_bone, config.core_min_depth).to(device)

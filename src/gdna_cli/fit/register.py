@@ -629,8 +629,11 @@ def stage_losses(problem: Problem, config: RegistrationConfig, stage: StageConfi
 
 
 def run_stage(body: BodyModel, problem: Problem, config: RegistrationConfig, stage: StageConfig, state: State,
-              free_scale: bool, rng: np.random.Generator) -> tuple[State, torch.Tensor]:
-    """Optimise every hypothesis of ``state`` for one stage; returns the state and (B,) final losses."""
+              free_scale: bool, rng: np.random.Generator, betas_range: tuple[torch.Tensor, torch.Tensor] | None = None
+              ) -> tuple[State, torch.Tensor]:
+    """Optimise every hypothesis of ``state`` for one stage; returns the state and (B,) final losses.
+    betas_range: (6,) lowest and highest betas after every step (None: Anny's whole range, 0 to 1)."""
+    low, high = (torch.zeros(6), torch.ones(6)) if betas_range is None else betas_range
     from scipy.spatial import cKDTree
 
     lin = linearise_unique(body, state.betas, config.betas_fd_step)
@@ -670,7 +673,7 @@ def run_stage(body: BodyModel, problem: Problem, config: RegistrationConfig, sta
         losses().sum().backward()
         opt.step()
         with torch.no_grad():
-            state.betas.clamp_(0.0, 1.0)
+            state.betas.copy_(torch.maximum(torch.minimum(state.betas, high), low))
     if stage.relinearise_every > 0:
         lin = linearise_unique(body, state.betas, config.betas_fd_step)
     with torch.no_grad():
@@ -769,14 +772,37 @@ def register(body: BodyModel, problem: Problem, config: RegistrationConfig, prog
             seconds[config.limb_stage.name] = round(time.perf_counter() - start, 2)
             if progress is not None:
                 progress(config.limb_stage.name, best_loss, state.labels[0])
+    return fit_of_state(body, state, best_loss, seconds)
+
+
+def fit_of_state(body: BodyModel, state: State, loss: float, seconds: dict) -> Fit:
+    """The first hypothesis of ``state`` as a :class:`Fit` (the root joint's place becomes the body's transl)."""
     rot = state.rot0[0] @ rotvec_to_matrix(state.delta[0])
     k = float(state.log_k[0].exp())
     joints0 = body.rest(state.betas[:1]).joints[0, 0]
     pose = state.pose[0].clone()
     pose[0] = 0.0
     transl = state.transl[0] - k * rot @ joints0
-    return Fit(betas=state.betas[0].clone(), rotvec=pose, rot=rot, transl=transl, k=k, loss=best_loss,
+    return Fit(betas=state.betas[0].clone(), rotvec=pose, rot=rot, transl=transl, k=k, loss=loss,
                label=state.labels[0], stage_seconds=seconds)
+
+
+def refine_within(body: BodyModel, problem: Problem, config: RegistrationConfig, fit: Fit, low: torch.Tensor,
+                  high: torch.Tensor) -> Fit:
+    """``fit`` with its betas moved into [low, high] (6,) and the last stage (``refine``) run again from there,
+    the betas kept in that range: the root joint stays where it was, the pose and transform settle around the
+    changed body. For a model trained on betas in that range only (gdna_cli.fit.full)."""
+    import time
+
+    start = time.perf_counter()
+    joints0 = body.rest(fit.betas[None]).joints[0, 0]
+    state = State(rot0=fit.rot[None].clone(), delta=torch.zeros(1, 3), transl=(fit.transl + fit.k * fit.rot @ joints0)[None],
+                  pose=fit.rotvec[None].clone(), betas=torch.maximum(torch.minimum(fit.betas, high), low)[None].clone(),
+                  log_k=torch.full((1,), math.log(fit.k)), labels=[fit.label])
+    stage = config.stages[-1]
+    state, losses = run_stage(body, problem, config, stage, state, problem.units == "free",
+                              np.random.default_rng(config.seed), (low, high))
+    return fit_of_state(body, state, float(losses[0]), {stage.name + " (within)": round(time.perf_counter() - start, 2)})
 
 
 @torch.no_grad()
