@@ -357,6 +357,33 @@ def test_a_stage_that_relinearises_ranks_by_the_exact_body(naked, body):
     assert abs(stale - exact0) > 10 * abs(stage_loss - exact)
 
 
+def test_refine_within_moves_the_betas_into_a_range_and_the_body_back_onto_the_scan(naked, body):
+    """A registration whose betas lie outside a model's training range is refitted within it: every beta ends
+    inside, and the refine stage run again brings the body closer to the scan than the betas merely clamped."""
+    from scipy.spatial import cKDTree
+
+    from gdna_cli.fit import register as reg
+
+    config = fast_config()
+    scan = RawScan(None, naked[0].astype(np.float64), naked[1])
+    problem = reg.prepare(scan, body, config, units="m")
+    fit = reg.fit_of_state(body, naked_state(naked, body, problem), 0.0, {})
+    # the naked body's age (0.7) and height (0.6) lie above this range
+    low = torch.tensor([0.0, 0.3, 0.2, 0.2, 0.2, 0.2])
+    high = torch.tensor([1.0, 0.55, 0.8, 0.8, 0.45, 0.8])
+    scan_w = cKDTree((naked[0] - problem.centre) * problem.scale)
+
+    def distance(f) -> float:
+        return float(scan_w.query(reg.fitted_vertices(body, f).numpy())[0].mean())
+
+    clamped = dataclasses.replace(fit, betas=torch.maximum(torch.minimum(fit.betas, high), low))
+    moved = reg.refine_within(body, problem, config, fit, low, high)
+    assert torch.all(moved.betas >= low - 1e-6) and torch.all(moved.betas <= high + 1e-6)
+    assert distance(fit) < 1e-4  # the naked body's own parameters
+    assert distance(moved) < 0.7 * distance(clamped), (distance(moved), distance(clamped))
+    assert list(moved.stage_seconds) == [DEFAULT_STAGES[-1].name + " (within)"]
+
+
 def test_limb_variants_re_place_one_limb_each_with_every_distinct_start_configuration(naked, body):
     from gdna_cli.fit import register as reg
 

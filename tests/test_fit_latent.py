@@ -361,6 +361,28 @@ def test_fitted_ply_is_the_posed_occupancy_and_both_surfaces_are_measured(full, 
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-4)
 
 
+def test_the_fit_starts_and_stays_within_the_models_training_betas(full, model):
+    """The dev model was trained on two bodies of ages 0.4 and 0.5; the naked scan's registered age lies above
+    that, so the fit starts from the body refitted within the range and its betas never leave it, while the
+    registration (body.ply, body.npz, the body-only metrics) keeps its own."""
+    from gdna_cli.fit.full import training_betas_range
+
+    result, _, out = full
+    low, high = training_betas_range(model.modelfile, 0.0)
+    assert low[1] == pytest.approx(0.4) and high[1] == pytest.approx(0.5)
+    latent = result.metrics["latent"]
+    assert latent["betas_moved_within"]
+    for key in ("start_betas", "betas"):
+        betas = np.array(latent[key])
+        assert np.all(betas >= low - 1e-5) and np.all(betas <= high + 1e-5), (key, betas)
+    registered = np.load(out / "body.npz")["betas"]
+    assert np.any(registered < low - 1e-3) or np.any(registered > high + 1e-3)
+    assert np.allclose(registered, result.registration.betas)
+    wide = training_betas_range(model.modelfile, 0.6)
+    assert np.all(wide[0] == 0.0) and np.all(wide[1] == 1.0)
+    assert training_betas_range(model.modelfile, None) is None
+
+
 def test_latent_loss_decreases(full):
     result, *_ = full
     history = result.latent.history
