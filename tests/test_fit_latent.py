@@ -149,9 +149,17 @@ def test_poor_fit_reasons_name_each_failed_check():
     assert poor_fit_reasons(good, latent, config, 15) == []
     bad = {"scan_to_fit_mean_m": 0.1, "fit_to_scan_mean_m": 0.009, "fscore": 0.1}
     far = dataclasses.replace(latent, code_sd=5.0, history=[{"found": [0.5]}])
-    reasons = poor_fit_reasons(bad, far, config, 15)
+    unbounded = dataclasses.replace(config, max_code_sd=0.0)
+    reasons = poor_fit_reasons(bad, far, unbounded, 15)
     assert len(reasons) == 4 and "scan-to-fit distance 100.0 mm" in reasons[0] and "F-score" in reasons[1]
     assert "50%" in reasons[2] and "5.0 prior sd" in reasons[3]
+    # with the bound (1.5) below poor_code_sd (3.0) no code gets that far; one that ends at the bound is poor
+    assert config.max_code_sd < config.poor_code_sd
+    at_bound = poor_fit_reasons(good, dataclasses.replace(latent, code_sd=config.max_code_sd), config, 15)
+    assert len(at_bound) == 1 and "ran to its bound (1.5 prior sd" in at_bound[0]
+    assert poor_fit_reasons(good, dataclasses.replace(latent, code_sd=1.45), config, 15) == []
+    assert poor_fit_reasons(good, dataclasses.replace(latent, code_sd=1.45), unbounded, 15) == []
+    assert poor_fit_reasons(good, dataclasses.replace(latent, code_sd=1.5), config, 0) == []  # no prior dims
     body = {"scan_to_fit_mean_m": 0.006, "fit_to_scan_mean_m": 0.005, "fscore": 0.8}
     worse = poor_fit_reasons(good, latent, config, 15, body)  # 2 and 4 mm farther than the body both ways
     assert len(worse) == 1 and "8.0 against 6.0 mm" in worse[0] and "9.0 against 5.0 mm" in worse[0]

@@ -248,7 +248,11 @@ def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConf
     found = latent.history[-1]["found"][0] if latent.history else 1.0
     if found < config.poor_found:
         reasons.append(f"only {100 * found:.0f}% of the scan's points have a correspondence in the model")
-    if prior_dims and latent.code_sd > config.poor_code_sd:
+    bounded = 0 < config.max_code_sd < config.poor_code_sd
+    if prior_dims and bounded and latent.code_sd >= config.max_code_sd - CODE_BOUND_TOLERANCE:
+        reasons.append(f"the shape code ran to its bound ({config.max_code_sd:g} prior sd from the mean): the model "
+                       "holds no person like this one")
+    elif prior_dims and latent.code_sd > config.poor_code_sd:
         reasons.append(f"the shape code lies {latent.code_sd:.1f} prior sd from the mean (> {config.poor_code_sd:g}): "
                        f"unlike the people the model was trained on")
     keys = ("scan_to_fit_mean_m", "fit_to_scan_mean_m")
@@ -258,6 +262,11 @@ def poor_fit_reasons(fit_metrics: dict, latent: LatentFit, config: LatentFitConf
                        f"{fit_metrics[keys[1]] * 1000:.1f} against {body_metrics[keys[1]] * 1000:.1f} mm): body.ply "
                        "may serve better")
     return reasons
+
+
+# A code within this many prior sd (per direction) of LatentFitConfig.max_code_sd has run to the bound: the bound
+# scales codes back exactly onto it, so its rounding is all that separates them.
+CODE_BOUND_TOLERANCE = 1e-3
 
 
 def training_betas_range(modelfile, margin: float | None) -> tuple[np.ndarray, np.ndarray] | None:
