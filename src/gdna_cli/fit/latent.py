@@ -624,7 +624,7 @@ def run_round(ctx: Context, state: LatentState, x: torch.Tensor, labels: torch.T
         drop_nonfinite_grads([p for p, _ in groups])
         opt.step()
         with torch.no_grad():
-            state.betas.copy_(torch.clamp(state.betas, ctx.betas_low, ctx.betas_high))
+            state.betas.clamp_(ctx.betas_low, ctx.betas_high)
             bound_code(state.eps, c.max_code_sd)
         roots.x = torch.where(torch.isfinite(new_x).all(-1, keepdim=True), new_x.detach(), roots.x)
     for p, _ in groups:

@@ -633,8 +633,9 @@ def run_stage(body: BodyModel, problem: Problem, config: RegistrationConfig, sta
               ) -> tuple[State, torch.Tensor]:
     """Optimise every hypothesis of ``state`` for one stage; returns the state and (B,) final losses.
     betas_range: (6,) lowest and highest betas after every step (None: Anny's whole range, 0 to 1)."""
-    low, high = (torch.zeros(6), torch.ones(6)) if betas_range is None else betas_range
     from scipy.spatial import cKDTree
+
+    low, high = (torch.zeros(6), torch.ones(6)) if betas_range is None else betas_range
 
     lin = linearise_unique(body, state.betas, config.betas_fd_step)
     index = None if stage.body_points <= 0 or stage.body_points >= body.num_vertices else torch.from_numpy(
@@ -673,7 +674,7 @@ def run_stage(body: BodyModel, problem: Problem, config: RegistrationConfig, sta
         losses().sum().backward()
         opt.step()
         with torch.no_grad():
-            state.betas.copy_(torch.maximum(torch.minimum(state.betas, high), low))
+            state.betas.clamp_(low, high)
     if stage.relinearise_every > 0:
         lin = linearise_unique(body, state.betas, config.betas_fd_step)
     with torch.no_grad():
@@ -797,7 +798,7 @@ def refine_within(body: BodyModel, problem: Problem, config: RegistrationConfig,
     start = time.perf_counter()
     joints0 = body.rest(fit.betas[None]).joints[0, 0]
     state = State(rot0=fit.rot[None].clone(), delta=torch.zeros(1, 3), transl=(fit.transl + fit.k * fit.rot @ joints0)[None],
-                  pose=fit.rotvec[None].clone(), betas=torch.maximum(torch.minimum(fit.betas, high), low)[None].clone(),
+                  pose=fit.rotvec[None].clone(), betas=fit.betas.clamp(low, high)[None].clone(),
                   log_k=torch.full((1,), math.log(fit.k)), labels=[fit.label])
     stage = config.stages[-1]
     state, losses = run_stage(body, problem, config, stage, state, problem.units == "free",
