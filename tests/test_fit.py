@@ -297,6 +297,8 @@ def test_bent_start_poses_bend_the_way_their_names_say_and_stay_plausible(body):
         pose = at[f"{side.lower()}-hand-up"]
         assert (pose[j(f"{side}Hand")] - pose[j("Head")]).norm() < 0.2
         assert pose[j(f"{other}Hand"), 2] < at["rest"][j(f"{other}Hand"), 2] - 0.05
+    for hand in ("LeftHand", "RightHand"):  # both hands at the face
+        assert (at["both-hands-up"][j(hand)] - at["both-hands-up"][j("Head")]).norm() < 0.2
     priors = reg.make_priors(body, config)
     b = len(names)
     state = reg.State(torch.eye(3).expand(b, 3, 3), torch.zeros(b, 3), torch.zeros(b, 3), poses[1:],

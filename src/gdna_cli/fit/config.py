@@ -96,7 +96,7 @@ class RegistrationConfig:
     yaws_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
     # ours: library names or start_bends names; benchmark set 50.5 -> 45.3 mm with the bends (docs/registration.md).
     start_poses: tuple[str, ...] = ("a-pose", "t-pose", "arms-down", "arms-forward", "crouch", "stride-left",
-                                    "stride-right", "left-hand-up", "right-hand-up", "forearms-forward")
+                                    "stride-right", "left-hand-up", "right-hand-up", "forearms-forward", "both-hands-up")
     # ours: name -> (bone, rotation-vector axis, radians) per bent bone, world-aligned axes (-X swings
     # a thigh forward, +X bends a knee, -Z / +Z swing the left / right upper arm forward); round or
     # inverse-kinematics angles, not tuned (set B, set C: docs/registration.md, "Yaws and start poses").
@@ -114,6 +114,13 @@ class RegistrationConfig:
                               ("LeftForeArm", 0, -0.6), ("LeftForeArm", 1, 0.2), ("LeftForeArm", 2, -0.3),
                               ("RightArm", 0, 0.1), ("RightArm", 1, -0.6), ("RightArm", 2, 0.2),
                               ("RightForeArm", 0, -0.6), ("RightForeArm", 1, -0.2), ("RightForeArm", 2, 0.3))),
+        # ours (2026-12-25): both hands at the face, the arms of left-hand-up and right-hand-up together. Fresh seed
+        # 6174 s0009_p01, a jump with both arms raised, was registered facing backwards with its arms twisted (30.9 mm
+        # scan-to-body, refine loss 0.421; the scan's true body 0.297); from this start 20.3 mm, 0.355.
+        ("both-hands-up", (("LeftArm", 0, -0.9), ("LeftArm", 1, -0.8), ("LeftArm", 2, -0.8), ("LeftForeArm", 0, -1.1),
+                           ("LeftForeArm", 1, -0.8), ("LeftForeArm", 2, -0.6), ("RightArm", 0, -0.9),
+                           ("RightArm", 1, 0.8), ("RightArm", 2, 0.8), ("RightForeArm", 0, -1.1),
+                           ("RightForeArm", 1, 0.8), ("RightForeArm", 2, 0.6))),
     )
     # ours: pose-library starts changed no benchmark scan at 1.5x the time; off (they flatter the benchmark).
     library_starts: int = 0
