@@ -378,7 +378,7 @@ def test_refine_within_moves_the_betas_into_a_range_and_the_body_back_onto_the_s
     def distance(f) -> float:
         return float(scan_w.query(reg.fitted_vertices(body, f).numpy())[0].mean())
 
-    clamped = dataclasses.replace(fit, betas=torch.maximum(torch.minimum(fit.betas, high), low))
+    clamped = dataclasses.replace(fit, betas=fit.betas.clamp(low, high))
     moved = reg.refine_within(body, problem, config, fit, low, high)
     assert torch.all(moved.betas >= low - 1e-6) and torch.all(moved.betas <= high + 1e-6)
     assert distance(fit) < 1e-4  # the naked body's own parameters

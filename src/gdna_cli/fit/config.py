@@ -65,6 +65,14 @@ LIMB_STAGE = StageConfig("limbs", steps=30, body_points=1500, scan_points=3000, 
                          lr_rot=0.005, lr_transl=0.003, lr_pose=0.02, lr_betas=0.0, keep=1)
 
 
+# A hand raised to the face (bone, rotation-vector axis, radians): the arms of the start bends "left-hand-up",
+# "right-hand-up" and "both-hands-up" (RegistrationConfig.start_bends).
+LEFT_HAND_AT_FACE = (("LeftArm", 0, -0.9), ("LeftArm", 1, -0.8), ("LeftArm", 2, -0.8), ("LeftForeArm", 0, -1.1),
+                     ("LeftForeArm", 1, -0.8), ("LeftForeArm", 2, -0.6))
+RIGHT_HAND_AT_FACE = (("RightArm", 0, -0.9), ("RightArm", 1, 0.8), ("RightArm", 2, 0.8), ("RightForeArm", 0, -1.1),
+                      ("RightForeArm", 1, 0.8), ("RightForeArm", 2, 0.6))
+
+
 @dataclasses.dataclass(frozen=True)
 class RegistrationConfig:
     """Everything body registration needs; defaults are the measured settings (docs/registration.md)."""
@@ -106,10 +114,8 @@ class RegistrationConfig:
         ("crouch", (("LeftUpLeg", 0, -1.0), ("RightUpLeg", 0, -1.0), ("LeftLeg", 0, 1.4), ("RightLeg", 0, 1.4))),
         ("stride-left", (("LeftUpLeg", 0, -0.5), ("RightUpLeg", 0, 0.3), ("RightLeg", 0, 0.4))),
         ("stride-right", (("RightUpLeg", 0, -0.5), ("LeftUpLeg", 0, 0.3), ("LeftLeg", 0, 0.4))),
-        ("left-hand-up", (("LeftArm", 0, -0.9), ("LeftArm", 1, -0.8), ("LeftArm", 2, -0.8), ("LeftForeArm", 0, -1.1),
-                          ("LeftForeArm", 1, -0.8), ("LeftForeArm", 2, -0.6), ("RightArm", 1, -0.6))),
-        ("right-hand-up", (("RightArm", 0, -0.9), ("RightArm", 1, 0.8), ("RightArm", 2, 0.8), ("RightForeArm", 0, -1.1),
-                           ("RightForeArm", 1, 0.8), ("RightForeArm", 2, 0.6), ("LeftArm", 1, 0.6))),
+        ("left-hand-up", LEFT_HAND_AT_FACE + (("RightArm", 1, -0.6),)),  # the other arm as in arms-down
+        ("right-hand-up", RIGHT_HAND_AT_FACE + (("LeftArm", 1, 0.6),)),
         ("forearms-forward", (("LeftArm", 0, 0.1), ("LeftArm", 1, 0.6), ("LeftArm", 2, -0.2),
                               ("LeftForeArm", 0, -0.6), ("LeftForeArm", 1, 0.2), ("LeftForeArm", 2, -0.3),
                               ("RightArm", 0, 0.1), ("RightArm", 1, -0.6), ("RightArm", 2, 0.2),
@@ -117,10 +123,7 @@ class RegistrationConfig:
         # ours (2026-12-25): both hands at the face, the arms of left-hand-up and right-hand-up together. Fresh seed
         # 6174 s0009_p01, a jump with both arms raised, was registered facing backwards with its arms twisted (30.9 mm
         # scan-to-body, refine loss 0.421; the scan's true body 0.297); from this start 20.3 mm, 0.355.
-        ("both-hands-up", (("LeftArm", 0, -0.9), ("LeftArm", 1, -0.8), ("LeftArm", 2, -0.8), ("LeftForeArm", 0, -1.1),
-                           ("LeftForeArm", 1, -0.8), ("LeftForeArm", 2, -0.6), ("RightArm", 0, -0.9),
-                           ("RightArm", 1, 0.8), ("RightArm", 2, 0.8), ("RightForeArm", 0, -1.1),
-                           ("RightForeArm", 1, 0.8), ("RightForeArm", 2, 0.6))),
+        ("both-hands-up", LEFT_HAND_AT_FACE + RIGHT_HAND_AT_FACE),
     )
     # ours: pose-library starts changed no benchmark scan at 1.5x the time; off (they flatter the benchmark).
     library_starts: int = 0
